@@ -1,0 +1,270 @@
+"""The ``hybridforce`` command line: argparse subcommands that only parse and call the library.
+
+Every command exits 0 on success and 2 with a one-line ``error: ...`` for bad input
+(an :class:`~hybridforce.errors.HybridforceError`); heavy imports happen inside the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from hybridforce import __version__
+from hybridforce.errors import HybridforceError
+
+__all__ = ["main", "build_parser"]
+
+logger = logging.getLogger("hybridforce")
+
+
+class _Parser(argparse.ArgumentParser):
+    """ArgumentParser whose usage errors are one line: ``error: ...`` and exit 2."""
+
+    def error(self, message):
+        self.exit(2, f"error: {self.prog}: {message}\n")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _print_json(obj) -> None:
+    json.dump(obj, sys.stdout, indent=2, default=str)
+    sys.stdout.write("\n")
+
+
+# --- simulate -------------------------------------------------------------------------------
+def _add_simulate(sub):
+    p = sub.add_parser("simulate", help="simulate an OCT indentation data set (HDF5)")
+    p.add_argument("--preset", default="phantom",
+                   help="simulator preset: phantom, tissue or sequence (default: phantom)")
+    p.add_argument("--pairs", type=_positive_int, default=None,
+                   help="number of samples (default: the preset's)")
+    p.add_argument("--shape", type=_positive_int, nargs=3, metavar=("Z", "Y", "X"),
+                   default=None, help="working grid (default: the preset's, 64 64 64)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument("--displacement", action="store_true",
+                   help="also store the ground-truth displacement fields (float16)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    p.add_argument("-o", "--output", required=True, help="dataset file to write (.h5)")
+    p.set_defaults(func=_cmd_simulate)
+
+
+def _cmd_simulate(args):
+    from hybridforce.sim import simulate_dataset
+
+    path = simulate_dataset(args.output, preset=args.preset, n_pairs=args.pairs,
+                            shape=args.shape, seed=args.seed,
+                            store_displacement=args.displacement, resume=args.resume)
+    print(f"wrote {path}")
+
+
+# --- info -----------------------------------------------------------------------------------
+def _add_info(sub):
+    p = sub.add_parser("info", help="describe a data set")
+    p.add_argument("path", help="dataset file (.h5)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=_cmd_info)
+
+
+def _cmd_info(args):
+    from hybridforce.data.describe import describe_dataset, format_description
+
+    info = describe_dataset(args.path)
+    if args.json:
+        _print_json(info)
+    else:
+        print(format_description(info))
+
+
+# --- import ---------------------------------------------------------------------------------
+def _add_import(sub):
+    p = sub.add_parser("import", help="import real OCT data into a dataset file")
+    p.add_argument("kind", help="importer: folder, recording4d or thorlabs")
+    p.add_argument("source", nargs="+", help="input folder or file(s)")
+    p.add_argument("-o", "--output", required=True, help="dataset file to write (.h5)")
+    p.add_argument("--forces", help="forces CSV (folder importer)")
+    p.add_argument("--spacing", type=float, nargs=3, metavar=("DZ", "DY", "DX"),
+                   help="voxel spacing in mm when the source does not carry it")
+    p.add_argument("--reference", default=None,
+                   help="which volume is the reference (folder importer; default: the first)")
+    p.set_defaults(func=_cmd_import)
+
+
+def _cmd_import(args):
+    from hybridforce.data.importers import import_dataset
+
+    path = import_dataset(args.kind, args.source, args.output, forces_csv=args.forces,
+                          spacing_mm=args.spacing, reference=args.reference)
+    print(f"wrote {path}")
+
+
+# --- view -----------------------------------------------------------------------------------
+def _add_view(sub):
+    p = sub.add_parser("view", help="draw one sample of a data set as a PNG")
+    p.add_argument("path", help="dataset file (.h5)")
+    p.add_argument("--index", type=int, default=0, help="sample index (default: 0)")
+    p.add_argument("-o", "--output", required=True, help="PNG file to write")
+    p.set_defaults(func=_cmd_view)
+
+
+def _cmd_view(args):
+    from hybridforce.report.pair_view import save_pair_view
+
+    print(f"wrote {save_pair_view(args.path, args.index, args.output)}")
+
+
+# --- study ----------------------------------------------------------------------------------
+def _add_study(sub):
+    p = sub.add_parser("study", help="comparative studies from pipeline YAMLs")
+    ssub = p.add_subparsers(dest="study_command", metavar="{run,validate,init}")
+    ssub.required = True
+    r = ssub.add_parser("run", help="run a study and write results.json and report.pdf")
+    r.add_argument("file", help="study YAML")
+    r.add_argument("--out", default=None, help="output folder (default: reports/<name>)")
+    r.add_argument("--resume", action="store_true", help="redo nothing that finished")
+    r.add_argument("--executor", choices=["local", "dask"], default=None,
+                   help="where cells run (default: the YAML's, else local)")
+    r.add_argument("--scheduler", default=None, help="dask scheduler address")
+    r.set_defaults(func=_cmd_study_run)
+    v = ssub.add_parser("validate", help="check a study YAML without running it")
+    v.add_argument("file", help="study YAML")
+    v.set_defaults(func=_cmd_study_validate)
+    i = ssub.add_parser("init", help="write a commented study template")
+    i.add_argument("file", nargs="?", default="study.yaml", help="where to write it")
+    i.add_argument("--force", action="store_true", help="overwrite an existing file")
+    i.set_defaults(func=_cmd_study_init)
+
+
+def _cmd_study_run(args):
+    from hybridforce.study import run_study
+
+    out = run_study(args.file, out=args.out, resume=args.resume, executor=args.executor,
+                    scheduler=args.scheduler)
+    print(f"study finished: {out}")
+
+
+def _cmd_study_validate(args):
+    from hybridforce.study import validate_study_file
+
+    cfg = validate_study_file(args.file)
+    print(f"{args.file}: valid ({len(cfg.pipelines)} pipelines)")
+
+
+def _cmd_study_init(args):
+    from hybridforce.study import write_template
+
+    print(f"wrote {write_template(args.file, overwrite=args.force)}")
+
+
+# --- report ---------------------------------------------------------------------------------
+def _add_report(sub):
+    p = sub.add_parser("report", help="(re)build the PDF report of a finished study")
+    p.add_argument("dir", help="study output folder (holds results.json)")
+    p.set_defaults(func=_cmd_report)
+
+
+def _cmd_report(args):
+    from hybridforce.report import build_report
+
+    print(f"wrote {build_report(args.dir)}")
+
+
+# --- stream ---------------------------------------------------------------------------------
+def _add_stream(sub):
+    p = sub.add_parser("stream", help="Kalman-smoothed streaming force estimation")
+    p.add_argument("--model", required=True, help="study output folder with fitted pipelines")
+    p.add_argument("--pipeline", default=None, help="pipeline name (default: the best)")
+    p.add_argument("--source", required=True,
+                   help="dataset:PATH[:SEQUENCE], folder:DIR or tcp:HOST:PORT")
+    p.add_argument("--realtime", action="store_true",
+                   help="replay a dataset at its recorded rate")
+    p.add_argument("--out", default=None, help="sink: FILE.csv or tcp:HOST:PORT "
+                   "(default: JSON lines on stdout)")
+    p.add_argument("--max-frames", type=_positive_int, default=None,
+                   help="stop after this many frames")
+    p.set_defaults(func=_cmd_stream)
+
+
+def _cmd_stream(args):
+    from hybridforce.stream import run_stream
+
+    summary = run_stream(model_dir=args.model, pipeline=args.pipeline, source=args.source,
+                         realtime=args.realtime, out=args.out, max_frames=args.max_frames)
+    print(json.dumps({"summary": summary}, default=str), file=sys.stderr)
+
+
+# --- bench ----------------------------------------------------------------------------------
+def _add_bench(sub):
+    p = sub.add_parser("bench", help="benchmarks: simulate, flow, estimators, cnn, stream")
+    p.add_argument("name", help="benchmark name")
+    p.add_argument("--sizes", type=_positive_int, nargs="+", default=None,
+                   help="edges of the cubic working grid (default: 32 64)")
+    p.add_argument("--repeats", type=_positive_int, default=None,
+                   help="timing repeats (default: the benchmark's)")
+    p.add_argument("--device", default=None, help="torch device for cnn/stream (cpu, cuda)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_bench)
+
+
+def _cmd_bench(args):
+    from hybridforce.benchmarks import format_benchmark, run_benchmark
+
+    result = run_benchmark(args.name, sizes=args.sizes, repeats=args.repeats,
+                           device=args.device)
+    if args.json:
+        _print_json(result)
+    else:
+        print(format_benchmark(result))
+
+
+# --- main -----------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="hybridforce", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"hybridforce {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("-q", "--quiet", action="store_true",
+                        help="warnings only, no progress bars")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    for add in (_add_simulate, _add_info, _add_import, _add_view, _add_study, _add_report,
+                _add_stream, _add_bench):
+        add(sub)
+    return parser
+
+
+def _configure_logging(verbose: bool, quiet: bool) -> None:
+    level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    logger.handlers[:] = [handler]
+    logger.setLevel(level)
+    logger.propagate = False
+
+
+def main(argv=None) -> int:
+    """Entry point of the ``hybridforce`` console script; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _configure_logging(args.verbose, args.quiet)
+    try:
+        args.func(args)
+    except HybridforceError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,574 @@
+"""The HDF5 dataset container: one file per data set, read lazily.
+
+Layout of a file (``format = "hybridforce-dataset"``, ``format_version = 1``)::
+
+    /                     attrs: format, format_version, complete, shape (Z, Y, X),
+                          spacing_mm (dz, dy, dx), volume_dtype, source, config (JSON),
+                          created, uid, n_samples, n_references
+    /references           (M, Z, Y, X) float16 or uint8, intensities in [0, 1]
+    /deformed             (N, Z, Y, X) same dtype
+    /displacement         (N, 3, Z, Y, X) float16, voxels, optional (uz, uy, ux)
+    /samples/reference_index  (N,) int64   row of /references the sample pairs with
+    /samples/force            (N, 3) float64  sensor label (Fx, Fy, Fz), newtons
+    /samples/force_clean      (N, 3) float64  noise-free force, newtons (NaN if unknown)
+    /samples/pose             (N, 4) float64  tool θx, θy, θz (degrees), depth d (mm)
+    /samples/subject          (N,) int64   subject id (0 when there is one)
+    /samples/roi              (N,) int64   region of interest id (one per reference)
+    /samples/sequence         (N,) int64   sequence id, -1 for independent pairs
+    /samples/time_s           (N,) float64 acquisition time (s), NaN for pairs
+    /samples/written          (N,) bool    which rows are filled (resumable writing)
+
+A file is written as ``PATH.partial`` and renamed to ``PATH`` only when every sample is
+written, so a killed run never leaves a file that reads as complete; ``DatasetWriter``
+with ``resume=True`` continues a ``.partial`` file whose configuration matches.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hybridforce.errors import InputError
+
+__all__ = ["Pair", "Dataset", "PairArray", "DatasetWriter", "load_dataset", "FORMAT",
+           "FORMAT_VERSION"]
+
+logger = logging.getLogger(__name__)
+
+FORMAT = "hybridforce-dataset"
+FORMAT_VERSION = 1
+_SAMPLE_FIELDS = {
+    "reference_index": ((), np.int64, -1),
+    "force": ((3,), np.float64, np.nan),
+    "force_clean": ((3,), np.float64, np.nan),
+    "pose": ((4,), np.float64, np.nan),
+    "subject": ((), np.int64, 0),
+    "roi": ((), np.int64, 0),
+    "sequence": ((), np.int64, -1),
+    "time_s": ((), np.float64, np.nan),
+}
+
+
+def _h5py():
+    import h5py
+
+    return h5py
+
+
+def _encode(volume: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    volume = np.asarray(volume, dtype=np.float32)
+    if dtype == np.uint8:
+        return np.round(np.clip(volume, 0.0, 1.0) * 255.0).astype(np.uint8)
+    return volume.astype(dtype)
+
+
+def _decode(stored: np.ndarray) -> np.ndarray:
+    if stored.dtype == np.uint8:
+        return stored.astype(np.float32) * np.float32(1.0 / 255.0)
+    return stored.astype(np.float32)
+
+
+@dataclass
+class Pair:
+    """One sample: a reference volume, a deformed volume and the force between them.
+
+    Attributes
+    ----------
+    reference, deformed : ndarray of shape (Z, Y, X), float32
+        Log-compressed intensities in [0, 1].
+    force : ndarray of shape (3,)
+        Sensor label (Fx, Fy, Fz) in newtons.
+    meta : dict
+        ``index``, ``reference_index``, ``subject``, ``roi``, ``sequence``, ``time_s``,
+        ``pose`` (θx, θy, θz in degrees, d in mm) and ``force_clean`` (N).
+    displacement : ndarray of shape (3, Z, Y, X) or None
+        Ground-truth apparent displacement (uz, uy, ux) in voxels, when stored.
+    """
+
+    reference: np.ndarray
+    deformed: np.ndarray
+    force: np.ndarray
+    meta: dict = field(default_factory=dict)
+    displacement: np.ndarray | None = None
+
+
+class Dataset:
+    """A lazy, read-only view of a dataset file (see the module docstring for the layout).
+
+    Safe to pass to worker processes: the HDF5 handle is opened on first use in each
+    process. Arrays of per-sample metadata (``forces``, ``subjects`` ...) are read once.
+
+    Parameters
+    ----------
+    path : str or Path
+        A complete dataset file.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self._file = None
+        self._pid = None
+        f = self._open()
+        self.shape = tuple(int(s) for s in f.attrs["shape"])
+        self.spacing_mm = tuple(float(s) for s in f.attrs["spacing_mm"])
+        self.config = json.loads(f.attrs.get("config", "{}"))
+        self.source = str(f.attrs.get("source", ""))
+        self.uid = str(f.attrs.get("uid", ""))
+        self.has_displacement = "displacement" in f
+        g = f["samples"]
+        self._samples = {name: g[name][()] for name in _SAMPLE_FIELDS}
+        self.n_references = int(f["references"].shape[0])
+
+    # -- file handle -------------------------------------------------------------------
+    def _open(self):
+        if self._file is None or self._pid != os.getpid():
+            self._file = _open_checked(self.path)
+            self._pid = os.getpid()
+        return self._file
+
+    def close(self) -> None:
+        """Close the HDF5 handle (it reopens on next access)."""
+        if self._file is not None and self._pid == os.getpid():
+            self._file.close()
+        self._file = None
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_file"] = None
+        state["_pid"] = None
+        return state
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- per-sample metadata -------------------------------------------------------------
+    def __len__(self) -> int:
+        return int(self._samples["force"].shape[0])
+
+    @property
+    def forces(self) -> np.ndarray:
+        """ndarray of shape (n, 3): sensor labels (Fx, Fy, Fz) in newtons."""
+        return self._samples["force"]
+
+    @property
+    def forces_clean(self) -> np.ndarray:
+        """ndarray of shape (n, 3): noise-free forces in newtons (NaN when unknown)."""
+        return self._samples["force_clean"]
+
+    @property
+    def reference_index(self) -> np.ndarray:
+        """ndarray of shape (n,): the reference volume each sample pairs with."""
+        return self._samples["reference_index"]
+
+    @property
+    def subjects(self) -> np.ndarray:
+        """ndarray of shape (n,): subject id of each sample."""
+        return self._samples["subject"]
+
+    @property
+    def rois(self) -> np.ndarray:
+        """ndarray of shape (n,): region-of-interest id of each sample."""
+        return self._samples["roi"]
+
+    @property
+    def sequences(self) -> np.ndarray:
+        """ndarray of shape (n,): sequence id of each sample, -1 for independent pairs."""
+        return self._samples["sequence"]
+
+    @property
+    def times_s(self) -> np.ndarray:
+        """ndarray of shape (n,): acquisition time in seconds (NaN for independent pairs)."""
+        return self._samples["time_s"]
+
+    @property
+    def poses(self) -> np.ndarray:
+        """ndarray of shape (n, 4): tool θx, θy, θz (degrees) and depth d (mm)."""
+        return self._samples["pose"]
+
+    @property
+    def fingerprint(self) -> str:
+        """A string that identifies this file's content, for cache keys."""
+        return f"{self.uid}-{len(self)}"
+
+    # -- volumes -----------------------------------------------------------------------
+    def reference(self, j: int) -> np.ndarray:
+        """Reference volume ``j`` as float32 (Z, Y, X)."""
+        return _decode(self._open()["references"][int(j)])
+
+    def deformed(self, i: int) -> np.ndarray:
+        """Deformed volume of sample ``i`` as float32 (Z, Y, X)."""
+        return _decode(self._open()["deformed"][int(i)])
+
+    def displacement(self, i: int) -> np.ndarray | None:
+        """Ground-truth displacement of sample ``i``, float32 (3, Z, Y, X), or None."""
+        if not self.has_displacement:
+            return None
+        return self._open()["displacement"][int(i)].astype(np.float32)
+
+    def meta(self, i: int) -> dict[str, Any]:
+        """Metadata of sample ``i`` as plain Python values."""
+        s = self._samples
+        return {
+            "index": int(i),
+            "reference_index": int(s["reference_index"][i]),
+            "subject": int(s["subject"][i]),
+            "roi": int(s["roi"][i]),
+            "sequence": int(s["sequence"][i]),
+            "time_s": float(s["time_s"][i]),
+            "pose": s["pose"][i].tolist(),
+            "force_clean": s["force_clean"][i].tolist(),
+        }
+
+    def __getitem__(self, i: int) -> Pair:
+        n = len(self)
+        if not -n <= int(i) < n:
+            raise IndexError(f"sample {i} out of range for a dataset of {n} samples")
+        i = int(i) % n
+        return Pair(
+            reference=self.reference(self._samples["reference_index"][i]),
+            deformed=self.deformed(i),
+            force=self.forces[i].copy(),
+            meta=self.meta(i),
+            displacement=self.displacement(i),
+        )
+
+    def pairs(self, indices: Sequence[int] | np.ndarray | None = None) -> PairArray:
+        """A lazy ``(n, 2, Z, Y, X)`` array of (reference, deformed) pairs; see PairArray."""
+        return PairArray(self, indices)
+
+    def __repr__(self) -> str:
+        return (f"Dataset({str(self.path)!r}, n={len(self)}, shape={self.shape}, "
+                f"spacing_mm={self.spacing_mm})")
+
+
+class PairArray:
+    """Lazy array of shape ``(n, 2, Z, Y, X)``: channel 0 the reference, 1 the deformed.
+
+    The input type that every force pipeline (feature transformers and CNNs) accepts as
+    ``X``; a plain ndarray of the same shape works everywhere too. Integer indexing reads
+    one pair, ``float32 (2, Z, Y, X)``; slices and index arrays read ``(k, 2, Z, Y, X)``.
+
+    Parameters
+    ----------
+    dataset : Dataset
+    indices : sequence of int, optional
+        Sample indices of the dataset (default: all).
+    """
+
+    ndim = 5
+    dtype = np.dtype(np.float32)
+
+    def __init__(self, dataset: Dataset, indices=None):
+        self.dataset = dataset
+        n = len(dataset)
+        self.indices = np.arange(n) if indices is None else np.asarray(indices, dtype=np.int64)
+        if self.indices.ndim != 1:
+            raise ValueError("indices must be one-dimensional")
+        if self.indices.size and (self.indices.min() < 0 or self.indices.max() >= n):
+            raise IndexError(f"sample indices must lie in [0, {n})")
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (len(self.indices), 2, *self.dataset.shape)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def keys(self) -> list[str]:
+        """Stable cache keys, one per pair: ``"<dataset fingerprint>:<sample index>"``."""
+        fp = self.dataset.fingerprint
+        return [f"{fp}:{int(i)}" for i in self.indices]
+
+    def _one(self, i: int) -> np.ndarray:
+        ds = self.dataset
+        out = np.empty((2, *ds.shape), dtype=np.float32)
+        out[0] = ds.reference(ds.reference_index[i])
+        out[1] = ds.deformed(i)
+        return out
+
+    def __getitem__(self, item):
+        if isinstance(item, (int, np.integer)):
+            return self._one(int(self.indices[item]))
+        sel = self.indices[item]
+        return np.stack([self._one(int(i)) for i in sel]) if len(sel) else np.empty(
+            (0, 2, *self.dataset.shape), dtype=np.float32)
+
+    def subset(self, item) -> PairArray:
+        """A PairArray over ``indices[item]`` without reading any volume."""
+        return PairArray(self.dataset, self.indices[item])
+
+    def __array__(self, dtype=None, copy=None):
+        arr = self[np.arange(len(self))]
+        return arr if dtype is None else arr.astype(dtype)
+
+    def __repr__(self) -> str:
+        return f"PairArray(n={len(self)}, shape={self.shape}, dataset={self.dataset.path.name!r})"
+
+
+def _open_checked(path: Path):
+    """Open ``path`` read-only, or raise InputError saying what is wrong with it."""
+    h5py = _h5py()
+    path = Path(path)
+    if not path.exists():
+        partial = path.with_name(path.name + ".partial")
+        hint = (f"; an unfinished {partial.name} exists: rerun the command that writes it "
+                "with --resume") if partial.exists() else ""
+        raise InputError(f"{path}: no such dataset file{hint}")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise InputError(f"{path}: not a readable HDF5 file (truncated or foreign): {exc}") \
+            from None
+    if f.attrs.get("format") != FORMAT:
+        f.close()
+        raise InputError(f"{path}: not a hybridforce dataset (HDF5 attribute "
+                         f"'format' is not {FORMAT!r}); use 'hybridforce import' for "
+                         "foreign data")
+    version = int(f.attrs.get("format_version", -1))
+    if version != FORMAT_VERSION:
+        f.close()
+        raise InputError(f"{path}: dataset format version {version}, this hybridforce "
+                         f"reads version {FORMAT_VERSION}")
+    if not bool(f.attrs.get("complete", False)):
+        f.close()
+        raise InputError(f"{path}: dataset is incomplete (its writing was interrupted)")
+    missing = [k for k in ("references", "deformed", "samples") if k not in f]
+    if missing:
+        f.close()
+        raise InputError(f"{path}: dataset lacks {', '.join(missing)}")
+    return f
+
+
+def load_dataset(path: str | os.PathLike) -> Dataset:
+    """Open a dataset file lazily.
+
+    Parameters
+    ----------
+    path : str or Path
+        A file written by ``hybridforce simulate`` or ``hybridforce import``.
+
+    Returns
+    -------
+    Dataset
+
+    Raises
+    ------
+    InputError
+        The file is missing, truncated, foreign, of another format version or incomplete.
+    """
+    return Dataset(path)
+
+
+class DatasetWriter:
+    """Write a dataset file sample by sample; resumable; atomic on completion.
+
+    Use as a context manager. References and samples may be written in any order; the
+    file becomes ``path`` only when :meth:`close` finds every sample written (otherwise
+    ``path.partial`` stays, and ``resume=True`` continues it).
+
+    Parameters
+    ----------
+    path : str or Path
+        Final file name (``.h5`` by convention).
+    shape : tuple of int
+        Volume shape (Z, Y, X).
+    spacing_mm : tuple of float
+        Voxel spacing (dz, dy, dx) in mm.
+    n_references, n_samples : int
+        Number of reference volumes and of samples.
+    config : dict
+        The generating configuration (JSON-serialisable); a resumed file must match it.
+    source : str
+        Where the data comes from (``"simulator:phantom"``, ``"import:folder"`` ...).
+    store_displacement : bool
+        Reserve ``/displacement`` (float16).
+    volume_dtype : {"float16", "uint8"}
+        Storage type of the volumes (float16 keeps sub-1/255 detail for flow).
+    resume : bool
+        Continue a matching ``.partial`` file instead of starting anew.
+    """
+
+    def __init__(self, path, *, shape, spacing_mm, n_references, n_samples, config=None,
+                 source="", store_displacement=False, volume_dtype="float16", resume=False):
+        self.path = Path(path)
+        self.partial = self.path.with_name(self.path.name + ".partial")
+        self.shape = tuple(int(s) for s in shape)
+        if len(self.shape) != 3 or min(self.shape) < 1:
+            raise InputError(f"volume shape must be three positive sizes (Z, Y, X), got {shape}")
+        self.spacing_mm = tuple(float(s) for s in spacing_mm)
+        self.n_references = int(n_references)
+        self.n_samples = int(n_samples)
+        if self.n_samples < 1 or self.n_references < 1:
+            raise InputError("a dataset needs at least one reference and one sample")
+        self.config = config or {}
+        self.source = source
+        self.store_displacement = bool(store_displacement)
+        if volume_dtype not in ("float16", "uint8"):
+            raise InputError(f"volume_dtype must be 'float16' or 'uint8', got {volume_dtype!r}")
+        self.volume_dtype = np.dtype(volume_dtype)
+        self._config_json = json.dumps(self.config, sort_keys=True, default=str)
+        self._file = None
+        self._written = None
+        self._ref_written = None
+        self._resume = resume
+
+    # -- lifecycle ------------------------------------------------------------------------
+    def __enter__(self):
+        self.open()
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        self.close(finalize=exc_type is None)
+
+    def open(self) -> DatasetWriter:
+        h5py = _h5py()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self._resume and self.partial.exists():
+            try:
+                f = h5py.File(self.partial, "r+")
+                if f.attrs.get("config") != self._config_json or tuple(f.attrs["shape"]) != \
+                        self.shape or int(f.attrs["n_samples"]) != self.n_samples:
+                    f.close()
+                    raise InputError(f"{self.partial}: an unfinished dataset with another "
+                                     "configuration; delete it or drop --resume")
+                self._file = f
+                logger.info("resuming %s: %d of %d samples already written", self.partial,
+                            int(f["samples/written"][()].sum()), self.n_samples)
+            except OSError:
+                logger.warning("%s is unreadable (killed mid-write?); starting anew",
+                               self.partial)
+                self._file = None
+        if self._file is None:
+            self._file = self._create()
+        self._written = self._file["samples/written"][()].astype(bool)
+        self._ref_written = self._file["references_written"][()].astype(bool)
+        return self
+
+    def _create(self):
+        h5py = _h5py()
+        if self.partial.exists():
+            self.partial.unlink()
+        f = h5py.File(self.partial, "w")
+        a = f.attrs
+        a["format"] = FORMAT
+        a["format_version"] = FORMAT_VERSION
+        a["complete"] = False
+        a["shape"] = np.asarray(self.shape, dtype=np.int64)
+        a["spacing_mm"] = np.asarray(self.spacing_mm, dtype=np.float64)
+        a["volume_dtype"] = self.volume_dtype.name
+        a["source"] = self.source
+        a["config"] = self._config_json
+        a["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        a["uid"] = uuid.uuid4().hex
+        a["n_samples"] = self.n_samples
+        a["n_references"] = self.n_references
+        chunk = (1, *self.shape)
+        f.create_dataset("references", (self.n_references, *self.shape),
+                         dtype=self.volume_dtype, chunks=chunk)
+        f.create_dataset("references_written", data=np.zeros(self.n_references, bool))
+        f.create_dataset("deformed", (self.n_samples, *self.shape), dtype=self.volume_dtype,
+                         chunks=chunk)
+        if self.store_displacement:
+            f.create_dataset("displacement", (self.n_samples, 3, *self.shape),
+                             dtype=np.float16, chunks=(1, 3, *self.shape))
+        g = f.create_group("samples")
+        for name, (tail, dtype, fill) in _SAMPLE_FIELDS.items():
+            g.create_dataset(name, data=np.full((self.n_samples, *tail), fill, dtype=dtype))
+        g.create_dataset("written", data=np.zeros(self.n_samples, dtype=bool))
+        return f
+
+    def close(self, finalize: bool = True) -> Path | None:
+        """Flush; if every sample and reference is written, mark complete and rename.
+
+        Returns the final path when the dataset is complete, else None.
+        """
+        if self._file is None:
+            return None
+        f = self._file
+        done = bool(self._written.all() and self._ref_written.all())
+        if finalize and done:
+            f.attrs["complete"] = True
+            del f["references_written"]
+            f.close()
+            self._file = None
+            os.replace(self.partial, self.path)
+            return self.path
+        f.flush()
+        f.close()
+        self._file = None
+        if finalize and not done:
+            logger.warning("%s: %d of %d samples written; rerun with --resume to finish",
+                           self.partial, int(self._written.sum()), self.n_samples)
+        return None
+
+    # -- writing ---------------------------------------------------------------------------
+    @property
+    def written(self) -> np.ndarray:
+        """ndarray of shape (n_samples,), bool: which samples are already in the file."""
+        return self._written.copy()
+
+    @property
+    def references_written(self) -> np.ndarray:
+        """ndarray of shape (n_references,), bool."""
+        return self._ref_written.copy()
+
+    def write_reference(self, j: int, volume: np.ndarray) -> None:
+        """Store reference volume ``j``, shape (Z, Y, X), intensities in [0, 1]."""
+        self._check_volume(volume, f"reference {j}")
+        self._file["references"][int(j)] = _encode(volume, self.volume_dtype)
+        self._ref_written[int(j)] = True
+        self._file["references_written"][int(j)] = True
+
+    def write_sample(self, i: int, *, reference_index: int, deformed: np.ndarray, force,
+                     force_clean=None, pose=None, subject: int = 0, roi: int | None = None,
+                     sequence: int = -1, time_s: float = float("nan"),
+                     displacement: np.ndarray | None = None) -> None:
+        """Store sample ``i``; see the module docstring for the meaning of each field."""
+        i = int(i)
+        if not 0 <= i < self.n_samples:
+            raise IndexError(f"sample {i} out of range [0, {self.n_samples})")
+        if not 0 <= int(reference_index) < self.n_references:
+            raise IndexError(f"reference {reference_index} out of range")
+        self._check_volume(deformed, f"sample {i}")
+        f = self._file
+        f["deformed"][i] = _encode(deformed, self.volume_dtype)
+        if self.store_displacement:
+            if displacement is None:
+                raise ValueError("this dataset stores displacement: pass displacement=")
+            f["displacement"][i] = np.asarray(displacement, dtype=np.float16)
+        g = f["samples"]
+        values = {
+            "reference_index": int(reference_index),
+            "force": np.asarray(force, dtype=np.float64).reshape(3),
+            "force_clean": (np.full(3, np.nan) if force_clean is None
+                            else np.asarray(force_clean, dtype=np.float64).reshape(3)),
+            "pose": np.full(4, np.nan) if pose is None else np.asarray(pose, float).reshape(4),
+            "subject": int(subject),
+            "roi": int(reference_index if roi is None else roi),
+            "sequence": int(sequence),
+            "time_s": float(time_s),
+        }
+        for name, value in values.items():
+            g[name][i] = value
+        g["written"][i] = True
+        self._written[i] = True
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def _check_volume(self, volume, what):
+        if tuple(np.shape(volume)) != self.shape:
+            raise ValueError(f"{what}: volume shape {np.shape(volume)} != dataset shape "
+                             f"{self.shape}")
