@@ -1,0 +1,336 @@
+"""The streaming engine: one force estimate per incoming volume, Kalman-smoothed, never stops.
+
+For every frame the engine validates the volume and its timestamp, asks the model for a raw
+force (and its standard deviation when the model has one), and feeds it to a Kalman
+smoother with the frame's real time step; the smoother's predictive variance per
+component is the GP's (``R = diag(std²)``) when the model gives one. A frame that cannot be
+used (NaN or inf, wrong shape, timestamp not after the last) becomes a prediction-only step
+flagged ``valid: false`` with a ``reason``.
+
+The model is anything with ``estimate(reference, deformed) -> (force (3,), std (3,) or
+None)`` in newtons; if it also has ``prepare_reference(reference)``, the engine calls it
+once per reference so that the model can precompute what depends on the reference alone
+(:class:`~hybridforce.stream.model.PipelineModel` wraps a fitted study pipeline).
+
+Estimates are dicts::
+
+    {"t": s, "frame": int, "force_N": [3] smoothed, "std_N": [3] smoothed,
+     "raw_force_N": [3] | None, "raw_std_N": [3] | None, "latency_ms": float,
+     "valid": bool, "reason": str | None, "true_force_N": [3] (when known)}
+
+``latency_ms`` runs from the frame's arrival (``Frame.received``) to the estimate, so it
+includes any time the frame waited in the queue.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterable
+
+import numpy as np
+
+from hybridforce.errors import InputError
+from hybridforce.stream.protocol import Frame
+from hybridforce.stream.summary import StreamSummary
+
+__all__ = ["StreamEngine", "FrameQueue"]
+
+logger = logging.getLogger(__name__)
+
+
+class FrameQueue:
+    """A bounded queue that drops its oldest frame when a new one arrives and it is full.
+
+    Parameters
+    ----------
+    maxsize : int
+        Frames kept waiting at most.
+    """
+
+    def __init__(self, maxsize: int = 2):
+        if maxsize < 1:
+            raise InputError(f"queue size must be at least 1, got {maxsize}")
+        self.maxsize = int(maxsize)
+        self.dropped = 0
+        self._items: collections.deque = collections.deque()
+        self._cond = threading.Condition()
+        self._done = False
+
+    def put(self, frame: Frame) -> None:
+        """Add a frame; when full, the oldest waiting frame is dropped and counted.
+
+        Reference frames are never dropped (the oldest ordinary frame goes instead).
+        """
+        with self._cond:
+            if len(self._items) >= self.maxsize:
+                victim = next((f for f in self._items if not f.reference), None)
+                if victim is not None:
+                    self._items.remove(victim)
+                    self.dropped += 1
+                    log = logger.warning if self.dropped == 1 or self.dropped % 100 == 0 \
+                        else logger.debug
+                    log("engine behind: dropped frame %d (%d dropped so far)", victim.index,
+                        self.dropped)
+            self._items.append(frame)
+            self._cond.notify()
+
+    def get(self, timeout: float | None = None) -> Frame | None:
+        """The oldest waiting frame; None once :meth:`finish` was called and it is empty."""
+        with self._cond:
+            while not self._items and not self._done:
+                if not self._cond.wait(timeout):
+                    return None
+            return self._items.popleft() if self._items else None
+
+    def finish(self) -> None:
+        """No more frames will come."""
+        with self._cond:
+            self._done = True
+            self._cond.notify_all()
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+
+def _mean_std(result) -> tuple[np.ndarray, np.ndarray]:
+    """Normalise a smoother's step result to (mean (3,), std (3,))."""
+    if isinstance(result, dict):
+        mean = result.get("mean", result.get("x"))
+        std = result.get("std")
+        if std is None and "cov" in result:
+            std = np.sqrt(np.diag(np.asarray(result["cov"]).reshape(3, 3)))
+        return np.asarray(mean, float).reshape(3), np.asarray(std, float).reshape(3)
+    mean, second = result[0], np.asarray(result[1], float)
+    std = np.sqrt(np.clip(np.diagonal(second), 0, None)) if second.shape[-2:] == (3, 3) \
+        else second.reshape(3)
+    return np.asarray(mean, float).reshape(3), std
+
+
+def _as_list(x) -> list[float] | None:
+    return None if x is None else [float(v) for v in np.asarray(x).reshape(-1)]
+
+
+class StreamEngine:
+    """Kalman-smoothed force estimation on a stream of volumes.
+
+    Parameters
+    ----------
+    model : object
+        ``estimate(reference, deformed) -> (force (3,), std (3,) or None)``, newtons;
+        optionally ``prepare_reference(reference)`` and a ``shape`` attribute (the grid it
+        was trained on; otherwise the first reference sets it).
+    smoother : object, optional
+        A Kalman smoother with ``step(z, R, t)`` (``z=None``: predict only) and
+        ``reset()``, e.g. :class:`~hybridforce.estimators.KalmanForceSmoother`
+        (default: a new one with its default parameters).
+    measurement_std_N : float
+        Measurement noise (per component, N) used when the model gives no std.
+    rebaseline_after : int, optional
+        Reference policy: after this many consecutive valid frames without contact, the
+        current volume becomes the new reference (drift of the tissue at rest is removed).
+        None (default) keeps the reference until a frame asks for a new one.
+    contact_threshold_N : float
+        No contact means a raw force magnitude below this.
+    queue_size : int
+        Frames that may wait for a busy engine on a live source; older ones are dropped.
+    """
+
+    def __init__(self, model, smoother=None, *, measurement_std_N: float = 0.01,
+                 rebaseline_after: int | None = None, contact_threshold_N: float = 0.005,
+                 queue_size: int = 2):
+        self.model = model
+        if smoother is None:
+            from hybridforce.estimators import KalmanForceSmoother
+
+            smoother = KalmanForceSmoother()
+        self.smoother = smoother
+        self.measurement_std_N = float(measurement_std_N)
+        self.rebaseline_after = rebaseline_after
+        self.contact_threshold_N = float(contact_threshold_N)
+        self.queue_size = int(queue_size)
+        self.shape = tuple(getattr(model, "shape", None) or ()) or None
+        self.reference: np.ndarray | None = None
+        self.summary = StreamSummary()
+        self._reference_requested = False
+        self._last_t: float | None = None
+        self._no_contact = 0
+        self._state: tuple[np.ndarray, np.ndarray] | None = None
+        self._frames = 0
+
+    # -- reference --------------------------------------------------------------------------
+    def set_reference(self, volume: np.ndarray, *, reset: bool = True) -> None:
+        """Take ``volume`` (Z, Y, X) as the reference; ``reset`` restarts the smoother."""
+        volume = np.ascontiguousarray(volume, dtype=np.float32)
+        problem = self._check_volume(volume, need_shape=self.shape is not None)
+        if problem:
+            raise InputError(f"reference volume rejected: {problem}")
+        if self.shape is None:
+            self.shape = volume.shape
+        self.reference = volume
+        prepare = getattr(self.model, "prepare_reference", None)
+        if prepare is not None:
+            prepare(volume)
+        self._no_contact = 0
+        self.summary.references += 1
+        if reset:
+            self.smoother.reset()
+            self._state = None
+            self._last_t = None
+        logger.debug("new reference (%s)", "smoother reset" if reset else "smoother kept")
+
+    def request_reference(self) -> None:
+        """Make the next valid volume the new reference (the tool is known off the tissue)."""
+        self._reference_requested = True
+
+    # -- one frame --------------------------------------------------------------------------
+    def _check_volume(self, volume: np.ndarray, need_shape: bool = True) -> str | None:
+        if volume.ndim != 3:
+            return f"expected a (Z, Y, X) volume, got shape {volume.shape}"
+        if need_shape and self.shape is not None and volume.shape != self.shape:
+            return f"shape {volume.shape} != model grid {self.shape}"
+        if not np.isfinite(volume).all():
+            return "volume holds NaN or inf"
+        return None
+
+    def process(self, frame: Frame) -> dict | None:
+        """Handle one frame; returns its estimate, or None when it became the reference."""
+        self._frames += 1
+        volume = np.asarray(frame.volume)
+        if volume.dtype != np.float32:
+            volume = volume.astype(np.float32)
+        take_reference = frame.reference or self.reference is None or (
+            self._reference_requested and self._check_volume(volume) is None)
+        if take_reference:
+            try:
+                self.set_reference(volume, reset=frame.reference or self.reference is None)
+                self._reference_requested = False
+                return None
+            except InputError as exc:
+                logger.warning("frame %d: %s", frame.index, exc)
+                if self.reference is None:
+                    self.summary.rejected += 1
+                    return None
+        t = float(frame.t)
+        reason = self._check_volume(volume)
+        if reason is None and not np.isfinite(t):
+            reason = f"timestamp {t} is not finite"
+        if reason is None and self._last_t is not None and t <= self._last_t:
+            reason = f"timestamp {t:.6f} s not after the last one ({self._last_t:.6f} s)"
+        raw = raw_std = None
+        if reason is None:
+            try:
+                raw, raw_std = self.model.estimate(self.reference, volume)
+                raw = np.asarray(raw, float).reshape(3)
+                raw_std = None if raw_std is None else np.asarray(raw_std, float).reshape(3)
+                if not np.isfinite(raw).all():
+                    reason, raw, raw_std = "model gave a non-finite force", None, None
+            except Exception as exc:  # noqa: BLE001 - a bad frame must never stop the stream
+                logger.warning("frame %d: model failed: %s", frame.index, exc)
+                reason = f"model failed: {type(exc).__name__}: {exc}"
+                raw = raw_std = None
+        t_filter = t if reason is None or (np.isfinite(t) and (
+            self._last_t is None or t > self._last_t)) else self._last_t
+        t0 = time.perf_counter()
+        mean, std = self._filter(raw, raw_std, t_filter)
+        filter_ms = (time.perf_counter() - t0) * 1e3
+        if t_filter is not None:
+            self._last_t = t_filter
+        estimate = {
+            "t": t,
+            "frame": int(frame.index),
+            "force_N": _as_list(mean),
+            "std_N": _as_list(std),
+            "raw_force_N": _as_list(raw),
+            "raw_std_N": _as_list(raw_std),
+            "latency_ms": (time.perf_counter() - frame.received) * 1e3 if frame.received
+            else None,
+            "valid": reason is None,
+            "reason": reason,
+        }
+        if frame.force_N is not None:
+            estimate["true_force_N"] = _as_list(frame.force_N)
+        timings = getattr(self.model, "last_timings_ms", None)
+        self.summary.add(estimate, timings={**(timings or {}), "filter": filter_ms})
+        if reason is not None:
+            logger.info("frame %d invalid: %s", frame.index, reason)
+        elif self.rebaseline_after is not None:
+            self._apply_reference_policy(raw, volume)
+        return estimate
+
+    def _filter(self, z, z_std, t) -> tuple[np.ndarray | None, np.ndarray | None]:
+        if z is None:
+            if self._state is None:  # nothing measured yet: nothing to predict from
+                return None, None
+            result = self.smoother.step(None, None, t)
+        else:
+            std = z_std if z_std is not None else np.full(3, self.measurement_std_N)
+            R = np.diag(np.maximum(std, 1e-6) ** 2)
+            result = self.smoother.step(z, R, t)
+        self._state = _mean_std(result)
+        return self._state
+
+    def _apply_reference_policy(self, raw: np.ndarray, volume: np.ndarray) -> None:
+        if np.linalg.norm(raw) < self.contact_threshold_N:
+            self._no_contact += 1
+        else:
+            self._no_contact = 0
+        if self._no_contact >= self.rebaseline_after:
+            logger.info("no contact for %d frames: new reference", self._no_contact)
+            self.set_reference(volume.copy(), reset=False)
+
+    # -- a whole stream -----------------------------------------------------------------------
+    def run(self, source: Iterable[Frame], sink=None, *, max_frames: int | None = None,
+            on_estimate: Callable[[dict], None] | None = None) -> dict:
+        """Process a source until it ends (or ``max_frames`` frames); returns the summary.
+
+        Live sources (``source.live``) are read by a thread into a :class:`FrameQueue` of
+        ``queue_size`` frames, so that the engine always works on the newest volumes and
+        drops the oldest when it falls behind; other sources are read on demand.
+        """
+        live = bool(getattr(source, "live", False))
+        started = time.perf_counter()
+        queue = FrameQueue(self.queue_size) if live else None
+        stop = threading.Event()
+
+        def produce():
+            try:
+                for frame in source:
+                    if stop.is_set():
+                        break
+                    queue.put(frame)
+            except Exception:  # noqa: BLE001
+                logger.exception("source failed")
+            finally:
+                queue.finish()
+
+        if live:
+            threading.Thread(target=produce, name="hybridforce-stream-source",
+                             daemon=True).start()
+            frames = iter(lambda: queue.get(), None)
+        else:
+            frames = iter(source)
+        n = 0
+        try:
+            for frame in frames:
+                estimate = self.process(frame)
+                n += 1
+                if estimate is not None:
+                    if sink is not None:
+                        sink.write(estimate)
+                    if on_estimate is not None:
+                        on_estimate(estimate)
+                if max_frames is not None and n >= max_frames:
+                    break
+        finally:
+            stop.set()
+            close = getattr(source, "close", None)
+            if close is not None:
+                close()
+        self.summary.dropped = queue.dropped if queue is not None else 0
+        self.summary.rejected += int(getattr(source, "rejected", 0))
+        self.summary.wall_s = time.perf_counter() - started
+        return self.summary.as_dict()

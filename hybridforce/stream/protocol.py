@@ -1,0 +1,255 @@
+"""The volume frame protocol of the TCP source: length-prefixed frames, JSON header, no pickle.
+
+One frame on the wire is::
+
+    magic    4 bytes   b"HFV1"
+    hlen     4 bytes   unsigned big-endian length of the header in bytes (<= 64 KiB)
+    header   hlen      UTF-8 JSON object (below)
+    payload  nbytes    the volume, C order, little-endian, nbytes = prod(shape) * itemsize
+
+Header keys:
+
+``shape`` (list of 3 ints, required)
+    The volume's (Z, Y, X).
+``dtype`` (str, required)
+    One of :data:`ALLOWED_DTYPES` (``float32``, ``float16``, ``float64``, ``uint8``,
+    ``uint16``); integer volumes are scaled to [0, 1] by their type's maximum.
+``t`` (float, required)
+    Acquisition timestamp in seconds (any origin; must grow from frame to frame).
+``reference`` (bool, optional)
+    Take this volume as the new reference (no contact).
+``force_N`` (list of 3 floats, optional)
+    Ground-truth force when the sender knows it (for evaluation).
+
+A frame whose header is not JSON, lacks a key, names a type outside the allow-list, or
+announces more than ``max_frame_bytes`` is rejected with :class:`FrameError`; nothing on the
+wire is ever unpickled or evaluated.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import struct
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["MAGIC", "ALLOWED_DTYPES", "MAX_HEADER_BYTES", "DEFAULT_MAX_FRAME_BYTES",
+           "FrameError", "Frame", "encode_frame", "decode_header", "read_frame",
+           "send_frames", "volume_to_float32"]
+
+MAGIC = b"HFV1"
+#: Volume element types accepted on the wire (always little-endian).
+ALLOWED_DTYPES = {
+    "float32": np.dtype("<f4"),
+    "float16": np.dtype("<f2"),
+    "float64": np.dtype("<f8"),
+    "uint8": np.dtype("u1"),
+    "uint16": np.dtype("<u2"),
+}
+MAX_HEADER_BYTES = 64 * 1024
+#: Default largest payload: a 256³ float32 volume.
+DEFAULT_MAX_FRAME_BYTES = 64 * 1024 * 1024
+_PREFIX = struct.Struct(">4sI")
+
+
+class FrameError(ValueError):
+    """A frame that breaks the protocol (bad magic, header, type or size)."""
+
+
+@dataclass
+class Frame:
+    """One volume arriving at the engine.
+
+    Attributes
+    ----------
+    volume : ndarray of shape (Z, Y, X)
+        Float32 intensities in [0, 1] (not yet validated: may hold NaN or have any shape).
+    t : float
+        Acquisition timestamp in seconds.
+    index : int
+        Running number given by the source (0, 1, 2, ...).
+    reference : bool
+        The sender marks this volume as a new reference.
+    force_N : ndarray of shape (3,) or None
+        Ground-truth force in newtons when the source knows it.
+    received : float
+        ``time.perf_counter()`` when the frame arrived (latency is measured from here).
+    meta : dict
+        Source-specific extras (file name, sample index ...).
+    """
+
+    volume: np.ndarray
+    t: float
+    index: int = 0
+    reference: bool = False
+    force_N: np.ndarray | None = None
+    received: float = 0.0
+    meta: dict = field(default_factory=dict)
+
+
+def volume_to_float32(volume: np.ndarray) -> np.ndarray:
+    """Return ``volume`` as float32, integer types scaled to [0, 1] by their maximum."""
+    volume = np.asarray(volume)
+    if volume.dtype.kind == "u":
+        return volume.astype(np.float32) * np.float32(1.0 / np.iinfo(volume.dtype).max)
+    return volume.astype(np.float32, copy=False)
+
+
+def encode_frame(volume: np.ndarray, t: float, *, reference: bool = False,
+                 force_N=None) -> bytes:
+    """Serialise one volume and its timestamp as a protocol frame.
+
+    Parameters
+    ----------
+    volume : ndarray of shape (Z, Y, X)
+        Of a dtype in :data:`ALLOWED_DTYPES`.
+    t : float
+        Timestamp in seconds.
+    reference : bool
+        Mark the volume as the new reference.
+    force_N : array-like of shape (3,), optional
+        Ground-truth force in newtons.
+    """
+    volume = np.asarray(volume)
+    name = volume.dtype.name
+    if name not in ALLOWED_DTYPES:
+        raise FrameError(f"dtype {name!r} is not sendable (allowed: "
+                         f"{', '.join(ALLOWED_DTYPES)})")
+    header = {"shape": [int(s) for s in volume.shape], "dtype": name, "t": float(t)}
+    if reference:
+        header["reference"] = True
+    if force_N is not None:
+        header["force_N"] = [float(v) for v in np.asarray(force_N).reshape(3)]
+    head = json.dumps(header).encode("utf-8")
+    payload = np.ascontiguousarray(volume, dtype=ALLOWED_DTYPES[name]).tobytes()
+    return _PREFIX.pack(MAGIC, len(head)) + head + payload
+
+
+def decode_header(raw: bytes, *, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES) -> dict:
+    """Parse and check a frame header; returns it with ``nbytes`` and ``np_dtype`` added.
+
+    Raises
+    ------
+    FrameError
+        Not UTF-8 JSON, not an object, a missing or ill-typed key, a dtype outside the
+        allow-list, or a payload larger than ``max_frame_bytes``.
+    """
+    try:
+        header = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FrameError(f"frame header is not UTF-8 JSON: {exc}") from None
+    if not isinstance(header, dict):
+        raise FrameError("frame header must be a JSON object")
+    for key in ("shape", "dtype", "t"):
+        if key not in header:
+            raise FrameError(f"frame header lacks {key!r} (needs shape, dtype, t)")
+    shape = header["shape"]
+    if (not isinstance(shape, list) or len(shape) != 3
+            or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0
+                       for s in shape)):
+        raise FrameError(f"frame header 'shape' must be three positive ints, got {shape!r}")
+    dtype = header["dtype"]
+    if dtype not in ALLOWED_DTYPES:
+        raise FrameError(f"frame header 'dtype' {dtype!r} not allowed (allowed: "
+                         f"{', '.join(ALLOWED_DTYPES)})")
+    t = header["t"]
+    if isinstance(t, bool) or not isinstance(t, (int, float)):
+        raise FrameError(f"frame header 't' must be a number, got {t!r}")
+    force = header.get("force_N")
+    if force is not None and (not isinstance(force, list) or len(force) != 3 or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in force)):
+        raise FrameError(f"frame header 'force_N' must be three numbers, got {force!r}")
+    np_dtype = ALLOWED_DTYPES[dtype]
+    nbytes = math.prod(shape) * np_dtype.itemsize
+    if nbytes > max_frame_bytes:
+        raise FrameError(f"frame of {nbytes} bytes exceeds the limit of {max_frame_bytes}")
+    header["nbytes"] = nbytes
+    header["np_dtype"] = np_dtype
+    return header
+
+
+def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
+    """Read exactly ``n`` bytes; None on a clean end of stream before the first byte."""
+    buf = bytearray(n)
+    view = memoryview(buf)
+    got = 0
+    while got < n:
+        k = sock.recv_into(view[got:], n - got)
+        if k == 0:
+            if got == 0:
+                return None
+            raise FrameError(f"connection closed mid-frame ({got} of {n} bytes)")
+        got += k
+    return bytes(buf)
+
+
+def read_frame(sock: socket.socket, *, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES
+               ) -> tuple[dict, np.ndarray] | None:
+    """Read one frame from a connected socket.
+
+    Returns
+    -------
+    (header, volume) or None
+        ``volume`` is float32 of ``header["shape"]``; None when the peer closed the
+        connection between frames.
+
+    Raises
+    ------
+    FrameError
+        Any protocol violation; the stream cannot be resynchronised, close it.
+    """
+    prefix = _recv_exact(sock, _PREFIX.size)
+    if prefix is None:
+        return None
+    magic, hlen = _PREFIX.unpack(prefix)
+    if magic != MAGIC:
+        raise FrameError(f"bad frame magic {magic!r} (expected {MAGIC!r})")
+    if hlen == 0 or hlen > MAX_HEADER_BYTES:
+        raise FrameError(f"frame header of {hlen} bytes (allowed 1..{MAX_HEADER_BYTES})")
+    raw = _recv_exact(sock, hlen)
+    if raw is None:
+        raise FrameError("connection closed before the frame header")
+    header = decode_header(raw, max_frame_bytes=max_frame_bytes)
+    payload = _recv_exact(sock, header["nbytes"]) if header["nbytes"] else b""
+    if payload is None:
+        raise FrameError("connection closed before the frame payload")
+    volume = np.frombuffer(payload, dtype=header["np_dtype"]).reshape(header["shape"])
+    return header, volume_to_float32(volume)
+
+
+def send_frames(address: tuple[str, int] | str, frames: Iterable, *,
+                timeout: float = 10.0) -> int:
+    """Send volumes to a running TCP source (the acquisition computer's side).
+
+    Parameters
+    ----------
+    address : (host, port) or "host:port"
+    frames : iterable
+        Items ``(volume, t)`` or ``(volume, t, options)`` with ``options`` a dict of
+        :func:`encode_frame` keywords (``reference``, ``force_N``), or ready ``bytes``.
+    timeout : float
+        Socket timeout in seconds.
+
+    Returns
+    -------
+    int
+        Number of frames sent.
+    """
+    if isinstance(address, str):
+        host, _, port = address.rpartition(":")
+        address = (host, int(port))
+    n = 0
+    with socket.create_connection(address, timeout=timeout) as sock:
+        for item in frames:
+            if isinstance(item, (bytes, bytearray)):
+                data = bytes(item)
+            else:
+                volume, t, *rest = item
+                data = encode_frame(volume, t, **(rest[0] if rest else {}))
+            sock.sendall(data)
+            n += 1
+    return n

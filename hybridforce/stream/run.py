@@ -1,0 +1,89 @@
+"""``run_stream``: a fitted study pipeline, a source and a sink, wired into the engine."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+from hybridforce.errors import InputError
+from hybridforce.stream.engine import StreamEngine
+from hybridforce.stream.model import PipelineModel
+from hybridforce.stream.sinks import open_sink
+from hybridforce.stream.sources import open_source
+
+__all__ = ["run_stream", "study_grid_shape"]
+
+logger = logging.getLogger(__name__)
+
+
+def study_grid_shape(model_dir) -> tuple[int, int, int] | None:
+    """The (Z, Y, X) grid a study's pipelines were trained on (from ``results.json``)."""
+    path = Path(model_dir) / "results.json"
+    try:
+        shape = json.loads(path.read_text()).get("dataset", {}).get("shape")
+    except (OSError, json.JSONDecodeError):
+        return None
+    return tuple(int(s) for s in shape) if shape and len(shape) == 3 else None
+
+
+def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
+               realtime: bool = False, out: str | None = None, max_frames: int | None = None,
+               idle_timeout_s: float | None = None, rebaseline_after: int | None = None,
+               queue_size: int = 2) -> dict:
+    """Stream force estimates from ``source`` to ``out`` with a pipeline of a finished study.
+
+    Parameters
+    ----------
+    model_dir : str or Path
+        Study output folder (``results.json``, ``models/``).
+    pipeline : str, optional
+        Pipeline name; default: the one with the lowest test MAE.
+    source : str
+        ``dataset:PATH[:SEQUENCE]``, ``folder:DIR`` or ``tcp:HOST:PORT``.
+    realtime : bool
+        Replay a dataset at its recorded rate.
+    out : str, optional
+        ``FILE.csv``, ``FILE.jsonl`` or ``tcp:HOST:PORT``; default JSON lines on stdout.
+    max_frames : int, optional
+        Stop after this many frames.
+    idle_timeout_s : float, optional
+        Folder and TCP sources stop after this long without a frame.
+    rebaseline_after : int, optional
+        Take a new reference after this many frames without contact.
+    queue_size : int
+        Frames that may wait on a live source before the oldest are dropped.
+
+    Returns
+    -------
+    dict
+        The summary (:class:`~hybridforce.stream.summary.StreamSummary`).
+    """
+    from hybridforce.study import load_pipeline
+
+    if not source:
+        raise InputError("no source given: use dataset:PATH[:SEQUENCE], folder:DIR or "
+                         "tcp:HOST:PORT")
+    pipe = load_pipeline(model_dir, pipeline)
+    options = {}
+    if idle_timeout_s is not None and not str(source).startswith("dataset:"):
+        options["idle_timeout_s"] = idle_timeout_s
+    src = open_source(source, realtime=realtime, **options)
+    shape = study_grid_shape(model_dir)
+    src_shape = getattr(src, "shape", None)
+    if shape is not None and src_shape is not None and tuple(src_shape) != shape:
+        src.close()
+        raise InputError(f"source {source!r} has volumes of shape {tuple(src_shape)} but the "
+                         f"pipelines of {model_dir} were trained on {shape}")
+    smoother = getattr(pipe, "smoother", None)
+    engine = StreamEngine(PipelineModel(pipe, shape=shape), smoother,
+                          rebaseline_after=rebaseline_after, queue_size=queue_size)
+    sink = open_sink(out)
+    logger.info("streaming %s with %s", source, pipe)
+    try:
+        summary = engine.run(src, sink, max_frames=max_frames)
+    finally:
+        sink.close()
+    summary["pipeline"] = getattr(pipe, "name", None)
+    summary["source"] = str(source)
+    return summary

@@ -1,0 +1,180 @@
+"""Where force estimates go: JSON lines (stdout or a file), a CSV file, a TCP publisher.
+
+A sink has ``write(estimate: dict)`` and ``close()``. Estimates are the engine's dicts
+(``t``, ``frame``, ``force_N``, ``std_N``, ``raw_force_N``, ``latency_ms``, ``valid`` ...);
+unknown values are written as JSON ``null`` / empty CSV cells.
+:func:`open_sink` builds one from ``--out``: nothing (stdout), ``FILE.csv``,
+``FILE.jsonl`` or ``tcp:HOST:PORT``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import socket
+import sys
+import threading
+from pathlib import Path
+
+from hybridforce.errors import InputError
+
+__all__ = ["JsonLinesSink", "CsvSink", "TcpPublisher", "open_sink", "CSV_COLUMNS"]
+
+logger = logging.getLogger(__name__)
+
+#: Columns of the CSV sink; vectors are spread over ``_x``, ``_y``, ``_z`` columns.
+CSV_COLUMNS = ("frame", "t", "valid", "force_N", "std_N", "raw_force_N", "raw_std_N",
+               "latency_ms", "reason")
+
+
+def _json_safe(value):
+    """NaN/inf -> None, recursively, so that every line is strict JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    return value
+
+
+def _dumps(estimate: dict) -> str:
+    return json.dumps(_json_safe(estimate), separators=(",", ":"), default=float)
+
+
+class JsonLinesSink:
+    """One JSON object per line on a text stream (default stdout) or in a file."""
+
+    def __init__(self, target=None):
+        if target is None:
+            self._stream, self._own = sys.stdout, False
+        else:
+            self._stream, self._own = open(target, "w", encoding="utf-8"), True  # noqa: SIM115
+
+    def write(self, estimate: dict) -> None:
+        self._stream.write(_dumps(estimate) + "\n")
+        self._stream.flush()
+
+    def close(self) -> None:
+        if self._own:
+            self._stream.close()
+
+
+class CsvSink:
+    """A CSV file with one row per estimate (columns :data:`CSV_COLUMNS`, vectors spread)."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        try:
+            self._file = open(self.path, "w", newline="", encoding="utf-8")  # noqa: SIM115
+        except OSError as exc:
+            raise InputError(f"{self.path}: cannot write the CSV sink: {exc}") from None
+        self._writer = csv.writer(self._file)
+        header = []
+        for col in CSV_COLUMNS:
+            header += [f"{col}_{c}" for c in "xyz"] if col.endswith("_N") else [col]
+        self._writer.writerow(header)
+
+    def write(self, estimate: dict) -> None:
+        row = []
+        for col in CSV_COLUMNS:
+            value = estimate.get(col)
+            if col.endswith("_N"):
+                values = list(value) if value is not None else [None] * 3
+                row += ["" if v is None or not math.isfinite(v) else repr(float(v))
+                        for v in values]
+            elif isinstance(value, float):
+                row.append(repr(value) if math.isfinite(value) else "")
+            else:
+                row.append("" if value is None else value)
+        self._writer.writerow(row)
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class TcpPublisher:
+    """Publish each estimate as a JSON line to every connected subscriber (a haptic loop).
+
+    Binds to ``host:port`` (port 0 picks a free one: see :attr:`address`). A subscriber that
+    cannot keep up (its socket buffer is full) is disconnected rather than slowing the
+    engine down.
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0):
+        try:
+            self._server = socket.create_server((host, int(port)))
+        except OSError as exc:
+            raise InputError(f"tcp:{host}:{port}: cannot listen: {exc}") from None
+        self._server.settimeout(0.2)
+        self.address = self._server.getsockname()[:2]
+        self._clients: list[socket.socket] = []
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
+        threading.Thread(target=self._accept_loop, daemon=True,
+                         name="hybridforce-publisher").start()
+        logger.info("publishing estimates on %s:%d", *self.address)
+
+    def _accept_loop(self) -> None:
+        while not self._closed.is_set():
+            try:
+                conn, _ = self._server.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            conn.setblocking(False)
+            with self._lock:
+                self._clients.append(conn)
+
+    @property
+    def n_subscribers(self) -> int:
+        with self._lock:
+            return len(self._clients)
+
+    def write(self, estimate: dict) -> None:
+        data = (_dumps(estimate) + "\n").encode("utf-8")
+        with self._lock:
+            alive = []
+            for conn in self._clients:
+                try:
+                    sent = conn.send(data)
+                    if sent != len(data):
+                        raise BlockingIOError("partial send")
+                    alive.append(conn)
+                except OSError as exc:
+                    logger.warning("dropping estimate subscriber: %s", exc)
+                    conn.close()
+            self._clients = alive
+
+    def close(self) -> None:
+        self._closed.set()
+        self._server.close()
+        with self._lock:
+            for conn in self._clients:
+                conn.close()
+            self._clients = []
+
+
+def open_sink(spec: str | None):
+    """``None`` -> JSON lines on stdout; ``FILE.csv``; ``FILE.jsonl``; ``tcp:HOST:PORT``."""
+    if spec is None or spec == "-":
+        return JsonLinesSink()
+    spec = str(spec)
+    if spec.startswith("tcp:"):
+        host, sep, port = spec[4:].rpartition(":")
+        if not sep or not port.isdigit():
+            raise InputError(f"sink {spec!r}: expected tcp:HOST:PORT")
+        return TcpPublisher(host or "127.0.0.1", int(port))
+    suffix = Path(spec).suffix.lower()
+    if suffix == ".csv":
+        return CsvSink(spec)
+    if suffix in (".jsonl", ".json", ".ndjson"):
+        try:
+            return JsonLinesSink(spec)
+        except OSError as exc:
+            raise InputError(f"{spec}: cannot write the JSON-lines sink: {exc}") from None
+    raise InputError(f"sink {spec!r}: expected FILE.csv, FILE.jsonl or tcp:HOST:PORT")

@@ -1,0 +1,380 @@
+"""Where streamed volumes come from: a recorded sequence, a watched folder, a TCP socket.
+
+Every source is an iterable of :class:`~hybridforce.stream.protocol.Frame` with
+
+``live`` (bool)
+    Frames arrive on their own clock (the engine must drop the oldest when it falls behind)
+    rather than on demand (a recording replayed as fast as possible waits for the engine).
+``close()``
+    Release files, sockets and threads.
+
+:func:`open_source` builds one from a command-line spec: ``dataset:PATH[:SEQUENCE]``,
+``folder:DIR`` or ``tcp:HOST:PORT``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import socket
+import threading
+import time
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from hybridforce.errors import InputError, look_up_option
+from hybridforce.stream.protocol import (
+    DEFAULT_MAX_FRAME_BYTES,
+    Frame,
+    FrameError,
+    read_frame,
+    volume_to_float32,
+)
+
+__all__ = ["DatasetSource", "FolderSource", "TcpSource", "open_source", "SOURCE_KINDS"]
+
+logger = logging.getLogger(__name__)
+
+SOURCE_KINDS = ("dataset", "folder", "tcp")
+
+
+class DatasetSource:
+    """Replay one sequence of a dataset file, with its ground-truth forces.
+
+    Yields the sequence's reference volume first (``reference=True``; again whenever the
+    reference changes), then its deformed volumes in time order.
+
+    Parameters
+    ----------
+    path : str or Path
+        A dataset file with sequences (``hybridforce simulate --preset sequence``).
+    sequence : int, optional
+        Sequence id (default: the first one).
+    realtime : bool
+        Replay at the recorded rate (``time_s``) instead of as fast as the engine takes them.
+    speed : float
+        Replay speed factor when ``realtime`` (2 = twice as fast).
+    """
+
+    def __init__(self, path, sequence: int | None = None, *, realtime: bool = False,
+                 speed: float = 1.0):
+        from hybridforce.data import load_dataset
+
+        self.dataset = load_dataset(path)
+        ds = self.dataset
+        sequences = ds.sequences
+        ids = sorted(int(s) for s in np.unique(sequences[sequences >= 0]))
+        if not ids:
+            raise InputError(f"{path}: dataset has no sequences to stream (simulate one with "
+                             "'hybridforce simulate --preset sequence')")
+        if sequence is None:
+            sequence = ids[0]
+        elif int(sequence) not in ids:
+            shown = ", ".join(map(str, ids[:20])) + (" ..." if len(ids) > 20 else "")
+            raise InputError(f"{path}: no sequence {sequence} (valid: {shown})")
+        self.sequence = int(sequence)
+        idx = np.flatnonzero(sequences == self.sequence)
+        times = ds.times_s[idx]
+        if not np.all(np.isfinite(times)):
+            raise InputError(f"{path}: sequence {self.sequence} lacks timestamps (time_s)")
+        order = np.argsort(times, kind="stable")
+        self.indices = idx[order]
+        self.realtime = bool(realtime)
+        self.live = self.realtime
+        if speed <= 0:
+            raise InputError(f"replay speed must be positive, got {speed}")
+        self.speed = float(speed)
+        self.shape = ds.shape
+        self.spacing_mm = ds.spacing_mm
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __iter__(self) -> Iterator[Frame]:
+        ds = self.dataset
+        times = ds.times_s
+        forces = ds.forces
+        clean = ds.forces_clean
+        t0 = float(times[self.indices[0]]) if len(self.indices) else 0.0
+        start = time.perf_counter()
+        last_ref = None
+        n = 0
+        for i in self.indices:
+            t = float(times[i])
+            r = int(ds.reference_index[i])
+            if self.realtime:
+                wait = start + (t - t0) / self.speed - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
+            if r != last_ref:
+                last_ref = r
+                yield Frame(ds.reference(r), t=t, index=n, reference=True,
+                            received=time.perf_counter(), meta={"reference_index": r})
+                n += 1
+            volume = ds.deformed(i)
+            yield Frame(volume, t=t, index=n, force_N=forces[i].copy(),
+                        received=time.perf_counter(),
+                        meta={"sample": int(i), "force_clean_N": clean[i].tolist()})
+            n += 1
+
+    def close(self) -> None:
+        self.dataset.close()
+
+
+def _load_volume_file(path: Path) -> tuple[np.ndarray, dict]:
+    """Read a ``.npy`` or ``.npz`` volume without unpickling; returns (volume, extras)."""
+    extras: dict = {}
+    if path.suffix == ".npy":
+        volume = np.load(path, allow_pickle=False)
+    else:
+        with np.load(path, allow_pickle=False) as z:
+            if "volume" not in z.files:
+                raise InputError(f"{path}: .npz needs a 'volume' array (has: "
+                                 f"{', '.join(z.files) or 'nothing'})")
+            volume = z["volume"]
+            if "t" in z.files:
+                extras["t"] = float(z["t"])
+            if "reference" in z.files:
+                extras["reference"] = bool(z["reference"])
+            if "force_N" in z.files:
+                extras["force_N"] = np.asarray(z["force_N"], dtype=np.float64).reshape(3)
+    if volume.dtype.kind not in "fu":
+        raise InputError(f"{path}: volume of dtype {volume.dtype} (expected float or uint)")
+    return volume_to_float32(volume), extras
+
+
+class FolderSource:
+    """Watch a folder for new ``.npy`` / ``.npz`` volumes.
+
+    A file is read once its size and modification time have stayed the same for one poll
+    (so a file still being written is left alone); names starting with ``.`` or ending in
+    ``.partial`` / ``.tmp`` are ignored, so writers can also write-then-rename. Files
+    already there when watching starts are taken too, oldest first.
+
+    ``.npz`` files may carry ``volume`` (required), ``t`` (s), ``reference`` (bool) and
+    ``force_N`` (3,); a ``.npy`` holds the volume alone and is timed by its modification
+    time. A file whose name starts with ``reference`` is a new reference.
+
+    Parameters
+    ----------
+    directory : str or Path
+    poll_s : float
+        Seconds between scans.
+    idle_timeout_s : float, optional
+        Stop when no new file arrived for this long (default: watch until closed).
+    """
+
+    live = True
+    suffixes = (".npy", ".npz")
+
+    def __init__(self, directory, *, poll_s: float = 0.05, idle_timeout_s: float | None = None):
+        self.directory = Path(directory)
+        if not self.directory.is_dir():
+            raise InputError(f"{self.directory}: no such folder to watch")
+        self.poll_s = float(poll_s)
+        self.idle_timeout_s = idle_timeout_s
+        self.rejected = 0
+        self._seen: set[str] = set()
+        self._pending: dict[str, tuple[int, int]] = {}
+        self._closed = threading.Event()
+
+    def _candidates(self) -> list[os.DirEntry]:
+        out = []
+        with os.scandir(self.directory) as it:
+            for entry in it:
+                name = entry.name
+                if (name.startswith(".") or not name.endswith(self.suffixes)
+                        or name in self._seen or not entry.is_file()):
+                    continue
+                out.append(entry)
+        return out
+
+    def _ready_files(self) -> list[Path]:
+        ready = []
+        for entry in self._candidates():
+            st = entry.stat()
+            sig = (st.st_size, st.st_mtime_ns)
+            if st.st_size > 0 and self._pending.get(entry.name) == sig:
+                ready.append((st.st_mtime_ns, entry.name))
+            else:
+                self._pending[entry.name] = sig
+        ready.sort()
+        return [self.directory / name for _, name in ready]
+
+    def __iter__(self) -> Iterator[Frame]:
+        n = 0
+        last_arrival = time.monotonic()
+        while not self._closed.is_set():
+            files = self._ready_files()
+            for path in files:
+                self._seen.add(path.name)
+                self._pending.pop(path.name, None)
+                try:
+                    volume, extras = _load_volume_file(path)
+                except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+                    self.rejected += 1
+                    logger.warning("skipping %s: %s", path, exc)
+                    continue
+                t = extras.get("t", path.stat().st_mtime)
+                reference = extras.get("reference", path.name.startswith("reference"))
+                yield Frame(volume, t=float(t), index=n, reference=reference,
+                            force_N=extras.get("force_N"), received=time.perf_counter(),
+                            meta={"file": path.name})
+                n += 1
+                last_arrival = time.monotonic()
+            if (self.idle_timeout_s is not None
+                    and time.monotonic() - last_arrival > self.idle_timeout_s):
+                logger.info("no new file in %s for %.1f s: stopping", self.directory,
+                            self.idle_timeout_s)
+                return
+            self._closed.wait(self.poll_s)
+
+    def close(self) -> None:
+        self._closed.set()
+
+
+class TcpSource:
+    """Receive volumes from an acquisition computer over TCP (see :mod:`.protocol`).
+
+    The server binds to ``host:port`` (``127.0.0.1`` unless told otherwise; port 0 picks a
+    free one, read it from :attr:`address` after :meth:`start`), accepts several senders,
+    and rejects any frame that breaks the protocol: the offending connection gets a one-line
+    JSON ``{"error": ...}`` and is closed, the server goes on.
+
+    Parameters
+    ----------
+    host : str
+    port : int
+    max_frame_bytes : int
+        Largest payload accepted.
+    idle_timeout_s : float, optional
+        Stop when no frame arrived for this long (default: serve until closed).
+    connection_timeout_s : float
+        A sender silent this long in the middle of a frame is disconnected.
+    """
+
+    live = True
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, *,
+                 max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES,
+                 idle_timeout_s: float | None = None, connection_timeout_s: float = 30.0):
+        self.host = host
+        self.port = int(port)
+        self.max_frame_bytes = int(max_frame_bytes)
+        self.idle_timeout_s = idle_timeout_s
+        self.connection_timeout_s = float(connection_timeout_s)
+        self.address: tuple[str, int] | None = None
+        self.rejected = 0
+        self.connections = 0
+        self._frames: queue.Queue = queue.Queue()
+        self._closed = threading.Event()
+        self._server: socket.socket | None = None
+        self._lock = threading.Lock()
+        self._count = 0
+
+    def start(self) -> TcpSource:
+        """Bind and listen; idempotent."""
+        if self._server is not None:
+            return self
+        try:
+            self._server = socket.create_server((self.host, self.port))
+        except OSError as exc:
+            raise InputError(f"tcp:{self.host}:{self.port}: cannot listen: {exc}") from None
+        self._server.settimeout(0.2)
+        self.address = self._server.getsockname()[:2]
+        logger.info("listening for volumes on %s:%d", *self.address)
+        threading.Thread(target=self._accept_loop, name="hybridforce-tcp-accept",
+                         daemon=True).start()
+        return self
+
+    def _accept_loop(self) -> None:
+        while not self._closed.is_set():
+            try:
+                conn, peer = self._server.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            self.connections += 1
+            threading.Thread(target=self._serve, args=(conn, peer), daemon=True,
+                             name=f"hybridforce-tcp-{peer[1]}").start()
+
+    def _serve(self, conn: socket.socket, peer) -> None:
+        conn.settimeout(self.connection_timeout_s)
+        with conn:
+            while not self._closed.is_set():
+                try:
+                    got = read_frame(conn, max_frame_bytes=self.max_frame_bytes)
+                except FrameError as exc:
+                    with self._lock:
+                        self.rejected += 1
+                    logger.warning("rejected frame from %s:%d: %s", peer[0], peer[1], exc)
+                    try:
+                        conn.sendall((json.dumps({"error": str(exc)}) + "\n").encode())
+                    except OSError:
+                        pass
+                    return
+                except OSError as exc:  # timeouts, resets
+                    logger.warning("connection from %s:%d dropped: %s", peer[0], peer[1], exc)
+                    return
+                if got is None:
+                    return
+                header, volume = got
+                with self._lock:
+                    index = self._count
+                    self._count += 1
+                force = header.get("force_N")
+                self._frames.put(Frame(volume, t=float(header["t"]), index=index,
+                                       reference=bool(header.get("reference", False)),
+                                       force_N=None if force is None else np.asarray(force),
+                                       received=time.perf_counter(),
+                                       meta={"peer": f"{peer[0]}:{peer[1]}"}))
+
+    def __iter__(self) -> Iterator[Frame]:
+        self.start()
+        last_arrival = time.monotonic()
+        while not self._closed.is_set():
+            try:
+                frame = self._frames.get(timeout=0.05)
+            except queue.Empty:
+                if (self.idle_timeout_s is not None
+                        and time.monotonic() - last_arrival > self.idle_timeout_s):
+                    logger.info("no frame for %.1f s: stopping", self.idle_timeout_s)
+                    return
+                continue
+            last_arrival = time.monotonic()
+            yield frame
+
+    def close(self) -> None:
+        self._closed.set()
+        if self._server is not None:
+            self._server.close()
+
+
+def open_source(spec: str, *, realtime: bool = False, **options):
+    """Build a source from ``dataset:PATH[:SEQUENCE]``, ``folder:DIR`` or ``tcp:HOST:PORT``.
+
+    ``options`` go to the source's constructor (e.g. ``idle_timeout_s``).
+    """
+    kind, sep, rest = str(spec).partition(":")
+    if not sep or not rest:
+        raise InputError(f"source {spec!r}: expected dataset:PATH[:SEQUENCE], folder:DIR or "
+                         "tcp:HOST:PORT")
+    kind = look_up_option(kind, SOURCE_KINDS, what="source kind")
+    if kind == "dataset":
+        path, sequence = rest, None
+        head, sep2, tail = rest.rpartition(":")
+        if sep2 and tail.lstrip("-").isdigit():
+            path, sequence = head, int(tail)
+        return DatasetSource(path, sequence, realtime=realtime, **options)
+    if kind == "folder":
+        return FolderSource(rest, **options)
+    host, sep2, port = rest.rpartition(":")
+    if not sep2 or not port.isdigit():
+        raise InputError(f"source {spec!r}: expected tcp:HOST:PORT (e.g. tcp:127.0.0.1:5600)")
+    return TcpSource(host or "127.0.0.1", int(port), **options)

@@ -1,0 +1,110 @@
+"""The end-of-stream summary: counts, latency percentiles, accuracy raw vs smoothed.
+
+:class:`StreamSummary` accumulates the engine's estimates (a few numbers per frame) and
+turns them into one JSON-ready dict (:meth:`StreamSummary.as_dict`)::
+
+    frames, estimates, valid, invalid, dropped, rejected, references, wall_s, rate_hz,
+    latency_ms_p50 / _p95 / _max, timings_ms_p50 {stage: ms},
+    mae_raw_mN, mae_smoothed_mN, smoothing_ratio, coverage_2sigma, coverage_2sigma_raw,
+    n_truth
+
+The accuracy keys are present when the source carries ground truth; they use the valid
+frames that have it (MAE: mean over frames of the mean over Fx, Fy, Fz of |F − F̂|, mN;
+coverage: share of components whose true force lies within ±2σ of the estimate).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["StreamSummary"]
+
+
+def _percentile(values, q) -> float | None:
+    return float(np.percentile(values, q)) if len(values) else None
+
+
+class StreamSummary:
+    """Accumulator of per-frame results; see the module docstring for the keys."""
+
+    def __init__(self):
+        self.references = 0
+        self.rejected = 0
+        self.dropped = 0
+        self.wall_s = 0.0
+        self.n_estimates = 0
+        self.n_invalid = 0
+        self.latency_ms: list[float] = []
+        self.timings_ms: dict[str, list[float]] = {}
+        self._truth: list[np.ndarray] = []
+        self._raw: list[np.ndarray] = []
+        self._raw_std: list[np.ndarray] = []
+        self._smooth: list[np.ndarray] = []
+        self._smooth_std: list[np.ndarray] = []
+
+    def add(self, estimate: dict, timings: dict | None = None) -> None:
+        """Record one estimate dict of the engine (and its stage timings in ms)."""
+        self.n_estimates += 1
+        if not estimate["valid"]:
+            self.n_invalid += 1
+            return
+        if estimate.get("latency_ms") is not None:
+            self.latency_ms.append(float(estimate["latency_ms"]))
+        for stage, ms in (timings or {}).items():
+            self.timings_ms.setdefault(stage, []).append(float(ms))
+        truth = estimate.get("true_force_N")
+        if truth is not None and estimate.get("force_N") is not None:
+            nan3 = np.full(3, np.nan)
+            self._truth.append(np.asarray(truth, float))
+            self._raw.append(np.asarray(estimate["raw_force_N"], float))
+            raw_std = estimate.get("raw_std_N")
+            self._raw_std.append(nan3 if raw_std is None else np.asarray(raw_std, float))
+            self._smooth.append(np.asarray(estimate["force_N"], float))
+            self._smooth_std.append(np.asarray(estimate["std_N"], float))
+
+    def accuracy(self) -> dict:
+        """MAE raw vs smoothed (mN) and 2σ coverage on the frames with ground truth."""
+        if not self._truth:
+            return {}
+        truth = np.stack(self._truth)
+        raw = np.stack(self._raw)
+        smooth = np.stack(self._smooth)
+        ok = np.isfinite(truth).all(axis=1)
+        truth, raw, smooth = truth[ok], raw[ok], smooth[ok]
+        if not len(truth):
+            return {}
+        smooth_std = np.stack(self._smooth_std)[ok]
+        raw_std = np.stack(self._raw_std)[ok]
+        mae_raw = float(np.abs(raw - truth).mean() * 1e3)
+        mae_smooth = float(np.abs(smooth - truth).mean() * 1e3)
+        out = {
+            "n_truth": int(len(truth)),
+            "mae_raw_mN": mae_raw,
+            "mae_smoothed_mN": mae_smooth,
+            "smoothing_ratio": mae_smooth / mae_raw if mae_raw > 0 else None,
+            "coverage_2sigma": float((np.abs(smooth - truth) <= 2 * smooth_std).mean()),
+        }
+        if np.isfinite(raw_std).all():
+            out["coverage_2sigma_raw"] = float((np.abs(raw - truth) <= 2 * raw_std).mean())
+        return out
+
+    def as_dict(self) -> dict:
+        """The summary as plain Python values (module docstring lists the keys)."""
+        lat = self.latency_ms
+        out = {
+            "frames": self.n_estimates + self.references + self.rejected + self.dropped,
+            "estimates": self.n_estimates,
+            "valid": self.n_estimates - self.n_invalid,
+            "invalid": self.n_invalid,
+            "dropped": self.dropped,
+            "rejected": self.rejected,
+            "references": self.references,
+            "wall_s": round(self.wall_s, 3),
+            "rate_hz": (self.n_estimates / self.wall_s) if self.wall_s > 0 else None,
+            "latency_ms_p50": _percentile(lat, 50),
+            "latency_ms_p95": _percentile(lat, 95),
+            "latency_ms_max": float(max(lat)) if lat else None,
+            "timings_ms_p50": {k: _percentile(v, 50) for k, v in self.timings_ms.items()},
+        }
+        out.update(self.accuracy())
+        return out
