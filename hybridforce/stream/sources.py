@@ -154,7 +154,8 @@ class FolderSource:
     A file is read once its size and modification time have stayed the same for one poll
     (so a file still being written is left alone); names starting with ``.`` or ending in
     ``.partial`` / ``.tmp`` are ignored, so writers can also write-then-rename. Files
-    already there when watching starts are taken too, oldest first.
+    already there when watching starts are taken too, oldest first. A file that cannot be
+    read is skipped (counted in :attr:`rejected`) and tried again if it changes.
 
     ``.npz`` files may carry ``volume`` (required), ``t`` (s), ``reference`` (bool) and
     ``force_N`` (3,); a ``.npy`` holds the volume alone and is timed by its modification
@@ -181,6 +182,7 @@ class FolderSource:
         self.rejected = 0
         self._seen: set[str] = set()
         self._pending: dict[str, tuple[int, int]] = {}
+        self._failed: dict[str, tuple[int, int]] = {}
         self._closed = threading.Event()
 
     def _candidates(self) -> list[os.DirEntry]:
@@ -199,6 +201,8 @@ class FolderSource:
         for entry in self._candidates():
             st = entry.stat()
             sig = (st.st_size, st.st_mtime_ns)
+            if self._failed.get(entry.name) == sig:
+                continue  # unreadable as it stands; retried if it changes
             if st.st_size > 0 and self._pending.get(entry.name) == sig:
                 ready.append((st.st_mtime_ns, entry.name))
             else:
@@ -212,14 +216,16 @@ class FolderSource:
         while not self._closed.is_set():
             files = self._ready_files()
             for path in files:
-                self._seen.add(path.name)
-                self._pending.pop(path.name, None)
+                sig = self._pending.pop(path.name, None)
                 try:
                     volume, extras = _load_volume_file(path)
                 except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
                     self.rejected += 1
+                    self._failed[path.name] = sig
                     logger.warning("skipping %s: %s", path, exc)
                     continue
+                self._seen.add(path.name)
+                self._failed.pop(path.name, None)
                 t = extras.get("t", path.stat().st_mtime)
                 reference = extras.get("reference", path.name.startswith("reference"))
                 yield Frame(volume, t=float(t), index=n, reference=reference,
