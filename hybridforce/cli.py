@@ -191,14 +191,24 @@ def _add_stream(sub):
                    "(default: JSON lines on stdout)")
     p.add_argument("--max-frames", type=_positive_int, default=None,
                    help="stop after this many frames")
+    p.add_argument("--idle-timeout", type=float, default=None, metavar="S",
+                   help="folder/tcp sources: stop after S seconds without a frame")
+    p.add_argument("--rebaseline-after", type=_positive_int, default=None, metavar="N",
+                   help="take a new reference after N frames without contact")
+    p.add_argument("--queue-size", type=_positive_int, default=2,
+                   help="frames that may wait before the oldest are dropped (default: 2)")
     p.set_defaults(func=_cmd_stream)
 
 
 def _cmd_stream(args):
     from hybridforce.stream import run_stream
+    from hybridforce.stream.summary import format_summary
 
     summary = run_stream(model_dir=args.model, pipeline=args.pipeline, source=args.source,
-                         realtime=args.realtime, out=args.out, max_frames=args.max_frames)
+                         realtime=args.realtime, out=args.out, max_frames=args.max_frames,
+                         idle_timeout_s=args.idle_timeout,
+                         rebaseline_after=args.rebaseline_after, queue_size=args.queue_size)
+    print(format_summary(summary), file=sys.stderr)
     print(json.dumps({"summary": summary}, default=str), file=sys.stderr)
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["StreamSummary"]
+__all__ = ["StreamSummary", "format_summary"]
 
 
 def _percentile(values, q) -> float | None:
@@ -108,3 +108,25 @@ class StreamSummary:
         }
         out.update(self.accuracy())
         return out
+
+
+def _ms(value) -> str:
+    return "-" if value is None else f"{value:.1f}"
+
+
+def format_summary(summary: dict) -> str:
+    """A few human-readable lines of a summary dict (for the end of ``hybridforce stream``)."""
+    lines = [
+        f"frames {summary['frames']}: {summary['valid']} estimated, {summary['invalid']} "
+        f"invalid, {summary['dropped']} dropped, {summary['rejected']} rejected, "
+        f"{summary['references']} references",
+        f"latency ms: p50 {_ms(summary['latency_ms_p50'])}, p95 "
+        f"{_ms(summary['latency_ms_p95'])}, max {_ms(summary['latency_ms_max'])}",
+    ]
+    if "mae_raw_mN" in summary:
+        ratio = summary.get("smoothing_ratio")
+        lines.append(
+            f"MAE raw {summary['mae_raw_mN']:.2f} mN, smoothed {summary['mae_smoothed_mN']:.2f} "
+            f"mN (ratio {'-' if ratio is None else f'{ratio:.2f}'}), 2-sigma coverage "
+            f"{100 * summary['coverage_2sigma']:.1f} % over {summary['n_truth']} frames")
+    return "\n".join(lines)
