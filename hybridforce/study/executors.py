@@ -1,0 +1,202 @@
+"""Where the cells of a study run: this process, a local process pool, or a dask cluster.
+
+A *cell* is the unit of work of a study: a chunk of samples of one feature configuration,
+or one pipeline × repeat (fit, predict, evaluate, save). A cell is a picklable function of
+a plain-dict spec that writes its outputs atomically and returns a small JSON-ready dict,
+so any executor can run it and the same spec gives the same numbers anywhere: every cell
+limits torch and BLAS to ``threads_per_worker`` threads, whichever process it lands in.
+
+``local`` with one worker runs cells in this process, in order; with more it uses a
+``ProcessPoolExecutor`` (spawned workers). ``dask`` submits cells to a
+``dask.distributed.Client`` at the scheduler address from the YAML or ``--scheduler``, or to a
+``LocalCluster`` of worker processes started for the study. Cluster workers must see the
+study's files (data set, output folder) at the same paths: a shared file system.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
+
+from hybridforce.progress import progress
+
+__all__ = ["Executor", "LocalExecutor", "DaskExecutor", "make_executor", "limit_threads",
+           "EXECUTORS"]
+
+logger = logging.getLogger(__name__)
+
+
+@contextmanager
+def limit_threads(threads: int):
+    """Run a block with ``threads`` torch and BLAS/OpenMP threads, then restore them."""
+    from threadpoolctl import threadpool_limits
+
+    try:
+        import torch
+    except ImportError:  # pragma: no cover - torch is a dependency
+        torch = None
+    before = torch.get_num_threads() if torch is not None else None
+    if torch is not None:
+        torch.set_num_threads(int(threads))
+    try:
+        with threadpool_limits(limits=int(threads)):
+            yield
+    finally:
+        if torch is not None:
+            torch.set_num_threads(before)
+
+
+def _run_cell(fn: Callable[[dict], dict], spec: dict, threads: int) -> dict:
+    with limit_threads(threads):
+        return fn(spec)
+
+
+class Executor:
+    """Runs cells; :meth:`run` yields ``(spec index, result)`` as cells finish."""
+
+    kind = "base"
+
+    def __init__(self, threads_per_worker: int = 1):
+        self.threads_per_worker = int(threads_per_worker)
+
+    def run(self, fn: Callable[[dict], dict], specs: list[dict], *,
+            desc: str = "") -> Iterator[tuple[int, dict]]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release workers (a no-op for executors without any)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def describe(self) -> dict:
+        return {"kind": self.kind, "threads_per_worker": self.threads_per_worker}
+
+
+class LocalExecutor(Executor):
+    """This process (``workers=1``) or a pool of spawned worker processes."""
+
+    kind = "local"
+
+    def __init__(self, workers: int = 1, threads_per_worker: int = 1):
+        super().__init__(threads_per_worker)
+        self.workers = int(workers)
+        self._pool = None
+
+    def _get_pool(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(self.workers,
+                                             mp_context=multiprocessing.get_context("spawn"))
+        return self._pool
+
+    def run(self, fn, specs, *, desc=""):
+        if self.workers == 1 or len(specs) <= 1:
+            for i, spec in progress(enumerate(specs), total=len(specs), desc=desc):
+                yield i, _run_cell(fn, spec, self.threads_per_worker)
+            return
+        pool = self._get_pool()
+        futures = {pool.submit(_run_cell, fn, spec, self.threads_per_worker): i
+                   for i, spec in enumerate(specs)}
+        try:
+            for fut in progress(as_completed(futures), total=len(futures), desc=desc):
+                yield futures[fut], fut.result()
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def describe(self):
+        return {**super().describe(), "workers": self.workers}
+
+
+class DaskExecutor(Executor):
+    """Cells on a ``dask.distributed`` cluster (a local one when no scheduler is given)."""
+
+    kind = "dask"
+
+    def __init__(self, scheduler: str | None = None, workers: int = 1,
+                 threads_per_worker: int = 1):
+        super().__init__(threads_per_worker)
+        self.scheduler = scheduler
+        self.workers = int(workers)
+        self._client = None
+        self._cluster = None
+
+    def _get_client(self):
+        if self._client is None:
+            from dask.distributed import Client, LocalCluster
+
+            if self.scheduler:
+                logger.info("connecting to dask scheduler %s", self.scheduler)
+                try:
+                    self._client = Client(self.scheduler, timeout="20s")
+                except OSError as exc:
+                    from hybridforce.errors import InputError
+
+                    raise InputError(f"executor.scheduler: cannot reach dask scheduler "
+                                     f"{self.scheduler!r} ({exc})") from None
+            else:
+                logger.info("starting a local dask cluster of %d worker processes",
+                            self.workers)
+                self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
+                                             processes=True, dashboard_address=None)
+                self._client = Client(self._cluster)
+        return self._client
+
+    def run(self, fn, specs, *, desc=""):
+        if not specs:
+            return
+        from dask.distributed import as_completed as dask_completed
+
+        client = self._get_client()
+        stamp = time.time_ns()
+        futures = [client.submit(_run_cell, fn, spec, self.threads_per_worker, pure=False,
+                                 key=f"{desc or 'cell'}-{i}-{stamp}")
+                   for i, spec in enumerate(specs)]
+        index = {f.key: i for i, f in enumerate(futures)}
+        try:
+            for fut in progress(dask_completed(futures), total=len(futures), desc=desc):
+                yield index[fut.key], fut.result()
+        except BaseException:
+            client.cancel(futures)
+            raise
+
+    def close(self):
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        if self._cluster is not None:
+            self._cluster.close()
+            self._cluster = None
+
+    def describe(self):
+        return {**super().describe(), "workers": self.workers, "scheduler": self.scheduler}
+
+
+EXECUTORS = {"local": LocalExecutor, "dask": DaskExecutor}
+
+
+def make_executor(spec, *, kind: str | None = None, scheduler: str | None = None) -> Executor:
+    """The executor of an :class:`~.schema.ExecutorSpec`, with command-line overrides.
+
+    ``scheduler`` implies ``kind="dask"``.
+    """
+    from hybridforce.errors import look_up_option
+
+    kind = kind or ("dask" if scheduler else spec.kind)
+    look_up_option(kind, EXECUTORS, what="executor")
+    if kind == "dask":
+        return DaskExecutor(scheduler or spec.scheduler, spec.workers, spec.threads_per_worker)
+    return LocalExecutor(spec.workers, spec.threads_per_worker)

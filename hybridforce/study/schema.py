@@ -1,0 +1,265 @@
+"""The typed schema of a study YAML: data, split, pipelines, metrics, repeats, executor, report.
+
+Every model rejects unknown keys and describes each field (the descriptions are the
+documentation of the file format, see ``hybridforce study init``). Components are named,
+never imported: a feature stage, an estimator, a smoother or a CNN architecture is a name in
+a registry (:mod:`hybridforce.study.registry`) plus keyword parameters, checked against the
+component's constructor when the file is validated.
+
+A minimal study::
+
+    name: demo
+    dataset:
+      simulate: {preset: phantom, n_pairs: 60, shape: [16, 16, 16]}
+    split: {kind: random, ratios: [0.7, 0.15, 0.15]}
+    pipelines:
+      - name: flow_ridge
+        features: [flow]
+        estimator: {ridge: {alpha: 1.0}}
+      - name: siamcnn
+        cnn: {architecture: siamcnn, width: 4, epochs: 2}
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    field_validator,
+    model_validator,
+)
+
+from hybridforce.study.metrics import METRIC_NAMES
+
+__all__ = [
+    "ComponentSpec", "SimulateSpec", "DatasetSpec", "SplitSpec", "CNNSpec", "PipelineSpec",
+    "MetricsSpec", "ExecutorSpec", "ReportSpec", "StudyConfig",
+]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_default=True)
+
+
+class ComponentSpec(_Model):
+    """A registered component and its constructor parameters.
+
+    Written in YAML either as a bare name (``ridge``) or as a one-key mapping from the
+    name to its parameters (``{ridge: {alpha: 0.1}}``).
+    """
+
+    name: str = Field(description="Registry name of the component, e.g. 'flow' or 'ridge'.")
+    params: dict[str, Any] = Field(default_factory=dict,
+                                   description="Keyword arguments of its constructor.")
+
+    @property
+    def label(self) -> str:
+        return self.name
+
+
+def _component(value: Any) -> Any:
+    """Turn ``name`` or ``{name: params}`` into ``{"name": ..., "params": ...}``."""
+    if isinstance(value, str):
+        return {"name": value, "params": {}}
+    if isinstance(value, dict) and set(value) <= {"name", "params"} and "name" in value:
+        return value
+    if isinstance(value, dict) and len(value) == 1:
+        (name, params), = value.items()
+        if params is None:
+            params = {}
+        if not isinstance(params, dict):
+            raise ValueError(f"the parameters of {name!r} must be a mapping, got {params!r}")
+        return {"name": str(name), "params": params}
+    raise ValueError("expected a component name or a one-key mapping {name: {param: value}}, "
+                     f"got {value!r}")
+
+
+Component = Annotated[ComponentSpec, BeforeValidator(_component)]
+
+
+class SimulateSpec(_Model):
+    """Simulate the data set with :func:`hybridforce.sim.simulate_dataset` (cached)."""
+
+    preset: str = Field("phantom", description="Simulator preset: phantom, tissue or sequence.")
+    n_pairs: int | None = Field(None, ge=1, description="Number of samples (default: the "
+                                "preset's).")
+    shape: tuple[int, int, int] | None = Field(None, description="Working grid (Z, Y, X) in "
+                                               "voxels (default: the preset's).")
+    seed: int = Field(0, description="Seed of the simulation.")
+    store_displacement: bool = Field(False, description="Also store ground-truth displacement.")
+
+    @field_validator("shape")
+    @classmethod
+    def _positive_shape(cls, shape):
+        if shape is not None and min(shape) < 4:
+            raise ValueError(f"every edge of the grid must be at least 4 voxels, got {shape}")
+        return shape
+
+
+class DatasetSpec(_Model):
+    """Where the samples come from: a simulator configuration or an existing file."""
+
+    simulate: SimulateSpec | None = Field(None, description="Simulate the data set; the file "
+                                          "is cached by a hash of this configuration.")
+    path: str | None = Field(None, description="An existing dataset file (.h5), relative to "
+                             "the working directory.")
+    cache_dir: str = Field("data/cache", description="Folder of simulated data sets, relative "
+                           "to the working directory.")
+
+    @model_validator(mode="after")
+    def _one_source(self):
+        if (self.simulate is None) == (self.path is None):
+            raise ValueError("give exactly one of 'simulate' or 'path'")
+        return self
+
+
+class SplitSpec(_Model):
+    """How samples are divided into train, validation and test sets."""
+
+    kind: Literal["random", "subject", "sequence", "reference"] = Field(
+        "random", description="random: samples independently (the paper's phantom protocol); "
+        "subject: whole subjects (unseen subjects in test); sequence: whole time series; "
+        "reference: all pairs of one reference volume together.")
+    ratios: tuple[float, float, float] = Field(
+        (0.8, 0.1, 0.1), description="Fractions [train, val, test], summing to 1 (of samples "
+        "or of groups).")
+    seed: int = Field(0, description="Seed of the shuffle.")
+    test_subjects: list[int] | None = Field(
+        None, description="kind 'subject': these subject ids form the test set (the ratios "
+        "then divide the others into train and val).")
+
+    @field_validator("ratios")
+    @classmethod
+    def _ratios_sum_to_one(cls, ratios):
+        if any(r < 0 for r in ratios):
+            raise ValueError(f"ratios must be non-negative, got {list(ratios)}")
+        if not math.isclose(sum(ratios), 1.0, abs_tol=1e-6):
+            raise ValueError(f"ratios [train, val, test] must sum to 1, got {list(ratios)} "
+                             f"(sum {sum(ratios):.4g})")
+        if ratios[0] <= 0:
+            raise ValueError("the train ratio must be positive")
+        return ratios
+
+    @model_validator(mode="after")
+    def _subjects_only_for_subject_split(self):
+        if self.test_subjects is not None and self.kind != "subject":
+            raise ValueError("test_subjects needs kind: subject")
+        return self
+
+
+class CNNSpec(BaseModel):
+    """An end-to-end CNN (:class:`hybridforce.estimators.nets.CNNForceEstimator`).
+
+    Keys besides ``architecture`` are constructor parameters of the estimator (``width``,
+    ``epochs``, ...), checked against its signature at validation time.
+    """
+
+    model_config = ConfigDict(extra="allow")
+
+    architecture: str = Field(description="siamcnn, diffcnn_minus, diffcnn_plus, surfcnn_mip "
+                              "or surfcnn_depth.")
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return dict(self.model_extra or {})
+
+
+class PipelineSpec(_Model):
+    """One pipeline: feature stages and an estimator (hybrid), or a CNN."""
+
+    name: str = Field(description="Unique name; also the file name of its predictions and "
+                      "model.", pattern=r"^[A-Za-z0-9_.+-]+$")
+    description: str = Field("", description="One line shown in the report.")
+    features: list[Component] | None = Field(
+        None, description="Feature stages, each a name or {name: {param: value}}; their "
+        "outputs are concatenated.")
+    estimator: Component | None = Field(None, description="Estimator name or {name: params}.")
+    smoother: Component | None = Field(
+        None, description="Optional temporal smoother (kalman), applied per sequence in time "
+        "order on streaming data sets.")
+    cnn: CNNSpec | None = Field(None, description="End-to-end CNN instead of features + "
+                                "estimator.")
+
+    @model_validator(mode="after")
+    def _hybrid_or_cnn(self):
+        if self.cnn is not None:
+            if self.features is not None or self.estimator is not None:
+                raise ValueError("a pipeline is either 'cnn' or 'features' + 'estimator', "
+                                 "not both")
+        elif not self.features or self.estimator is None:
+            raise ValueError("a pipeline needs 'features' (a non-empty list) and 'estimator', "
+                             "or 'cnn'")
+        return self
+
+    @property
+    def kind(self) -> str:
+        return "cnn" if self.cnn is not None else "hybrid"
+
+
+class MetricsSpec(_Model):
+    """What is measured besides the full set of force metrics (always computed)."""
+
+    table: list[Literal[METRIC_NAMES]] = Field(  # type: ignore[valid-type]
+        ["mae_mN", "mae_std_mN", "acc", "rmae", "r2"],
+        description="Metrics shown in the summary table and the report.")
+    latency_pairs: int = Field(5, ge=1, description="Test pairs timed one at a time through "
+                               "the whole pipeline for the inference latency.")
+    coverage_sigma: float = Field(2.0, gt=0, description="Width (in predicted std) of the "
+                                  "interval whose coverage is reported.")
+
+
+class ExecutorSpec(_Model):
+    """Where the cells of the study run."""
+
+    kind: Literal["local", "dask"] = Field("local", description="local: a process pool on this "
+                                           "machine; dask: a dask.distributed cluster.")
+    workers: int = Field(1, ge=1, description="Worker processes (local pool, or the local dask "
+                         "cluster started when no scheduler is given).")
+    threads_per_worker: int = Field(1, ge=1, description="torch / BLAS threads in each worker.")
+    scheduler: str | None = Field(None, description="Address of a running dask scheduler, e.g. "
+                                  "tcp://10.0.0.5:8786 (workers must see the same files).")
+    feature_chunk: int = Field(16, ge=1, description="Samples per feature cell.")
+
+
+class ReportSpec(_Model):
+    """The PDF report built at the end of a study."""
+
+    enabled: bool = Field(True, description="Build report.pdf with hybridforce.report.")
+
+
+class StudyConfig(_Model):
+    """A comparative study: data, split, pipelines, metrics, repeats, executor, report."""
+
+    name: str = Field(description="Study name; default output folder reports/<name>.",
+                      pattern=r"^[A-Za-z0-9_.+-]+$")
+    description: str = Field("", description="What the study compares.")
+    dataset: DatasetSpec = Field(description="The samples.")
+    split: SplitSpec = Field(default_factory=SplitSpec, description="Train/val/test split.")
+    pipelines: list[PipelineSpec] = Field(min_length=1, description="The compared pipelines.")
+    metrics: MetricsSpec = Field(default_factory=MetricsSpec, description="Measurements.")
+    repeats: int = Field(1, ge=1, description="Fits of every pipeline with seeds 0..repeats-1 "
+                         "(ignored when 'seeds' is given).")
+    seeds: list[int] | None = Field(None, min_length=1, description="Explicit seeds, one fit "
+                                    "each.")
+    executor: ExecutorSpec = Field(default_factory=ExecutorSpec, description="Where cells run.")
+    report: ReportSpec = Field(default_factory=ReportSpec, description="The PDF report.")
+
+    @field_validator("pipelines")
+    @classmethod
+    def _unique_names(cls, pipelines):
+        seen = set()
+        for p in pipelines:
+            if p.name in seen:
+                raise ValueError(f"pipeline name {p.name!r} is used twice")
+            seen.add(p.name)
+        return pipelines
+
+    @property
+    def run_seeds(self) -> list[int]:
+        """The seed of every repeat."""
+        return list(self.seeds) if self.seeds else list(range(self.repeats))

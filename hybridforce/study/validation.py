@@ -1,0 +1,262 @@
+"""Read and check a study YAML, reporting every problem in one block.
+
+A bad file raises one :class:`~hybridforce.errors.InputError` whose message names the file
+and, per problem, the line, the key path (``pipelines[2].estimator``), the bad value, the
+valid choices and the nearest one::
+
+    pipelines/demo.yaml: 2 problems
+      line 12, pipelines[2].estimator: unknown estimator 'gausian_process'; did you mean
+        'gaussian_process'? (valid: 'gaussian_process', 'linear', 'ridge')
+      line 3, split.ratios: ratios [train, val, test] must sum to 1, got [0.8, 0.1, 0.2]
+
+YAML is read with ``yaml.safe_load``: no tags, no code, no import paths.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import typing
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ValidationError
+
+from hybridforce.errors import InputError, nearest_name
+from hybridforce.study import registry
+from hybridforce.study.schema import StudyConfig
+
+__all__ = ["load_study_config", "validate_study_file", "check_components", "format_key"]
+
+
+def format_key(loc: tuple) -> str:
+    """``("pipelines", 2, "estimator")`` -> ``"pipelines[2].estimator"``."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += f".{part}" if out else str(part)
+    return out or "(top level)"
+
+
+def _models_in(annotation) -> list[type[BaseModel]]:
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    found = []
+    for arg in typing.get_args(annotation):
+        found.extend(_models_in(arg))
+    return found
+
+
+def _model_at(loc: tuple) -> type[BaseModel] | None:
+    """The schema model that holds the key at ``loc[-1]``."""
+    model: type[BaseModel] | None = StudyConfig
+    for part in loc[:-1]:
+        if isinstance(part, int) or model is None:
+            continue
+        field = model.model_fields.get(part)
+        if field is None:
+            return None
+        models = _models_in(field.annotation)
+        model = models[0] if models else None
+    return model
+
+
+def _line_of(root, loc: tuple) -> int | None:
+    """1-based line of the YAML node at key path ``loc`` (or of its nearest parent)."""
+    node = root
+    line = None
+    for part in loc:
+        if node is None:
+            break
+        line = node.start_mark.line + 1
+        child = None
+        if isinstance(node, yaml.MappingNode):
+            for key, value in node.value:
+                if getattr(key, "value", None) == part:
+                    line = key.start_mark.line + 1
+                    child = value
+                    break
+        elif isinstance(node, yaml.SequenceNode) and isinstance(part, int):
+            if part < len(node.value):
+                child = node.value[part]
+                line = child.start_mark.line + 1
+        node = child
+    return line
+
+
+def _describe(error: dict) -> str:
+    loc = tuple(error["loc"])
+    kind = error["type"]
+    value = error.get("input")
+    if kind == "extra_forbidden":
+        model = _model_at(loc)
+        valid = sorted(model.model_fields) if model is not None else []
+        hint = nearest_name(str(loc[-1]), valid)
+        did = f"; did you mean {hint!r}?" if hint else ""
+        return f"unknown key {loc[-1]!r}{did} (valid: {', '.join(valid)})"
+    message = re.sub(r"^(Value|Assertion) error, ", "", error["msg"])
+    if kind == "literal_error":
+        choices = re.findall(r"'([^']*)'", error.get("ctx", {}).get("expected", ""))
+        hint = nearest_name(str(value), choices)
+        did = f"; did you mean {hint!r}?" if hint else ""
+        return f"unknown value {value!r}{did} (valid: {', '.join(map(repr, choices))})"
+    if kind == "missing":
+        return "required key is missing"
+    if isinstance(value, (dict, list)) and len(repr(value)) > 60:
+        return message
+    return f"{message} (got {value!r})"
+
+
+def _problem_block(path, problems: list[tuple[int | None, str, str]]) -> InputError:
+    head = f"{path}: {len(problems)} problem{'s' if len(problems) != 1 else ''}"
+    lines = [head]
+    for line, key, text in problems:
+        where = f"line {line}, {key}" if line else key
+        lines.append(f"  {where}: {text}")
+    return InputError("\n".join(lines))
+
+
+def _read_yaml(path: Path):
+    if not path.is_file():
+        raise InputError(f"{path}: no such study file")
+    text = path.read_text(encoding="utf-8")
+    try:
+        data = yaml.safe_load(text)
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise InputError(f"{path}: YAML syntax error{where}: {problem}") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: a study file must be a mapping of keys (name, dataset, "
+                         f"split, pipelines, ...), got {type(data).__name__}")
+    return data, root
+
+
+def load_study_config(path: str | os.PathLike) -> StudyConfig:
+    """Parse a study YAML against the schema (no registry or data checks).
+
+    Raises
+    ------
+    InputError
+        Missing file, YAML syntax error, or schema violations (all in one block).
+    """
+    path = Path(path)
+    data, root = _read_yaml(path)
+    try:
+        return StudyConfig.model_validate(data)
+    except ValidationError as exc:
+        problems = []
+        for err in exc.errors():
+            loc = tuple(err["loc"])
+            problems.append((_line_of(root, loc), format_key(loc), _describe(err)))
+        raise _problem_block(path, problems) from None
+
+
+def _check_component(kind: str, spec, key: str, problems: list, lines: dict) -> None:
+    try:
+        cls = registry.component_class(kind, spec.name)
+    except InputError as exc:
+        problems.append((lines.get(key), key, str(exc)))
+        return
+    for text in registry.check_params(cls, spec.params, f"{kind} {spec.name!r}"):
+        problems.append((lines.get(key), f"{key}.{spec.name}", text))
+
+
+def check_components(cfg: StudyConfig, *, lines: dict | None = None) -> list:
+    """Problems with the component names and parameters of ``cfg`` against the registries.
+
+    Returns a list of ``(line or None, key path, message)``.
+    """
+    lines = lines or {}
+    problems: list = []
+    for i, p in enumerate(cfg.pipelines):
+        base = f"pipelines[{i}]"
+        if p.cnn is not None:
+            key = f"{base}.cnn.architecture"
+            try:
+                names = registry.cnn_architectures()
+                cls = registry.cnn_class()
+            except InputError as exc:
+                problems.append((lines.get(key), key, str(exc)))
+                continue
+            if p.cnn.architecture not in names:
+                hint = nearest_name(p.cnn.architecture, names)
+                did = f"; did you mean {hint!r}?" if hint else ""
+                problems.append((lines.get(key), key, f"unknown architecture "
+                                 f"{p.cnn.architecture!r}{did} (valid: "
+                                 f"{', '.join(map(repr, names))})"))
+            for text in registry.check_params(cls, p.cnn.params, "the CNN"):
+                problems.append((lines.get(f"{base}.cnn"), f"{base}.cnn", text))
+            continue
+        for j, stage in enumerate(p.features or []):
+            _check_component("feature", stage, f"{base}.features[{j}]", problems, lines)
+        _check_component("estimator", p.estimator, f"{base}.estimator", problems, lines)
+        if p.smoother is not None:
+            _check_component("smoother", p.smoother, f"{base}.smoother", problems, lines)
+    return problems
+
+
+def _key_lines(root, cfg: StudyConfig) -> dict[str, int]:
+    lines = {}
+    for i, p in enumerate(cfg.pipelines):
+        for key in ("estimator", "smoother", "cnn", "features"):
+            loc = ("pipelines", i, key)
+            lines[format_key(loc)] = _line_of(root, loc)
+        for j in range(len(p.features or [])):
+            loc = ("pipelines", i, "features", j)
+            lines[format_key(loc)] = _line_of(root, loc)
+        lines[format_key(("pipelines", i, "cnn", "architecture"))] = _line_of(
+            root, ("pipelines", i, "cnn", "architecture"))
+    lines["dataset.path"] = _line_of(root, ("dataset", "path"))
+    return lines
+
+
+def validate_study_file(path: str | os.PathLike, *, check_data: bool = True) -> StudyConfig:
+    """Check a study YAML completely: syntax, schema, component names and parameters, data.
+
+    Parameters
+    ----------
+    path : str or Path
+        The study YAML.
+    check_data : bool
+        Also require that ``dataset.path`` (when given) exists.
+
+    Returns
+    -------
+    StudyConfig
+
+    Raises
+    ------
+    InputError
+        One block listing every problem (file, line, key path, value, choices, nearest).
+    """
+    path = Path(path)
+    cfg = load_study_config(path)
+    _, root = _read_yaml(path)
+    lines = _key_lines(root, cfg)
+    problems = check_components(cfg, lines=lines)
+    if check_data and cfg.dataset.path is not None and not Path(cfg.dataset.path).is_file():
+        problems.append((lines.get("dataset.path"), "dataset.path",
+                         f"no such dataset file {cfg.dataset.path!r} (relative to "
+                         f"{Path.cwd()})"))
+    if problems:
+        raise _problem_block(path, problems)
+    return cfg
+
+
+def config_from_dict(data: dict[str, Any], *, source: str = "<dict>") -> StudyConfig:
+    """Validate an in-memory configuration (schema and components) like a file."""
+    try:
+        cfg = StudyConfig.model_validate(data)
+    except ValidationError as exc:
+        problems = [(None, format_key(tuple(e["loc"])), _describe(e)) for e in exc.errors()]
+        raise _problem_block(source, problems) from None
+    problems = check_components(cfg)
+    if problems:
+        raise _problem_block(source, problems)
+    return cfg
