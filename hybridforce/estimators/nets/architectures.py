@@ -1,0 +1,117 @@
+"""The five network variants of Gessert et al. (IJCARS 2018) and the input each one sees.
+
+Every variant takes the same ``X`` of shape ``(n, 2, Z, Y, X)`` (channel 0 the reference,
+channel 1 the deformed volume) and turns it into the tensor its network reads:
+
+============== ======= ========= ============================================================
+name           conv    paths     network input per sample
+============== ======= ========= ============================================================
+siamcnn        3D      2, shared ``(2, Z, Y, X)``: reference and deformed volume
+diffcnn_minus  3D      1         ``(1, Z, Y, X)``: deformed − reference
+diffcnn_plus   3D      1         ``(1, Z, Y, X)``: deformed + reference
+surfcnn_mip    2D      2, shared ``(2, Y, X)``: maximum-intensity projections along Z
+surfcnn_depth  2D      2, shared ``(2, Y, X)``: argmax-depth maps divided by Z
+============== ======= ========= ============================================================
+
+This module is free of torch so that names and inputs can be checked without loading it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hybridforce.features.surfaces import max_intensity_projection, surface_depth_map
+
+__all__ = ["Architecture", "ARCHITECTURES", "prepare_input", "network_input_shape"]
+
+
+@dataclass(frozen=True)
+class Architecture:
+    """What distinguishes one variant: convolution dimensionality, paths and input.
+
+    Attributes
+    ----------
+    name : str
+        Registry name.
+    spatial_dims : {2, 3}
+        2D convolutions on ``(Y, X)`` maps or 3D convolutions on ``(Z, Y, X)`` volumes.
+    siamese : bool
+        Two weight-shared paths (reference, deformed) joined by channel concatenation;
+        otherwise one path on a single combined channel.
+    description : str
+        One line for reports.
+    """
+
+    name: str
+    spatial_dims: int
+    siamese: bool
+    description: str
+
+    @property
+    def in_channels(self) -> int:
+        """Channels of the network input: 2 for Siamese variants, 1 otherwise."""
+        return 2 if self.siamese else 1
+
+
+#: Variant name -> :class:`Architecture`.
+ARCHITECTURES: dict[str, Architecture] = {
+    a.name: a for a in (
+        Architecture("siamcnn", 3, True,
+                     "Siamese 3D ResNet on the reference and the deformed volume"),
+        Architecture("diffcnn_minus", 3, False,
+                     "single-path 3D ResNet on deformed − reference"),
+        Architecture("diffcnn_plus", 3, False,
+                     "single-path 3D ResNet on deformed + reference"),
+        Architecture("surfcnn_mip", 2, True,
+                     "Siamese 2D ResNet on maximum-intensity projections"),
+        Architecture("surfcnn_depth", 2, True,
+                     "Siamese 2D ResNet on argmax-depth maps (normalised by Z)"),
+    )
+}
+
+
+def network_input_shape(architecture: str, volume_shape) -> tuple[int, ...]:
+    """Shape ``(C, *spatial)`` of one network input for pairs of volumes ``(Z, Y, X)``."""
+    arch = ARCHITECTURES[architecture]
+    z, y, x = (int(s) for s in volume_shape)
+    spatial = (z, y, x) if arch.spatial_dims == 3 else (y, x)
+    return (arch.in_channels, *spatial)
+
+
+def prepare_input(architecture: str, pairs: np.ndarray) -> np.ndarray:
+    """Turn pairs of volumes into the network input of ``architecture``.
+
+    Parameters
+    ----------
+    architecture : str
+        A key of :data:`ARCHITECTURES`.
+    pairs : ndarray of shape (k, 2, Z, Y, X)
+        Channel 0 the reference, channel 1 the deformed volume, intensities in [0, 1].
+
+    Returns
+    -------
+    ndarray of shape (k, C, Z, Y, X) or (k, C, Y, X), float32
+        See the module docstring; depth maps are in units of the volume depth Z, so that
+        0 is the first row and 1 the bottom of the volume.
+    """
+    pairs = np.asarray(pairs, dtype=np.float32)
+    reference, deformed = pairs[:, 0], pairs[:, 1]
+    if architecture == "siamcnn":
+        return np.ascontiguousarray(pairs)
+    if architecture == "diffcnn_minus":
+        return (deformed - reference)[:, None]
+    if architecture == "diffcnn_plus":
+        return (deformed + reference)[:, None]
+    if architecture == "surfcnn_mip":
+        project = max_intensity_projection
+        scale = 1.0
+    elif architecture == "surfcnn_depth":
+        project = surface_depth_map
+        scale = 1.0 / pairs.shape[2]
+    else:
+        raise KeyError(architecture)
+    maps = np.stack([np.stack([project(ref), project(dfm)])
+                     for ref, dfm in zip(reference, deformed)])
+    return (maps * np.float32(scale)).astype(np.float32, copy=False)

@@ -1,0 +1,97 @@
+"""Feeding pairs of volumes to a network: input checks and a torch Dataset.
+
+``X`` is a :class:`hybridforce.data.PairArray` (read lazily from the HDF5 file; safe in
+DataLoader worker processes, which reopen the file) or an ndarray ``(n, 2, Z, Y, X)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from hybridforce.errors import InputError
+from hybridforce.estimators.nets.architectures import prepare_input
+
+__all__ = ["check_pairs", "check_forces", "PairDataset", "iter_batches"]
+
+
+def check_pairs(X, *, volume_shape=None, what: str = "X") -> tuple[int, ...]:
+    """Check that ``X`` holds pairs of volumes, optionally of the trained grid.
+
+    Parameters
+    ----------
+    X : PairArray or array-like of shape (n, 2, Z, Y, X)
+    volume_shape : tuple of int, optional
+        The grid ``(Z, Y, X)`` the model was trained on.
+
+    Returns
+    -------
+    tuple of int
+        The shape of ``X``.
+
+    Raises
+    ------
+    InputError
+        ``X`` is not 5-dimensional with 2 channels, is empty, or has another grid.
+    """
+    shape = tuple(int(s) for s in np.shape(X)) if not hasattr(X, "shape") else \
+        tuple(int(s) for s in X.shape)
+    expected = "(n, 2, Z, Y, X)" if volume_shape is None else \
+        f"(n, 2, {', '.join(map(str, volume_shape))})"
+    if len(shape) != 5 or shape[1] != 2 or shape[0] < 1 or min(shape) < 1:
+        raise InputError(f"{what}: expected pairs of volumes of shape {expected} (channel 0 "
+                         f"reference, 1 deformed), got shape {shape}")
+    if volume_shape is not None and shape[2:] != tuple(volume_shape):
+        raise InputError(f"{what}: volumes of shape {shape[2:]}, but the network was trained "
+                         f"on {tuple(volume_shape)}: expected {expected}; resample the data "
+                         "to the trained grid or train on this one")
+    return shape
+
+
+def check_forces(y, n: int, *, what: str = "y") -> np.ndarray:
+    """``y`` as float64 ``(n, 3)`` forces in newtons, finite, or an :class:`InputError`."""
+    y = np.asarray(y, dtype=np.float64)
+    if y.shape != (n, 3):
+        raise InputError(f"{what}: expected forces of shape ({n}, 3) (Fx, Fy, Fz in N), "
+                         f"got shape {y.shape}")
+    if not np.all(np.isfinite(y)):
+        raise InputError(f"{what}: forces must be finite (found NaN or inf)")
+    return y
+
+
+class PairDataset(torch.utils.data.Dataset):
+    """Network inputs (and scaled targets) read one sample at a time from ``X``.
+
+    Parameters
+    ----------
+    X : PairArray or ndarray of shape (n, 2, Z, Y, X)
+    architecture : str
+        Decides the input transform (:func:`~.architectures.prepare_input`).
+    y : ndarray of shape (n, 3), optional
+        Targets, already scaled.
+    """
+
+    def __init__(self, X, architecture: str, y: np.ndarray | None = None):
+        self.X = X
+        self.architecture = architecture
+        self.y = None if y is None else torch.as_tensor(np.asarray(y, dtype=np.float32))
+
+    def __len__(self) -> int:
+        return len(self.X)
+
+    def __getitem__(self, i: int):
+        pair = np.asarray(self.X[int(i)], dtype=np.float32)[None]
+        x = torch.from_numpy(prepare_input(self.architecture, pair)[0])
+        return x if self.y is None else (x, self.y[int(i)])
+
+
+def iter_batches(X, architecture: str, batch_size: int):
+    """Yield network inputs ``(k, C, ...)`` as float32 tensors, in order, batch by batch."""
+    n = len(X)
+    for start in range(0, n, batch_size):
+        stop = min(start + batch_size, n)
+        if isinstance(X, np.ndarray):
+            chunk = X[start:stop]
+        else:
+            chunk = X[np.arange(start, stop)]
+        yield torch.from_numpy(prepare_input(architecture, np.asarray(chunk, np.float32)))

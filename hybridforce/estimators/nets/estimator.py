@@ -1,0 +1,396 @@
+"""``CNNForceEstimator``: the paper's CNNs behind a scikit-learn regressor face.
+
+Training follows Gessert et al. (IJCARS 2018): mean squared error on targets scaled to
+[0, 1] per component (the scaler is part of the model), Adam at a learning rate of 1e-4,
+the learning rate halved when the monitored loss stops improving, early stopping, and the
+best checkpoint kept. The monitored loss is the validation loss when ``X_val, y_val`` are
+given, else the training loss.
+
+On CPU, runs are deterministic: one ``random_state`` gives identical weights. On CUDA,
+training uses mixed precision and cuDNN autotuning (close, not bitwise, reproducibility).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import time
+
+import numpy as np
+import torch
+from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.utils.validation import check_is_fitted
+
+from hybridforce.errors import InputError, look_up_option
+from hybridforce.estimators.nets import runtime
+from hybridforce.estimators.nets.architectures import ARCHITECTURES, network_input_shape
+from hybridforce.estimators.nets.data import (
+    PairDataset,
+    check_forces,
+    check_pairs,
+    iter_batches,
+)
+from hybridforce.estimators.nets.network import ForceResNet, count_parameters
+from hybridforce.progress import progress
+
+__all__ = ["CNNForceEstimator"]
+
+logger = logging.getLogger(__name__)
+
+_STATE_PREFIX = "network."
+
+
+def _train_batch(network, optimizer, grad_scaler, x, y, device, mixed_precision) -> float:
+    """One optimisation step on a batch; returns the batch's MSE (scaled units)."""
+    x = x.to(device, non_blocking=True)
+    y = y.to(device, non_blocking=True)
+    optimizer.zero_grad(set_to_none=True)
+    with runtime.autocast(device, mixed_precision):
+        loss = torch.nn.functional.mse_loss(network(x).float(), y)
+    if grad_scaler is not None:
+        grad_scaler.scale(loss).backward()
+        grad_scaler.step(optimizer)
+        grad_scaler.update()
+    else:
+        loss.backward()
+        optimizer.step()
+    return float(loss.detach())
+
+
+class CNNForceEstimator(RegressorMixin, BaseEstimator):
+    """Force regression with the Siamese / difference / surface CNNs of Gessert et al.
+
+    Parameters
+    ----------
+    architecture : {"siamcnn", "diffcnn_minus", "diffcnn_plus", "surfcnn_mip", \
+"surfcnn_depth"}
+        Network variant; see :data:`hybridforce.estimators.nets.ARCHITECTURES`.
+    width : int
+        Channels of the initial convolution (16: the paper's layout, 1.67 M parameters
+        for SIAMCNN).
+    n_blocks : int
+        Bottleneck residual blocks in all.
+    concat_after : int
+        Residual blocks in each Siamese path before channel concatenation.
+    learning_rate : float
+        Initial Adam learning rate.
+    batch_size : int
+        Training (and prediction) batch size.
+    max_epochs : int
+        Upper bound on training epochs.
+    patience : int
+        Stop after this many epochs without improvement of the monitored loss.
+    lr_patience : int
+        Halve (``lr_factor``) the learning rate after this many epochs without improvement.
+    lr_factor : float
+        Factor applied to the learning rate on a plateau.
+    weight_decay : float
+        Adam L2 penalty.
+    max_train_time_s : float or None
+        Wall-clock budget for training; stops after the batch that exceeds it.
+    device : str
+        ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"`` or ``"cuda:N"``.
+    mixed_precision : bool
+        Use autocast (bfloat16, or float16 with gradient scaling) on CUDA; ignored on CPU.
+    num_workers : int
+        DataLoader worker processes reading training pairs.
+    n_threads : int or None
+        torch CPU threads during ``fit`` and ``predict`` (None: leave torch's setting).
+    random_state : int
+        Seed of weight initialisation and data shuffling.
+
+    Attributes
+    ----------
+    network_ : torch.nn.Module
+        The trained network (best checkpoint), in eval mode.
+    volume_shape_ : tuple of int
+        Grid ``(Z, Y, X)`` the network was trained on; ``predict`` requires it.
+    y_min_, y_scale_ : ndarray of shape (3,)
+        Target scaler: ``y_scaled = (y - y_min_) / y_scale_`` (newtons).
+    history_ : list of dict
+        Per epoch: ``epoch``, ``train_loss``, ``val_loss`` (None without validation data),
+        ``lr``, ``time_s`` (since the start of training).
+    train_time_s_ : float
+        Training wall-clock time until stopping (convergence, ``max_epochs`` or budget).
+    best_epoch_ : int
+        Epoch (1-based) of the kept checkpoint.
+    n_epochs_ : int
+        Epochs run.
+    n_parameters_ : int
+        Trainable parameters.
+    device_ : str
+        Device the network lives on.
+    """
+
+    def __init__(self, architecture: str = "siamcnn", *, width: int = 16, n_blocks: int = 9,
+                 concat_after: int = 5, learning_rate: float = 1e-4, batch_size: int = 16,
+                 max_epochs: int = 30, patience: int = 10, lr_patience: int = 4,
+                 lr_factor: float = 0.5, weight_decay: float = 0.0,
+                 max_train_time_s: float | None = None, device: str = "auto",
+                 mixed_precision: bool = True, num_workers: int = 0,
+                 n_threads: int | None = None, random_state: int = 0):
+        self.architecture = architecture
+        self.width = width
+        self.n_blocks = n_blocks
+        self.concat_after = concat_after
+        self.learning_rate = learning_rate
+        self.batch_size = batch_size
+        self.max_epochs = max_epochs
+        self.patience = patience
+        self.lr_patience = lr_patience
+        self.lr_factor = lr_factor
+        self.weight_decay = weight_decay
+        self.max_train_time_s = max_train_time_s
+        self.device = device
+        self.mixed_precision = mixed_precision
+        self.num_workers = num_workers
+        self.n_threads = n_threads
+        self.random_state = random_state
+
+    # -- parameters -------------------------------------------------------------------------
+    def _validate_params(self) -> None:
+        look_up_option(self.architecture, ARCHITECTURES, what="CNN architecture")
+        positive = {"width": self.width, "n_blocks": self.n_blocks,
+                    "batch_size": self.batch_size, "max_epochs": self.max_epochs,
+                    "patience": self.patience, "lr_patience": self.lr_patience}
+        for name, value in positive.items():
+            if not isinstance(value, (int, np.integer)) or value < 1:
+                raise InputError(f"CNNForceEstimator: {name} must be a positive integer, "
+                                 f"got {value!r}")
+        if not isinstance(self.concat_after, (int, np.integer)) or \
+                not 0 <= self.concat_after <= self.n_blocks:
+            raise InputError(f"CNNForceEstimator: concat_after must be an integer in "
+                             f"[0, n_blocks={self.n_blocks}], got {self.concat_after!r}")
+        if not self.learning_rate > 0:
+            raise InputError(f"CNNForceEstimator: learning_rate must be > 0, got "
+                             f"{self.learning_rate!r}")
+        if not 0 < self.lr_factor < 1:
+            raise InputError(f"CNNForceEstimator: lr_factor must lie in (0, 1), got "
+                             f"{self.lr_factor!r}")
+        if self.weight_decay < 0:
+            raise InputError(f"CNNForceEstimator: weight_decay must be >= 0, got "
+                             f"{self.weight_decay!r}")
+        if self.max_train_time_s is not None and not self.max_train_time_s > 0:
+            raise InputError(f"CNNForceEstimator: max_train_time_s must be > 0 or None, "
+                             f"got {self.max_train_time_s!r}")
+        if self.num_workers < 0:
+            raise InputError(f"CNNForceEstimator: num_workers must be >= 0, got "
+                             f"{self.num_workers!r}")
+        if self.n_threads is not None and self.n_threads < 1:
+            raise InputError(f"CNNForceEstimator: n_threads must be >= 1 or None, got "
+                             f"{self.n_threads!r}")
+
+    # -- construction -----------------------------------------------------------------------
+    def _build(self, volume_shape, device: torch.device | None = None) -> torch.nn.Module:
+        """Create ``network_`` for volumes of ``volume_shape`` with an identity scaler."""
+        arch = ARCHITECTURES[self.architecture]
+        device = runtime.resolve_device(self.device) if device is None else device
+        network = ForceResNet(spatial_dims=arch.spatial_dims, siamese=arch.siamese,
+                              width=int(self.width), n_blocks=int(self.n_blocks),
+                              concat_after=int(self.concat_after))
+        self.network_ = network.to(device)
+        self.device_ = str(device)
+        self.volume_shape_ = tuple(int(s) for s in volume_shape)
+        self.input_shape_ = network_input_shape(self.architecture, self.volume_shape_)
+        self.n_parameters_ = count_parameters(network)
+        self.y_min_ = np.zeros(3)
+        self.y_scale_ = np.ones(3)
+        return network
+
+    # -- fit --------------------------------------------------------------------------------
+    def fit(self, X, y, X_val=None, y_val=None) -> CNNForceEstimator:
+        """Train on pairs ``X`` with forces ``y``; monitor ``X_val, y_val`` when given.
+
+        Parameters
+        ----------
+        X : PairArray or ndarray of shape (n, 2, Z, Y, X)
+            Reference (channel 0) and deformed (channel 1) volumes.
+        y : ndarray of shape (n, 3)
+            Forces (Fx, Fy, Fz) in newtons.
+        X_val : PairArray or ndarray of shape (m, 2, Z, Y, X), optional
+        y_val : ndarray of shape (m, 3), optional
+
+        Returns
+        -------
+        self
+        """
+        self._validate_params()
+        shape = check_pairs(X)
+        y = check_forces(y, shape[0])
+        if (X_val is None) != (y_val is None):
+            raise InputError("fit: give both X_val and y_val, or neither")
+        if X_val is not None:
+            val_shape = check_pairs(X_val, volume_shape=shape[2:], what="X_val")
+            y_val = check_forces(y_val, val_shape[0], what="y_val")
+        device = runtime.resolve_device(self.device)
+        if device.type == "cpu":
+            runtime.tune_cpu_allocator()
+        with runtime.num_threads(self.n_threads), runtime.deterministic(device):
+            generator = runtime.seed_everything(self.random_state)
+            self._build(shape[2:], device)
+            y_min = y.min(axis=0)
+            y_range = y.max(axis=0) - y_min
+            self.y_min_ = y_min
+            self.y_scale_ = np.where(y_range > 0, y_range, 1.0)
+            self._train(X, self._scale(y), X_val,
+                        None if y_val is None else self._scale(y_val), generator, device)
+        return self
+
+    def _scale(self, y: np.ndarray) -> np.ndarray:
+        return ((y - self.y_min_) / self.y_scale_).astype(np.float32)
+
+    def _train(self, X, y_scaled, X_val, y_val_scaled, generator, device) -> None:
+        network = self.network_
+        n = len(X)
+        batch_size = min(int(self.batch_size), n)
+        # A last batch of one sample breaks batch norm where space has shrunk to one voxel.
+        drop_last = n > batch_size and n % batch_size == 1
+        loader = torch.utils.data.DataLoader(
+            PairDataset(X, self.architecture, y_scaled), batch_size=batch_size, shuffle=True,
+            drop_last=drop_last, generator=generator, num_workers=int(self.num_workers),
+            pin_memory=device.type == "cuda", persistent_workers=self.num_workers > 0)
+        optimizer = torch.optim.Adam(network.parameters(), lr=float(self.learning_rate),
+                                     weight_decay=float(self.weight_decay))
+        scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            optimizer, mode="min", factor=float(self.lr_factor), patience=int(self.lr_patience))
+        grad_scaler = runtime.make_grad_scaler(device, self.mixed_precision)
+        history = []
+        best_loss, best_state, best_epoch, stale = np.inf, None, 0, 0
+        start = time.perf_counter()
+        out_of_time = False
+        epochs = progress(range(1, int(self.max_epochs) + 1), total=int(self.max_epochs),
+                          desc=f"training {self.architecture}")
+        for epoch in epochs:
+            network.train()
+            total, count = 0.0, 0
+            for xb, yb in loader:
+                total += _train_batch(network, optimizer, grad_scaler, xb, yb, device,
+                                      self.mixed_precision) * len(xb)
+                count += len(xb)
+                if self.max_train_time_s is not None and \
+                        time.perf_counter() - start > self.max_train_time_s:
+                    out_of_time = True
+                    break
+            train_loss = total / max(count, 1)
+            val_loss = None
+            if X_val is not None:
+                val_loss = float(np.mean((self._predict_scaled(X_val, device)
+                                          - y_val_scaled) ** 2))
+            monitored = train_loss if val_loss is None else val_loss
+            scheduler.step(monitored)
+            history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
+                            "lr": optimizer.param_groups[0]["lr"],
+                            "time_s": time.perf_counter() - start})
+            logger.debug("%s epoch %d: train %.4g, val %s", self.architecture, epoch,
+                         train_loss, "-" if val_loss is None else f"{val_loss:.4g}")
+            if monitored < best_loss:
+                best_loss, best_epoch, stale = monitored, epoch, 0
+                best_state = copy.deepcopy(network.state_dict())
+            else:
+                stale += 1
+            if stale >= self.patience:
+                logger.info("%s: early stop after epoch %d (best %d)", self.architecture,
+                            epoch, best_epoch)
+                break
+            if out_of_time:
+                logger.info("%s: training budget of %.0f s spent after epoch %d",
+                            self.architecture, self.max_train_time_s, epoch)
+                break
+        self.train_time_s_ = time.perf_counter() - start
+        if best_state is not None:
+            network.load_state_dict(best_state)
+        network.eval()
+        self.history_ = history
+        self.n_epochs_ = len(history)
+        self.best_epoch_ = best_epoch
+        self.best_loss_ = float(best_loss)
+        logger.info("%s: %d epochs in %.1f s, best loss %.4g (epoch %d)", self.architecture,
+                    self.n_epochs_, self.train_time_s_, best_loss, best_epoch)
+
+    # -- predict ----------------------------------------------------------------------------
+    def _predict_scaled(self, X, device, batch_size: int | None = None) -> np.ndarray:
+        network = self.network_
+        network.eval()
+        channels_last = device.type == "cpu"
+        fmt = runtime.memory_format(ARCHITECTURES[self.architecture].spatial_dims)
+        if channels_last:
+            network.to(memory_format=fmt)
+        out = []
+        try:
+            with torch.inference_mode(), runtime.autocast(device, self.mixed_precision):
+                for xb in iter_batches(X, self.architecture, batch_size or int(self.batch_size)):
+                    xb = xb.to(device, non_blocking=True)
+                    if channels_last:
+                        xb = xb.contiguous(memory_format=fmt)
+                    out.append(network(xb).float().cpu().numpy())
+        finally:
+            if channels_last:
+                network.to(memory_format=torch.contiguous_format)
+        return np.concatenate(out).astype(np.float64)
+
+    def predict(self, X, *, batch_size: int | None = None) -> np.ndarray:
+        """Forces for pairs ``X`` (batched, no gradients, eval mode).
+
+        Parameters
+        ----------
+        X : PairArray or ndarray of shape (n, 2, Z, Y, X)
+            Volumes on the trained grid ``volume_shape_``.
+        batch_size : int, optional
+            Pairs per forward pass (default: ``self.batch_size``).
+
+        Returns
+        -------
+        ndarray of shape (n, 3)
+            (Fx, Fy, Fz) in newtons.
+        """
+        check_is_fitted(self, "network_")
+        check_pairs(X, volume_shape=self.volume_shape_)
+        device = torch.device(self.device_)
+        if device.type == "cpu":
+            runtime.tune_cpu_allocator()
+        with runtime.num_threads(self.n_threads):
+            scaled = self._predict_scaled(X, device, batch_size)
+        return scaled * self.y_scale_ + self.y_min_
+
+    # -- persistence (hybridforce.estimators.persistence) -----------------------------------
+    def _get_state(self) -> tuple[dict, dict[str, np.ndarray]]:
+        """JSON-safe configuration and the arrays (weights, scaler) of a fitted model."""
+        check_is_fitted(self, "network_")
+        config = {
+            "params": self.get_params(),
+            "volume_shape": list(self.volume_shape_),
+            "history": self.history_,
+            "train_time_s": self.train_time_s_,
+            "n_epochs": self.n_epochs_,
+            "best_epoch": self.best_epoch_,
+            "best_loss": self.best_loss_,
+            "n_parameters": self.n_parameters_,
+        }
+        arrays = {"y_min": np.asarray(self.y_min_, np.float64),
+                  "y_scale": np.asarray(self.y_scale_, np.float64)}
+        for key, tensor in self.network_.state_dict().items():
+            arrays[_STATE_PREFIX + key] = tensor.detach().cpu().contiguous().numpy().copy()
+        return config, arrays
+
+    @classmethod
+    def _from_state(cls, config: dict, arrays: dict[str, np.ndarray]) -> CNNForceEstimator:
+        """Rebuild a fitted estimator from :meth:`_get_state` output."""
+        try:
+            est = cls(**config["params"])
+            est._validate_params()
+            est._build(config["volume_shape"])
+            state = {key[len(_STATE_PREFIX):]: torch.from_numpy(np.asarray(value))
+                     for key, value in arrays.items() if key.startswith(_STATE_PREFIX)}
+            est.network_.load_state_dict(state, strict=True)
+            est.y_min_ = np.asarray(arrays["y_min"], np.float64)
+            est.y_scale_ = np.asarray(arrays["y_scale"], np.float64)
+        except (KeyError, TypeError, RuntimeError) as exc:
+            raise InputError(f"CNN model state is incomplete or does not match its "
+                             f"configuration: {exc}") from None
+        est.network_.eval()
+        est.history_ = list(config.get("history", []))
+        est.train_time_s_ = float(config.get("train_time_s", float("nan")))
+        est.n_epochs_ = int(config.get("n_epochs", len(est.history_)))
+        est.best_epoch_ = int(config.get("best_epoch", 0))
+        est.best_loss_ = float(config.get("best_loss", float("nan")))
+        return est
