@@ -201,6 +201,10 @@ class ForcePipeline:
             self._set_feature_names(widths)
         else:
             self.feature_names_ = [f"x{j}" for j in range(F.shape[1])]
+        params = self.estimator.get_params(deep=False) if hasattr(self.estimator,
+                                                                  "get_params") else {}
+        if "feature_names" in params and params["feature_names"] is None:
+            self.estimator.set_params(feature_names=list(self.feature_names_))
         self._fit_estimator(F, np.asarray(y, dtype=np.float64), F_val, y_val)
         return self
 

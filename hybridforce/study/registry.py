@@ -123,4 +123,15 @@ def build_component(kind: str, name: str, params: dict[str, Any] | None = None, 
     cls = component_class(kind, name)
     kwargs = {k: v for k, v in defaults.items() if accepts(cls, k)}
     kwargs.update(params or {})
-    return cls(**kwargs)
+    return cls(**_restore_tuples(cls, kwargs))
+
+
+def _restore_tuples(cls, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """YAML and JSON have no tuples: give back a tuple where the default is one."""
+    sig = inspect.signature(cls.__init__).parameters
+    out = {}
+    for key, value in kwargs.items():
+        default = sig[key].default if key in sig else None
+        out[key] = tuple(value) if isinstance(value, list) and isinstance(default, tuple) \
+            else value
+    return out

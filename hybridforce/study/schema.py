@@ -17,7 +17,7 @@ A minimal study::
         features: [flow]
         estimator: {ridge: {alpha: 1.0}}
       - name: siamcnn
-        cnn: {architecture: siamcnn, width: 4, epochs: 2}
+        cnn: {architecture: siamcnn, width: 4, max_epochs: 2}
 """
 
 from __future__ import annotations

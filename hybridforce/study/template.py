@@ -45,7 +45,7 @@ pipelines:
     # smoother: kalman              # streaming data sets: filter each sequence in time order
   # An end-to-end CNN (other keys are CNNForceEstimator parameters):
   - name: siamcnn
-    cnn: {architecture: siamcnn, width: 6, epochs: 5}
+    cnn: {architecture: siamcnn, width: 6, max_epochs: 5}
 
 metrics:
   table: [mae_mN, mae_std_mN, acc, rmae, r2]

@@ -105,7 +105,8 @@ def _describe(error: dict) -> str:
         return f"unknown value {value!r}{did} (valid: {', '.join(map(repr, choices))})"
     if kind == "missing":
         return "required key is missing"
-    if isinstance(value, (dict, list)) and len(repr(value)) > 60:
+    if (isinstance(value, (dict, list)) and len(repr(value)) > 60) or \
+            str(value) in message or repr(value) in message:
         return message
     return f"{message} (got {value!r})"
 
@@ -113,7 +114,7 @@ def _describe(error: dict) -> str:
 def _problem_block(path, problems: list[tuple[int | None, str, str]]) -> InputError:
     head = f"{path}: {len(problems)} problem{'s' if len(problems) != 1 else ''}"
     lines = [head]
-    for line, key, text in problems:
+    for line, key, text in sorted(problems, key=lambda p: (p[0] is None, p[0] or 0)):
         where = f"line {line}, {key}" if line else key
         lines.append(f"  {where}: {text}")
     return InputError("\n".join(lines))
