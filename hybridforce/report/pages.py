@@ -1,0 +1,636 @@
+"""The pages of the study report: one function per page, each a function of the study folder.
+
+Every page function takes a :class:`~hybridforce.report.study_folder.StudyResults` and returns
+a list of :class:`matplotlib.figure.Figure` (A4 landscape) — empty when the study lacks the
+data the page shows, so that no page is drawn empty. Forces are drawn in mN.
+"""
+
+from __future__ import annotations
+
+import math
+import textwrap
+from collections.abc import Callable
+from functools import partial
+
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
+
+from hybridforce.features.surfaces import surface_depth_map
+from hybridforce.report.study_folder import SPLIT_CODES, PipelineRun, StudyResults
+from hybridforce.report.tables import (
+    PAPER_LABEL,
+    PAPER_LATENCY,
+    Table,
+    errors_table,
+    format_number,
+    paper_table,
+    ranked_pipelines,
+    results_table,
+    runs_table,
+)
+
+__all__ = [
+    "PAGES", "title_page", "results_page", "runs_page", "mae_distribution_page",
+    "best_pipelines_page", "error_breakdown_page", "interpretability_pages",
+    "example_pair_page", "streaming_pages",
+]
+
+PAGE_SIZE = (11.69, 8.27)  # A4 landscape, inches
+COMPONENTS = ("Fx", "Fy", "Fz")
+COMPONENT_COLORS = ("tab:orange", "tab:green", "tab:purple")
+TRAIN_COLOR, TEST_COLOR = "tab:red", "tab:blue"
+BEST_CELL_COLOR = "#d9f2d9"
+#: How many of the best pipelines get the prediction and residual plots.
+N_BEST = 2
+#: Features shown per interpretability panel (the most influential ones).
+MAX_FEATURES = 20
+#: Sequences drawn per streaming pipeline.
+MAX_SEQUENCES = 3
+
+
+# --- shared drawing helpers -------------------------------------------------------------------
+def _page(study: StudyResults, title: str) -> Figure:
+    fig = Figure(figsize=PAGE_SIZE)
+    fig.text(0.03, 0.965, title, fontsize=16, fontweight="bold", va="top")
+    fig.text(0.97, 0.965, f"hybridforce study: {study.name}", fontsize=9, color="0.4",
+             ha="right", va="top")
+    return fig
+
+
+def _short(text: str, width: int) -> str:
+    text = str(text)
+    return text if len(text) <= width else text[: width - 1] + "…"
+
+
+def _text_width_em(text: str, bold: bool) -> float:
+    """Rough width of ``text`` in ems (DejaVu Sans digits are 0.64 em wide)."""
+    return max(len(line) for line in text.split("\n")) * (0.70 if bold else 0.64)
+
+
+def _draw_table(fig: Figure, table: Table, *, left: float, top: float, width: float,
+                max_height: float, fontsize: float = 9.0) -> float:
+    """Draw ``table`` below ``top`` (figure fraction): bold header, best cells bold on green.
+
+    The font shrinks until the table fits ``width`` and ``max_height``; returns the bottom of
+    the table in figure fraction.
+    """
+    if not table.rows:
+        return top
+    header = ["\n".join(textwrap.wrap(h, 14)) or h for h in table.header]
+    header_lines = max(h.count("\n") + 1 for h in header)
+    ems = np.array([
+        max(_text_width_em(header[c], True),
+            *(_text_width_em(row[c], (r, c) in table.best) for r, row in enumerate(table.rows)))
+        + 1.2 for c in range(len(header))])
+    width_pt = width * PAGE_SIZE[0] * 72
+    fontsize = min(fontsize, width_pt / ems.sum())
+    height_pt = max_height * PAGE_SIZE[1] * 72
+    lines = 1.9 * len(table.rows) + 1.25 * header_lines + 0.8
+    fontsize = min(fontsize, height_pt / lines)
+    row_height = 1.9 * fontsize / 72 / PAGE_SIZE[1]
+    header_height = (1.25 * header_lines + 0.8) * fontsize / 72 / PAGE_SIZE[1]
+    total = row_height * len(table.rows) + header_height
+    ax = fig.add_axes((left, top - total, width, total))
+    ax.axis("off")
+    drawn = ax.table(cellText=table.rows, colLabels=header, colWidths=list(ems / ems.sum()),
+                     bbox=(0, 0, 1, 1), cellLoc="center")
+    drawn.auto_set_font_size(False)
+    drawn.set_fontsize(fontsize)
+    for (row, column), cell in drawn.get_celld().items():
+        cell.set_edgecolor("0.75")
+        if row == 0:
+            cell.set_text_props(fontweight="bold")
+            cell.set_facecolor("0.92")
+            cell.set_height(header_height / total)
+        else:
+            cell.set_height(row_height / total)
+            if (row - 1, column) in table.best:
+                cell.set_text_props(fontweight="bold")
+                cell.set_facecolor(BEST_CELL_COLOR)
+        if column == 0 and row > 0:
+            cell.set_text_props(ha="left")
+            cell.PAD = 0.3 / ems[0]
+    return top - total
+
+
+def _key_value_block(fig: Figure, x: float, y: float, heading: str, items, *,
+                     width: int = 60) -> float:
+    """Write ``heading`` and ``key: value`` lines from ``(x, y)`` down; return the next y."""
+    fig.text(x, y, heading, fontsize=12, fontweight="bold", va="top")
+    y -= 0.035
+    for key, value in items:
+        lines = textwrap.wrap(f"{key}: {value}", width=width, subsequent_indent="    ") or [""]
+        for line in lines:
+            fig.text(x, y, line, fontsize=9, va="top", family="monospace")
+            y -= 0.024
+    return y - 0.02
+
+
+def _vector(values, digits: int = 2) -> str:
+    if values is None:
+        return "–"
+    return "(" + ", ".join(format_number(v, digits) for v in values) + ")"
+
+
+def _mN(forces_N) -> np.ndarray:
+    return np.asarray(forces_N, dtype=float) * 1e3
+
+
+def _r2(y_true, y_pred) -> float:
+    ss_tot = float(((y_true - y_true.mean()) ** 2).sum())
+    return 1.0 - float(((y_true - y_pred) ** 2).sum()) / ss_tot if ss_tot > 0 else math.nan
+
+
+def _evaluation_split(run: PipelineRun) -> tuple[str, tuple[np.ndarray, np.ndarray]] | None:
+    for split in ("test", "val", "train"):
+        data = run.split_predictions(split)
+        if data is not None:
+            return split, data
+    return None
+
+
+# --- 1. title ---------------------------------------------------------------------------------
+def title_page(study: StudyResults) -> list[Figure]:
+    """Study, data set, split and environment summary."""
+    info, data, split = study.section("study"), study.section("dataset"), study.section("split")
+    fig = Figure(figsize=PAGE_SIZE)
+    fig.text(0.05, 0.93, study.name, fontsize=24, fontweight="bold", va="top")
+    description = info.get("description") or ""
+    y = 0.86
+    for line in textwrap.wrap(str(description), width=110)[:4]:
+        fig.text(0.05, y, line, fontsize=11, va="top")
+        y -= 0.03
+    fig.text(0.05, y - 0.005, "Force estimation from OCT volumes — hybridforce study report",
+             fontsize=10, color="0.4", va="top")
+    top = y - 0.06
+    dataset_items = [
+        ("source", data.get("source", "–")),
+        ("path", data.get("path", "–")),
+        ("samples / references / subjects",
+         f"{data.get('n_samples', '–')} / {data.get('n_references', '–')} / "
+         f"{data.get('n_subjects', '–')}"),
+        ("shape (Z, Y, X)", _vector(data.get("shape"), 0)),
+        ("spacing (dz, dy, dx) mm", _vector(data.get("spacing_mm"), 4)),
+        ("force mean (Fx, Fy, Fz) mN", _vector(data.get("force_mean_mN"))),
+        ("force std mN", _vector(data.get("force_std_mN"))),
+        ("force min mN", _vector(data.get("force_min_mN"))),
+        ("force max mN", _vector(data.get("force_max_mN"))),
+        ("sequences", "yes" if data.get("has_sequences") else "no"),
+    ]
+    y_left = _key_value_block(fig, 0.05, top, "Data set", dataset_items)
+    ratios = split.get("ratios")
+    split_items = [
+        ("kind", split.get("kind", "–")),
+        ("ratios", " / ".join(str(r) for r in ratios) if ratios else "–"),
+        ("seed", split.get("seed", "–")),
+        ("train / val / test samples",
+         f"{split.get('n_train', '–')} / {split.get('n_val', '–')} / {split.get('n_test', '–')}"),
+    ]
+    if split.get("test_subjects"):
+        split_items.append(("test subjects", ", ".join(map(str, split["test_subjects"]))))
+    _key_value_block(fig, 0.05, y_left, "Split", split_items)
+
+    study_items = [
+        ("config", info.get("config_file", "–")),
+        ("started", info.get("started", "–")),
+        ("finished", info.get("finished") or "not finished"),
+        ("pipelines", f"{len(study.groups())} ({len(study.runs)} runs, "
+                      f"{len(study.runs) - len(study.done_runs)} failed)"),
+    ]
+    y_right = _key_value_block(fig, 0.53, top, "Study", study_items, width=62)
+    environment = study.section("environment")
+    env_items = []
+    for key, value in environment.items():
+        if isinstance(value, dict):
+            value = ", ".join(f"{k} {v}" for k, v in value.items())
+        env_items.append((key, _short(value, 150)))
+    _key_value_block(fig, 0.53, y_right, "Environment", env_items[:14], width=62)
+    return [fig]
+
+
+# --- 2. results table -------------------------------------------------------------------------
+def results_page(study: StudyResults) -> list[Figure]:
+    """Per-pipeline metrics table with the best of each column marked, and the paper's."""
+    table = results_table(study)
+    if not table.rows:
+        return []
+    fig = _page(study, "Results")
+    bottom = _draw_table(fig, table, left=0.03, top=0.9, width=0.94, max_height=0.5)
+    repeated = any(row[2] != "1" for row in table.rows)
+    notes = [
+        "Best value of each column in bold on green. Test MAE: mean ± std of the per-sample "
+        "MAE over the test set (mean over Fx, Fy, Fz of |F − F̂|).",
+        "aCC: mean Pearson r over the components; rMAE: MAE / std of the target; R²: mean over "
+        "components. Latency: per estimate.",
+    ]
+    if repeated:
+        notes.append("Pipelines with several runs: every value is mean ± std over the runs "
+                     "(the per-run values follow on the next page).")
+    y = bottom - 0.02
+    for note in notes:
+        fig.text(0.03, y, note, fontsize=8, color="0.3", va="top")
+        y -= 0.025
+    y -= 0.015
+    fig.text(0.03, y, f"Reference: {PAPER_LABEL}", fontsize=11, fontweight="bold", va="top")
+    _draw_table(fig, paper_table(), left=0.03, top=y - 0.035, width=0.55,
+                max_height=y - 0.07, fontsize=8)
+    fig.text(0.62, y - 0.04, "Inference in the paper: "
+             f"{PAPER_LATENCY[0]} ± {PAPER_LATENCY[1]} ms per estimate\n"
+             "(GTX 1080 Ti). Measured on the paper's data,\n"
+             "not on this study's: compare with care.", fontsize=8.5, va="top", color="0.3")
+    return [fig]
+
+
+def runs_page(study: StudyResults) -> list[Figure]:
+    """Every run of the pipelines that were repeated with different seeds."""
+    if all(len(runs) == 1 for runs in study.groups().values()):
+        return []
+    table = runs_table(study)
+    if not table.rows:
+        return []
+    fig = _page(study, "Results per run")
+    _draw_table(fig, table, left=0.03, top=0.9, width=0.94, max_height=0.85)
+    return [fig]
+
+
+# --- 3. per-sample MAE and training time ------------------------------------------------------
+def mae_distribution_page(study: StudyResults) -> list[Figure]:
+    """Boxplots of per-sample MAE (train red, test blue) and training-time bars."""
+    names, train, test, times = [], [], [], []
+    for name, runs in ranked_pipelines(study):
+        samples = {"train": [], "test": []}
+        for run in runs:
+            for split in samples:
+                data = run.split_predictions(split)
+                if data is not None:
+                    samples[split].append(np.abs(data[0] - data[1]).mean(axis=1) * 1e3)
+        if not samples["train"] and not samples["test"]:
+            continue
+        names.append(name)
+        train.append(np.concatenate(samples["train"]) if samples["train"] else np.array([]))
+        test.append(np.concatenate(samples["test"]) if samples["test"] else np.array([]))
+        time = [run.entry.get("train_time_s") for run in runs]
+        time = [t for t in time if t is not None]
+        times.append((np.mean(time), np.std(time)) if time else (np.nan, 0.0))
+    if not names:
+        return []
+    fig = _page(study, "Per-sample MAE and training time")
+    ax_box, ax_time = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": (3, 1.4)})
+    fig.subplots_adjust(left=0.08, right=0.97, top=0.88, bottom=0.2, hspace=0.08)
+    positions = np.arange(len(names), dtype=float)
+    for values, offset, color, label in ((train, -0.18, TRAIN_COLOR, "train"),
+                                         (test, 0.18, TEST_COLOR, "test")):
+        keep = [i for i, v in enumerate(values) if v.size]
+        if not keep:
+            continue
+        box = ax_box.boxplot([values[i] for i in keep], positions=positions[keep] + offset,
+                             widths=0.3, patch_artist=True, showfliers=True,
+                             flierprops={"markersize": 2, "markeredgecolor": color})
+        for patch in box["boxes"]:
+            patch.set(facecolor=color, alpha=0.45, edgecolor=color)
+        for part in ("whiskers", "caps", "medians"):
+            for line in box[part]:
+                line.set_color(color)
+        ax_box.plot([], [], color=color, linewidth=8, alpha=0.45, label=label)
+    ax_box.set_ylabel("per-sample MAE (mN)")
+    ax_box.legend(loc="upper left", frameon=False)
+    ax_box.grid(axis="y", alpha=0.3)
+    mean, spread = np.array(times).T
+    ax_time.bar(positions, mean, yerr=spread if np.any(spread > 0) else None, color="0.5",
+                width=0.5)
+    finite = mean[np.isfinite(mean) & (mean > 0)]
+    if finite.size and finite.max() / finite.min() > 50:
+        ax_time.set_yscale("log")
+        ax_time.set_ylabel("training time (s, log)")
+    else:
+        ax_time.set_ylabel("training time (s)")
+    ax_time.grid(axis="y", alpha=0.3)
+    ax_time.set_xticks(positions)
+    ax_time.set_xticklabels([_short(n, 28) for n in names], rotation=30, ha="right")
+    ax_time.set_xlim(-0.6, len(names) - 0.4)
+    return [fig]
+
+
+# --- 4. best pipelines ------------------------------------------------------------------------
+def best_pipelines_page(study: StudyResults) -> list[Figure]:
+    """Predicted vs true force per component with R², and residual histograms."""
+    chosen = []
+    for name, runs in ranked_pipelines(study):
+        found = _evaluation_split(runs[0])
+        if found is not None:
+            chosen.append((name, *found))
+        if len(chosen) == N_BEST:
+            break
+    if not chosen:
+        return []
+    fig = _page(study, f"Best {len(chosen)} pipeline{'s' if len(chosen) > 1 else ''}: "
+                "estimated vs true force")
+    axes = fig.subplots(len(chosen), 4, squeeze=False)
+    fig.subplots_adjust(left=0.07, right=0.98, top=0.86, bottom=0.08, wspace=0.35,
+                        hspace=0.45)
+    for row, (name, split, (y_true, y_pred)) in enumerate(chosen):
+        true, pred = _mN(y_true), _mN(y_pred)
+        for k, component in enumerate(COMPONENTS):
+            ax = axes[row, k]
+            lo = min(true[:, k].min(), pred[:, k].min())
+            hi = max(true[:, k].max(), pred[:, k].max())
+            pad = 0.05 * (hi - lo or 1.0)
+            ax.plot([lo - pad, hi + pad], [lo - pad, hi + pad], color="0.6", linewidth=1)
+            ax.scatter(true[:, k], pred[:, k], s=6, color=COMPONENT_COLORS[k], alpha=0.7)
+            ax.set_xlim(lo - pad, hi + pad)
+            ax.set_ylim(lo - pad, hi + pad)
+            ax.set_aspect("equal", adjustable="box")
+            ax.set_title(f"{component}: R² = {format_number(_r2(true[:, k], pred[:, k]), 3)}",
+                         fontsize=10)
+            ax.set_xlabel(f"true {component} (mN)")
+            ax.set_ylabel(f"estimated {component} (mN)")
+        ax = axes[row, 3]
+        residual = pred - true
+        bins = np.histogram_bin_edges(residual, bins=int(np.clip(np.sqrt(len(true)), 8, 40)))
+        for k, component in enumerate(COMPONENTS):
+            ax.hist(residual[:, k], bins=bins, histtype="step", color=COMPONENT_COLORS[k],
+                    label=component, linewidth=1.3)
+        ax.set_xlabel("residual F̂ − F (mN)")
+        ax.set_ylabel("samples")
+        ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.legend(fontsize=8, frameon=False)
+        ax.set_title("residuals", fontsize=10)
+        axes[row, 0].annotate(f"{_short(name, 40)} ({split}, n = {len(true)})",
+                              xy=(0, 1.22), xycoords="axes fraction", fontsize=11,
+                              fontweight="bold")
+    return [fig]
+
+
+# --- 5. error breakdown -----------------------------------------------------------------------
+def error_breakdown_page(study: StudyResults) -> list[Figure]:
+    """Per-component MAE, force-magnitude and angle errors on the test set."""
+    table = errors_table(study)
+    if not table.rows:
+        return []
+    fig = _page(study, "Error per component, force magnitude and direction (test set)")
+    ax_comp, ax_mag, ax_angle = (fig.add_axes(box) for box in ((0.07, 0.5, 0.42, 0.36),
+                                                               (0.56, 0.5, 0.18, 0.36),
+                                                               (0.80, 0.5, 0.18, 0.36)))
+    names = [row[0] for row in table.rows]
+    positions = np.arange(len(names))
+
+    def column(index):
+        return np.array([float(row[index]) if row[index] != "–" else np.nan
+                         for row in table.rows])
+
+    width = 0.8 / 3
+    for k, component in enumerate(COMPONENTS):
+        ax_comp.bar(positions + (k - 1) * width, column(1 + k), width=width,
+                    color=COMPONENT_COLORS[k], label=component)
+    ax_comp.set_ylabel("MAE (mN)")
+    ax_comp.legend(frameon=False, ncols=3)
+    ax_mag.bar(positions, column(7), color="0.45", width=0.6)
+    ax_mag.set_ylabel("magnitude error (mN)")
+    ax_angle.bar(positions, column(8), color="0.65", width=0.6)
+    ax_angle.set_ylabel("angle error (°)")
+    for ax in (ax_comp, ax_mag, ax_angle):
+        ax.set_xticks(positions)
+        ax.set_xticklabels([_short(n, 18) for n in names], rotation=35, ha="right",
+                           fontsize=7 if len(names) > 6 else 8)
+        ax.grid(axis="y", alpha=0.3)
+    _draw_table(fig, table, left=0.03, top=0.27, width=0.94, max_height=0.25)
+    fig.text(0.03, 0.285, "Angle error: mean angle between F and F̂ over samples with "
+             "|F| > 5 mN. Best of each column in bold.", fontsize=8, color="0.3")
+    return [fig]
+
+
+# --- 6. interpretability ----------------------------------------------------------------------
+def _top_features(names, scores, largest: bool):
+    order = np.argsort(scores)
+    order = order[::-1] if largest else order
+    return order[:MAX_FEATURES]
+
+
+def _coefficient_panel(ax, names, coef):
+    coef = np.asarray(coef, dtype=float).reshape(3, -1)
+    keep = _top_features(names, np.abs(coef).max(axis=0), largest=True)[::-1]
+    positions = np.arange(len(keep))
+    height = 0.8 / 3
+    for k, component in enumerate(COMPONENTS):
+        ax.barh(positions - (k - 1) * height, coef[k, keep], height=height,
+                color=COMPONENT_COLORS[k], label=component)
+    ax.set_yticks(positions)
+    ax.set_yticklabels([_short(names[i], 30) for i in keep], fontsize=7)
+    ax.axvline(0, color="0.3", linewidth=0.8)
+    ax.set_xlabel("coefficient (N per feature unit)")
+    shown = f"top {len(keep)} of {coef.shape[1]}" if len(keep) < coef.shape[1] else "all"
+    ax.set_title(f"linear coefficients ({shown} features)", fontsize=10)
+    ax.legend(fontsize=7, frameon=False)
+
+
+def _length_scale_panel(ax, names, length_scales):
+    scales = np.atleast_2d(np.asarray(length_scales, dtype=float))
+    if scales.shape[1] != len(names) and scales.shape[0] == len(names):
+        scales = scales.T
+    keep = _top_features(names, scales.min(axis=0), largest=False)[::-1]
+    positions = np.arange(len(keep))
+    height = 0.8 / len(scales)
+    labels = COMPONENTS if len(scales) == 3 else [f"kernel {i}" for i in range(len(scales))]
+    for j, row in enumerate(scales):
+        color = COMPONENT_COLORS[j] if len(scales) == 3 else "0.4"
+        ax.barh(positions - (j - (len(scales) - 1) / 2) * height, row[keep], height=height,
+                color=color, label=labels[j])
+    ax.set_xscale("log")
+    ax.set_yticks(positions)
+    ax.set_yticklabels([_short(names[i], 30) for i in keep], fontsize=7)
+    ax.set_xlabel("GP length-scale (feature units, log; shorter = more relevant)")
+    shown = f"shortest {len(keep)} of {scales.shape[1]}" if len(keep) < scales.shape[1] else "all"
+    ax.set_title(f"GP length-scales ({shown} features)", fontsize=10)
+    if len(scales) > 1:
+        ax.legend(fontsize=7, frameon=False)
+
+
+def _inversion_panel(ax, run: PipelineRun) -> bool:
+    arrays = run.predictions
+    if arrays is None or "y_inversion" not in arrays:
+        return False
+    mask = arrays["split"] == SPLIT_CODES["test"]
+    mask = mask if mask.any() else np.ones(len(mask), bool)
+    true, estimate = _mN(arrays["y_true"][mask]), _mN(arrays["y_inversion"][mask])
+    lo, hi = min(true.min(), estimate.min()), max(true.max(), estimate.max())
+    ax.plot([lo, hi], [lo, hi], color="0.6", linewidth=1)
+    for k, component in enumerate(COMPONENTS):
+        r2 = format_number(_r2(true[:, k], estimate[:, k]), 3)
+        ax.scatter(true[:, k], estimate[:, k], s=6, color=COMPONENT_COLORS[k],
+                   label=f"{component} (R² = {r2})")
+    ax.set_xlabel("true force (mN)")
+    ax.set_ylabel("Boussinesq–Cerruti estimate (mN)")
+    ax.set_title("physics inversion vs true force", fontsize=10)
+    ax.legend(fontsize=7, frameon=False)
+    return True
+
+
+def interpretability_pages(study: StudyResults) -> list[Figure]:
+    """Linear coefficients, GP length-scales and Boussinesq–Cerruti estimates, per pipeline."""
+    figures = []
+    for name, runs in ranked_pipelines(study):
+        run = runs[0]
+        info = run.entry.get("interpretability") or {}
+        names = [str(n) for n in info.get("feature_names") or []]
+        panels: list[Callable] = []
+        if names and info.get("linear_coef") is not None:
+            panels.append(partial(_coefficient_panel, names=names, coef=info["linear_coef"]))
+        if names and info.get("gp_length_scales") is not None:
+            panels.append(partial(_length_scale_panel, names=names,
+                                  length_scales=info["gp_length_scales"]))
+        if run.predictions is not None and "y_inversion" in run.predictions:
+            panels.append(partial(_inversion_panel, run=run))
+        inversion_info = info.get("inversion") or {}
+        if not panels and not inversion_info:
+            continue
+        fig = _page(study, f"Interpretability: {name}")
+        width = 0.97 / max(len(panels), 1)
+        for i, panel in enumerate(panels):
+            # room on the left of each panel for the feature names
+            panel(fig.add_axes((0.03 + i * width + 0.12, 0.2, width - 0.16, 0.64)))
+        if inversion_info:
+            items = [f"{key} = {value:.4g}" if _is_number(value) else f"{key} = {value}"
+                     for key, value in inversion_info.items()]
+            fig.text(0.06, 0.1, "Boussinesq–Cerruti inversion: " + "; ".join(items),
+                     fontsize=9, va="top", wrap=True)
+        figures.append(fig)
+    return figures
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+# --- 7. example pair --------------------------------------------------------------------------
+def example_pair_page(study: StudyResults) -> list[Figure]:
+    """Reference and deformed slices, flow arrows over a slice, surface depth maps."""
+    pair = study.example_pair
+    if pair is None:
+        return []
+    dz, dy, dx = pair.spacing_mm
+    depth_z, size_y, size_x = pair.reference.shape
+    y_mid = size_y // 2
+    extent_xz = (0, size_x * dx, depth_z * dz, 0)
+    fig = _page(study, "Example pair" + (f" ({pair.pipeline})" if pair.pipeline else ""))
+    axes = fig.subplots(2, 3)
+    fig.subplots_adjust(left=0.06, right=0.95, top=0.84, bottom=0.08, wspace=0.35,
+                        hspace=0.35)
+    for ax, volume, label in ((axes[0, 0], pair.reference, "reference"),
+                              (axes[0, 1], pair.deformed, "deformed")):
+        image = ax.imshow(volume[:, y_mid, :], cmap="gray", vmin=0, vmax=1, extent=extent_xz,
+                          aspect="auto")
+        fig.colorbar(image, ax=ax, label="intensity (log, 0–1)")
+        ax.set_title(f"{label}, slice y = {y_mid * dy:.2f} mm", fontsize=10)
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("z, depth (mm)")
+    ax = axes[0, 2]
+    uz, ux = pair.flow[0, :, y_mid, :] * dz, pair.flow[2, :, y_mid, :] * dx
+    magnitude = np.hypot(uz, ux) * 1e3
+    image = ax.imshow(magnitude, cmap="viridis", extent=extent_xz, aspect="auto")
+    fig.colorbar(image, ax=ax, label="|u| in slice (µm)")
+    step = max(1, max(depth_z, size_x) // 16)
+    z_grid, x_grid = np.mgrid[step // 2:depth_z:step, step // 2:size_x:step]
+    peak = float(np.hypot(uz, ux).max()) or 1.0
+    gain = 1.5 * step * min(dz, dx) / peak
+    ax.quiver((x_grid + 0.5) * dx, (z_grid + 0.5) * dz, ux[z_grid, x_grid] * gain,
+              uz[z_grid, x_grid] * gain, angles="xy", scale_units="xy", scale=1,
+              color="white", width=0.004)
+    ax.set_title(f"estimated displacement (arrows × {gain:.2g})", fontsize=10)
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("z, depth (mm)")
+    extent_xy = (0, size_x * dx, size_y * dy, 0)
+    depth_maps = [pair.depth_reference, pair.depth_deformed]
+    for i, volume in enumerate((pair.reference, pair.deformed)):
+        if depth_maps[i] is None:  # an image summary of the stored volumes, for display
+            depth_maps[i] = surface_depth_map(volume)
+    maps = [np.asarray(depth, dtype=float) * dz for depth in depth_maps]
+    change = maps[1] - maps[0]
+    unit = "mm"
+    low, high = min(m.min() for m in maps), max(m.max() for m in maps)
+    for ax, image_data, label in zip(axes[1, :2], maps, ("reference", "deformed"),
+                                     strict=True):
+        image = ax.imshow(image_data, cmap="magma", vmin=low, vmax=high, extent=extent_xy,
+                          aspect="auto")
+        fig.colorbar(image, ax=ax, label="surface depth (mm)")
+        ax.set_title(f"surface depth map, {label}", fontsize=10)
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+    ax = axes[1, 2]
+    bound = float(np.abs(change).max()) or 1.0
+    image = ax.imshow(change, cmap="coolwarm", vmin=-bound, vmax=bound, extent=extent_xy,
+                      aspect="auto")
+    fig.colorbar(image, ax=ax, label=f"deformed − reference ({unit})")
+    ax.set_title("depth change", fontsize=10)
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    caption = f"true force (Fx, Fy, Fz) = {_vector(_mN(pair.force_N))} mN"
+    if pair.force_pred_N is not None:
+        caption += f";   estimated = {_vector(_mN(pair.force_pred_N))} mN"
+    fig.text(0.06, 0.89, caption, fontsize=10)
+    return [fig]
+
+
+# --- 8. streaming -----------------------------------------------------------------------------
+def streaming_pages(study: StudyResults) -> list[Figure]:
+    """Raw, Kalman-smoothed (± 2σ) and true force over time, per sequence."""
+    figures = []
+    for name, runs in ranked_pipelines(study):
+        run = runs[0]
+        arrays = run.predictions
+        if arrays is None or not {"time_s", "sequence", "y_smooth"} <= arrays.keys():
+            continue
+        sequences = np.unique(arrays["sequence"][arrays["split"] == SPLIT_CODES["test"]])
+        if sequences.size == 0:
+            sequences = np.unique(arrays["sequence"])
+        sequences = sequences[:MAX_SEQUENCES]
+        fig = _page(study, f"Streaming: {name}")
+        axes = fig.subplots(len(sequences), 3, squeeze=False, sharex="row")
+        fig.subplots_adjust(left=0.07, right=0.98, top=0.84, bottom=0.08, wspace=0.25,
+                            hspace=0.5)
+        for row, sequence in enumerate(sequences):
+            mask = arrays["sequence"] == sequence
+            order = np.argsort(arrays["time_s"][mask])
+            t = arrays["time_s"][mask][order]
+            true = _mN(arrays["y_true"][mask][order])
+            raw = _mN(arrays["y_pred"][mask][order])
+            smooth = _mN(arrays["y_smooth"][mask][order])
+            std = (_mN(arrays["y_smooth_std"][mask][order]) if "y_smooth_std" in arrays
+                   else None)
+            for k, component in enumerate(COMPONENTS):
+                ax = axes[row, k]
+                if std is not None:
+                    ax.fill_between(t, smooth[:, k] - 2 * std[:, k],
+                                    smooth[:, k] + 2 * std[:, k], color="tab:blue", alpha=0.2,
+                                    linewidth=0, label="smoothed ± 2σ")
+                ax.plot(t, raw[:, k], ".", color="0.55", markersize=3, label="raw estimate")
+                ax.plot(t, smooth[:, k], color="tab:blue", linewidth=1.4, label="smoothed")
+                ax.plot(t, true[:, k], color="black", linewidth=1.0, linestyle="--",
+                        label="true")
+                ax.set_title(f"sequence {sequence}: {component}", fontsize=10)
+                ax.set_ylabel(f"{component} (mN)")
+                ax.set_xlabel("time (s)")
+                ax.grid(alpha=0.3)
+        handles, labels = axes[0, 0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="upper right", ncols=4, frameon=False,
+                   bbox_to_anchor=(0.98, 0.93))
+        raw_mae, smooth_mae = run.metric("test", "mae_mN"), run.metric("test_smoothed",
+                                                                       "mae_mN")
+        fig.text(0.03, 0.905, f"test MAE raw {format_number(raw_mae, 2)} mN, smoothed "
+                 f"{format_number(smooth_mae, 2)} mN", fontsize=10)
+        figures.append(fig)
+    return figures
+
+
+#: The report's pages in order, as ``(file-name slug, page function)``.
+PAGES: tuple[tuple[str, Callable[[StudyResults], list[Figure]]], ...] = (
+    ("title", title_page),
+    ("results", results_page),
+    ("results_per_run", runs_page),
+    ("mae_distribution", mae_distribution_page),
+    ("best_pipelines", best_pipelines_page),
+    ("error_breakdown", error_breakdown_page),
+    ("interpretability", interpretability_pages),
+    ("example_pair", example_pair_page),
+    ("streaming", streaming_pages),
+)

@@ -1,0 +1,220 @@
+"""The report's tables, built from ``results.json`` alone and written as CSV.
+
+A :class:`Table` holds the strings exactly as printed in the PDF (so the CSV beside the PDF
+shows the same numbers) plus the cells that are best in their column. Printed precision:
+forces and errors in mN with 2 decimals, aCC / rMAE / R² with 3, times in s and ms with 2,
+angles in degrees with 1.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hybridforce.report.study_folder import PipelineRun, StudyResults
+
+__all__ = [
+    "PAPER_LABEL", "PAPER_RESULTS", "PAPER_LATENCY", "Table", "format_number",
+    "results_table", "runs_table", "errors_table", "paper_table", "ranked_pipelines",
+]
+
+#: How the founding paper's numbers are labelled wherever they appear.
+PAPER_LABEL = "Gessert et al. 2018, phantom/porcine data — other data"
+#: (model, data, test MAE mN, std of per-sample MAE mN, aCC) from Gessert et al., IJCARS 2018.
+PAPER_RESULTS = (
+    ("SIAMCNN", "phantom", 7.70, 4.3, 0.983),
+    ("DIFFCNN−", "phantom", 11.76, 6.9, 0.973),
+    ("DIFFCNN+", "phantom", 11.59, 6.7, 0.975),
+    ("SURFCNN_MIP", "phantom", 29.42, 22.9, 0.870),
+    ("SURFCNN_DEPTH", "phantom", 24.38, 22.0, 0.877),
+    ("SIAMCNN", "porcine, unseen subject", 11.42, 5.9, 0.977),
+    ("DIFFCNN−", "porcine, unseen subject", 14.21, 8.2, 0.969),
+)
+#: The paper's inference time per estimate (ms, mean ± std, GTX 1080 Ti).
+PAPER_LATENCY = (16.9, 1.3)
+
+_MISSING = "–"
+
+
+@dataclass
+class Table:
+    """A printed table: header, rows of strings, and the best cells ``(row, column)``."""
+
+    header: list[str]
+    rows: list[list[str]]
+    best: set[tuple[int, int]] = field(default_factory=set)
+
+    def to_csv(self, path) -> Path:
+        path = Path(path)
+        with path.open("w", newline="", encoding="utf-8") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(self.header)
+            writer.writerows(self.rows)
+        return path
+
+
+def format_number(value, digits: int) -> str:
+    """``value`` with ``digits`` decimals, or an en dash when it is missing or not finite."""
+    if value is None:
+        return _MISSING
+    value = float(value)
+    return f"{value:.{digits}f}" if math.isfinite(value) else _MISSING
+
+
+def _mean_std(values) -> tuple[float | None, float | None]:
+    """Mean and sample std over repeats of the values that are present."""
+    present = [float(v) for v in values if v is not None and math.isfinite(float(v))]
+    if not present:
+        return None, None
+    std = float(np.std(present, ddof=1)) if len(present) > 1 else None
+    return float(np.mean(present)), std
+
+
+def _plus_minus(mean, std, digits: int) -> str:
+    if mean is None:
+        return _MISSING
+    if std is None:
+        return format_number(mean, digits)
+    return f"{format_number(mean, digits)} ± {format_number(std, digits)}"
+
+
+def ranked_pipelines(study: StudyResults) -> list[tuple[str, list[PipelineRun]]]:
+    """Pipelines with at least one finished run, best (lowest mean test MAE) first."""
+    ranked = []
+    for name, runs in study.groups().items():
+        done = [run for run in runs if run.done]
+        if done:
+            mae, _ = _mean_std(run.metric("test", "mae_mN") for run in done)
+            ranked.append((math.inf if mae is None else mae, name, done))
+    ranked.sort(key=lambda item: item[0])
+    return [(name, runs) for _, name, runs in ranked]
+
+
+# (header, split, metric key, decimals, lower is better) of the results table's numeric columns
+_RESULT_COLUMNS = (
+    ("Test MAE (mN)", "test", "mae_mN", 2, True),
+    ("aCC", "test", "acc", 3, False),
+    ("rMAE", "test", "rmae", 3, True),
+    ("R²", "test", "r2", 3, False),
+    ("Train MAE (mN)", "train", "mae_mN", 2, True),
+    ("Train time (s)", None, "train_time_s", 2, True),
+    ("Latency median / p95 (ms)", None, "latency_ms_median", 2, True),
+)
+
+
+def _run_value(run: PipelineRun, split, key):
+    return run.metric(split, key) if split else run.entry.get(key)
+
+
+def _result_cell(runs: list[PipelineRun], split, key, digits) -> tuple[str, float | None]:
+    """The printed cell and the value it is ranked by."""
+    mean, std = _mean_std(_run_value(run, split, key) for run in runs)
+    if len(runs) == 1 and key == "mae_mN":
+        std = runs[0].metric(split, "mae_std_mN")
+    if key == "latency_ms_median":
+        p95, p95_std = _mean_std(run.entry.get("latency_ms_p95") for run in runs)
+        text = f"{_plus_minus(mean, std, digits)} / {_plus_minus(p95, p95_std, digits)}"
+    else:
+        text = _plus_minus(mean, std, digits)
+    return text, mean
+
+
+def _mark_best(table: Table, ranking: dict[int, list[float | None]], lower: dict[int, bool]):
+    for column, values in ranking.items():
+        finite = [v for v in values if v is not None and math.isfinite(v)]
+        if len(finite) < 2:
+            continue
+        target = min(finite) if lower[column] else max(finite)
+        table.best |= {(row, column) for row, v in enumerate(values) if v == target}
+
+
+def results_table(study: StudyResults) -> Table:
+    """One row per pipeline, best first; repeats aggregated as mean ± std over repeats.
+
+    The test MAE of a single run is printed as mean ± std of its per-sample MAE (the paper's
+    convention); for a pipeline run several times, every column is mean ± std over repeats.
+    Failed pipelines follow with the error in place of the numbers.
+    """
+    header = ["Pipeline", "Kind", "Runs"] + [column[0] for column in _RESULT_COLUMNS]
+    table = Table(header=header, rows=[])
+    first_numeric = 3
+    ranking: dict[int, list[float | None]] = {}
+    lower = {}
+    for name, runs in ranked_pipelines(study):
+        row = [name, str(runs[0].entry.get("kind", "")), str(len(runs))]
+        for offset, (_, split, key, digits, lower_is_better) in enumerate(_RESULT_COLUMNS):
+            text, value = _result_cell(runs, split, key, digits)
+            row.append(text)
+            ranking.setdefault(first_numeric + offset, []).append(value)
+            lower[first_numeric + offset] = lower_is_better
+        table.rows.append(row)
+    _mark_best(table, ranking, lower)
+    done = {name for name, _ in ranked_pipelines(study)}
+    for name, runs in study.groups().items():
+        if name not in done:
+            error = str(runs[0].entry.get("error") or "failed")
+            error = error if len(error) <= 60 else error[:57] + "..."
+            table.rows.append([name, str(runs[0].entry.get("kind", "")), str(len(runs)),
+                               f"failed: {error}"] + [""] * (len(_RESULT_COLUMNS) - 1))
+    return table
+
+
+def runs_table(study: StudyResults) -> Table:
+    """Every finished run on its own row (the numbers the repeats were aggregated from)."""
+    header = ["Pipeline", "Repeat", "Seed", "Test MAE (mN)", "aCC", "rMAE", "R²",
+              "Train MAE (mN)", "Train time (s)", "Latency median / p95 (ms)"]
+    rows = []
+    for name, runs in ranked_pipelines(study):
+        for run in runs:
+            rows.append([
+                name, str(run.repeat), str(run.entry.get("seed", "")),
+                _plus_minus(run.metric("test", "mae_mN"), run.metric("test", "mae_std_mN"), 2),
+                format_number(run.metric("test", "acc"), 3),
+                format_number(run.metric("test", "rmae"), 3),
+                format_number(run.metric("test", "r2"), 3),
+                _plus_minus(run.metric("train", "mae_mN"), run.metric("train", "mae_std_mN"),
+                            2),
+                format_number(run.entry.get("train_time_s"), 2),
+                f"{format_number(run.entry.get('latency_ms_median'), 2)} / "
+                f"{format_number(run.entry.get('latency_ms_p95'), 2)}",
+            ])
+    return Table(header=header, rows=rows)
+
+
+def errors_table(study: StudyResults) -> Table:
+    """Per-component, magnitude and angle errors on the test set (mean over repeats)."""
+    header = ["Pipeline", "MAE Fx (mN)", "MAE Fy (mN)", "MAE Fz (mN)", "r Fx", "r Fy", "r Fz",
+              "Magnitude error (mN)", "Angle error (°)", "RMSE (mN)"]
+    table = Table(header=header, rows=[])
+    ranking: dict[int, list[float | None]] = {}
+    lower = {}
+
+    def add(row, column, value, digits, lower_is_better):
+        row.append(format_number(value, digits))
+        ranking.setdefault(column, []).append(value)
+        lower[column] = lower_is_better
+
+    for name, runs in ranked_pipelines(study):
+        row = [name]
+        for list_key, digits, lower_is_better in (("mae_per_component_mN", 2, True),
+                                                  ("r_per_component", 3, False)):
+            for k in range(3):
+                values = [(run.metric("test", list_key) or [None] * 3)[k] for run in runs]
+                add(row, len(row), _mean_std(values)[0], digits, lower_is_better)
+        for key, digits in (("magnitude_error_mN", 2), ("angle_error_deg", 1), ("rmse_mN", 2)):
+            add(row, len(row), _mean_std(run.metric("test", key) for run in runs)[0], digits,
+                True)
+        table.rows.append(row)
+    _mark_best(table, ranking, lower)
+    return table
+
+
+def paper_table() -> Table:
+    """The founding paper's test results, to be printed beside (never among) the study's."""
+    rows = [[model, data, f"{mae:.2f} ± {std:.1f}", f"{acc:.3f}"]
+            for model, data, mae, std, acc in PAPER_RESULTS]
+    return Table(header=["Model", "Data", "Test MAE (mN)", "aCC"], rows=rows)
