@@ -17,6 +17,10 @@ Layout of a file (``format = "hybridforce-dataset"``, ``format_version = 1``)::
     /samples/sequence         (N,) int64   sequence id, -1 for independent pairs
     /samples/time_s           (N,) float64 acquisition time (s), NaN for pairs
     /samples/written          (N,) bool    which rows are filled (resumable writing)
+    /samples/extra/<name>     (N, ...) float64  optional per-sample values of an importer
+                          (e.g. ``hexapod_pose`` (N, 6)), NaN where unknown
+    /samples/name             (N,) str     optional source file of each deformed volume
+    /reference_names          (M,) str     optional source file of each reference volume
 
 A file is written as ``PATH.partial`` and renamed to ``PATH`` only when every sample is
 written, so a killed run never leaves a file that reads as complete; ``DatasetWriter``
@@ -31,7 +35,7 @@ import os
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -118,15 +122,31 @@ class Dataset:
         self._file = None
         self._pid = None
         f = self._open()
-        self.shape = tuple(int(s) for s in f.attrs["shape"])
-        self.spacing_mm = tuple(float(s) for s in f.attrs["spacing_mm"])
-        self.config = json.loads(f.attrs.get("config", "{}"))
-        self.source = str(f.attrs.get("source", ""))
-        self.uid = str(f.attrs.get("uid", ""))
-        self.has_displacement = "displacement" in f
-        g = f["samples"]
-        self._samples = {name: g[name][()] for name in _SAMPLE_FIELDS}
-        self.n_references = int(f["references"].shape[0])
+        try:
+            self.shape = tuple(int(s) for s in f.attrs["shape"])
+            self.spacing_mm = tuple(float(s) for s in f.attrs["spacing_mm"])
+            self.config = json.loads(f.attrs.get("config", "{}"))
+            self.source = str(f.attrs.get("source", ""))
+            self.uid = str(f.attrs.get("uid", ""))
+            self.created = str(f.attrs.get("created", ""))
+            self.volume_dtype = str(f.attrs.get("volume_dtype", f["deformed"].dtype.name))
+            self.has_displacement = "displacement" in f
+            g = f["samples"]
+            self._samples = {name: g[name][()] for name in _SAMPLE_FIELDS}
+            self.extra = ({name: g["extra"][name][()] for name in g["extra"]}
+                          if "extra" in g else {})
+            self.n_references = int(f["references"].shape[0])
+            self.names = _strings(g["name"]) if "name" in g else None
+            self.reference_names = (_strings(f["reference_names"]) if "reference_names" in f
+                                    else None)
+            stored_shape = tuple(int(s) for s in f["deformed"].shape[1:])
+        except (KeyError, ValueError, OSError) as exc:
+            self.close()
+            raise InputError(f"{self.path}: damaged hybridforce dataset ({exc})") from None
+        if stored_shape != self.shape:
+            self.close()
+            raise InputError(f"{self.path}: damaged hybridforce dataset (volume shape "
+                             f"{stored_shape} != attribute shape {self.shape})")
 
     # -- file handle -------------------------------------------------------------------
     def _open(self):
@@ -218,9 +238,9 @@ class Dataset:
         return self._open()["displacement"][int(i)].astype(np.float32)
 
     def meta(self, i: int) -> dict[str, Any]:
-        """Metadata of sample ``i`` as plain Python values."""
+        """Metadata of sample ``i`` as plain Python values (plus ``extra`` when stored)."""
         s = self._samples
-        return {
+        meta = {
             "index": int(i),
             "reference_index": int(s["reference_index"][i]),
             "subject": int(s["subject"][i]),
@@ -230,6 +250,11 @@ class Dataset:
             "pose": s["pose"][i].tolist(),
             "force_clean": s["force_clean"][i].tolist(),
         }
+        if self.names is not None:
+            meta["name"] = self.names[i]
+        if self.extra:
+            meta["extra"] = {name: np.asarray(v[i]).tolist() for name, v in self.extra.items()}
+        return meta
 
     def __getitem__(self, i: int) -> Pair:
         n = len(self)
@@ -317,6 +342,10 @@ class PairArray:
         return f"PairArray(n={len(self)}, shape={self.shape}, dataset={self.dataset.path.name!r})"
 
 
+def _strings(dataset) -> list[str]:
+    return [v.decode() if isinstance(v, bytes) else str(v) for v in dataset[()]]
+
+
 def _open_checked(path: Path):
     """Open ``path`` read-only, or raise InputError saying what is wrong with it."""
     h5py = _h5py()
@@ -398,10 +427,17 @@ class DatasetWriter:
         Storage type of the volumes (float16 keeps sub-1/255 detail for flow).
     resume : bool
         Continue a matching ``.partial`` file instead of starting anew.
+    store_names : bool
+        Keep the source file name of every volume (``/samples/name``, ``/reference_names``),
+        given by the ``name=`` arguments of the write methods.
+    extra_fields : dict of str to tuple of int, optional
+        Additional per-sample float64 values, by name and trailing shape (``{"hexapod_pose":
+        (6,)}``), stored under ``/samples/extra`` and filled by ``write_sample(extra=...)``.
     """
 
     def __init__(self, path, *, shape, spacing_mm, n_references, n_samples, config=None,
-                 source="", store_displacement=False, volume_dtype="float16", resume=False):
+                 source="", store_displacement=False, volume_dtype="float16", resume=False,
+                 store_names=False, extra_fields=None):
         self.path = Path(path)
         self.partial = self.path.with_name(self.path.name + ".partial")
         self.shape = tuple(int(s) for s in shape)
@@ -423,6 +459,9 @@ class DatasetWriter:
         self._written = None
         self._ref_written = None
         self._resume = resume
+        self.store_names = bool(store_names)
+        self.extra_fields = {str(name): tuple(int(n) for n in np.atleast_1d(tail))
+                             for name, tail in (extra_fields or {}).items()}
 
     # -- lifecycle ------------------------------------------------------------------------
     def __enter__(self):
@@ -470,7 +509,7 @@ class DatasetWriter:
         a["volume_dtype"] = self.volume_dtype.name
         a["source"] = self.source
         a["config"] = self._config_json
-        a["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        a["created"] = datetime.now(UTC).isoformat(timespec="seconds")
         a["uid"] = uuid.uuid4().hex
         a["n_samples"] = self.n_samples
         a["n_references"] = self.n_references
@@ -487,6 +526,14 @@ class DatasetWriter:
         for name, (tail, dtype, fill) in _SAMPLE_FIELDS.items():
             g.create_dataset(name, data=np.full((self.n_samples, *tail), fill, dtype=dtype))
         g.create_dataset("written", data=np.zeros(self.n_samples, dtype=bool))
+        if self.store_names:
+            text = _h5py().string_dtype()
+            g.create_dataset("name", (self.n_samples,), dtype=text)
+            f.create_dataset("reference_names", (self.n_references,), dtype=text)
+        if self.extra_fields:
+            e = g.create_group("extra")
+            for name, tail in self.extra_fields.items():
+                e.create_dataset(name, data=np.full((self.n_samples, *tail), np.nan))
         return f
 
     def close(self, finalize: bool = True) -> Path | None:
@@ -524,18 +571,25 @@ class DatasetWriter:
         """ndarray of shape (n_references,), bool."""
         return self._ref_written.copy()
 
-    def write_reference(self, j: int, volume: np.ndarray) -> None:
+    def write_reference(self, j: int, volume: np.ndarray, *, name: str | None = None) -> None:
         """Store reference volume ``j``, shape (Z, Y, X), intensities in [0, 1]."""
         self._check_volume(volume, f"reference {j}")
         self._file["references"][int(j)] = _encode(volume, self.volume_dtype)
+        if self.store_names and name is not None:
+            self._file["reference_names"][int(j)] = str(name)
         self._ref_written[int(j)] = True
         self._file["references_written"][int(j)] = True
 
     def write_sample(self, i: int, *, reference_index: int, deformed: np.ndarray, force,
                      force_clean=None, pose=None, subject: int = 0, roi: int | None = None,
                      sequence: int = -1, time_s: float = float("nan"),
-                     displacement: np.ndarray | None = None) -> None:
-        """Store sample ``i``; see the module docstring for the meaning of each field."""
+                     displacement: np.ndarray | None = None, extra=None,
+                     name: str | None = None) -> None:
+        """Store sample ``i``; see the module docstring for the meaning of each field.
+
+        ``extra`` maps names declared in ``extra_fields`` to this sample's values; ``name``
+        is the source file of the deformed volume (kept when ``store_names``).
+        """
         i = int(i)
         if not 0 <= i < self.n_samples:
             raise IndexError(f"sample {i} out of range [0, {self.n_samples})")
@@ -560,8 +614,15 @@ class DatasetWriter:
             "sequence": int(sequence),
             "time_s": float(time_s),
         }
-        for name, value in values.items():
-            g[name][i] = value
+        for key, value in (extra or {}).items():
+            if key not in self.extra_fields:
+                raise ValueError(f"extra field {key!r} was not declared in extra_fields")
+            g["extra"][key][i] = np.asarray(value, dtype=np.float64).reshape(
+                self.extra_fields[key])
+        if self.store_names and name is not None:
+            g["name"][i] = str(name)
+        for key, value in values.items():
+            g[key][i] = value
         g["written"][i] = True
         self._written[i] = True
 

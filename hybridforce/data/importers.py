@@ -1,0 +1,572 @@
+"""Importers: real OCT data into the dataset container (``hybridforce import KIND ...``).
+
+Kinds (:data:`IMPORTERS`):
+
+``folder``
+    A folder of volumes (any suffix of :mod:`hybridforce.data.readers`) or a list of volume
+    files, plus a forces CSV (see :func:`read_forces_csv`). Every CSV row is one sample: the
+    volume ``file`` paired with its reference, labelled ``(fx, fy, fz)`` in newtons.
+``thorlabs``
+    Thorlabs ``.oct`` archives (:mod:`hybridforce.data.thorlabs`) with a forces CSV, as for
+    ``folder``. Intensities in dB map to [0, 1] through one 60 dB window set by the first
+    reference volume (:func:`~hybridforce.data.thorlabs.db_window`).
+``recording4d``
+    HDF5 recordings of the 4D (time-resolved) follow-up of the founding paper, one sequence
+    per file; see :func:`import_recording4d` for how the keys are read.
+``needle_poses``
+    The ``.npz`` files of the 3DOCT 6-DoF needle-pose data set (Laves et al., MIDL 2020):
+    real volumes without force labels; see :func:`import_needle_poses`.
+
+Every importer writes through :class:`~hybridforce.data.container.DatasetWriter` (to
+``OUTPUT.partial``, renamed when complete) and can resample to a working grid (``shape``).
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hybridforce.data.container import DatasetWriter
+from hybridforce.data.preprocess import block_average, resample_volume
+from hybridforce.data.readers import read_volume, to_unit_intensity, volume_suffixes
+from hybridforce.errors import InputError, look_up_option
+from hybridforce.progress import progress
+
+__all__ = ["IMPORTERS", "import_dataset", "import_folder", "import_thorlabs",
+           "import_recording4d", "import_needle_poses", "read_forces_csv", "ForceRow",
+           "NEEDLE_POSES_SPACING_MM"]
+
+logger = logging.getLogger(__name__)
+
+#: Voxel spacing of the needle-pose volumes: 512 x 64 x 64 voxels over about 3 x 3 x 3 mm.
+NEEDLE_POSES_SPACING_MM = (3.0 / 512, 3.0 / 64, 3.0 / 64)
+
+_REQUIRED_COLUMNS = ("file", "fx", "fy", "fz")
+_OPTIONAL_COLUMNS = ("t", "subject", "reference", "sequence")
+
+
+# --- the forces CSV -------------------------------------------------------------------------
+@dataclass
+class ForceRow:
+    """One row of a forces CSV."""
+
+    line: int
+    file: str
+    force: np.ndarray
+    time_s: float = float("nan")
+    subject: str | None = None
+    reference: str | None = None
+    sequence: int | None = None
+
+
+def _number(text: str, column: str, where: str) -> float:
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: {column} = {text!r} is not a number") from None
+
+
+def read_forces_csv(path: str | os.PathLike) -> list[ForceRow]:
+    """Read a forces CSV.
+
+    Columns (header row required, case-insensitive, any order): ``file`` (a volume's file
+    name), ``fx``, ``fy``, ``fz`` (force of the tool on the tissue in newtons, volume frame,
+    pressing in gives fz > 0); optional ``t`` (acquisition time, s), ``subject`` (an id or
+    label), ``reference`` (file name of this sample's reference volume), ``sequence`` (an
+    integer id). Blank lines are ignored.
+
+    Returns
+    -------
+    list of ForceRow
+
+    Raises
+    ------
+    InputError
+        Missing file or column, a value that is not a number (naming the line), a file
+        listed twice, or no rows.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such forces CSV")
+    with open(path, newline="", encoding="utf-8-sig") as handle:
+        reader = csv.DictReader(handle)
+        if reader.fieldnames is None:
+            raise InputError(f"{path}: empty forces CSV (expected a header "
+                             f"{','.join(_REQUIRED_COLUMNS)})")
+        columns = {name.strip().lower(): name for name in reader.fieldnames if name}
+        missing = [c for c in _REQUIRED_COLUMNS if c not in columns]
+        if missing:
+            raise InputError(f"{path} line 1: missing column(s) {', '.join(missing)} (header "
+                             f"has {', '.join(reader.fieldnames)}; expected "
+                             f"{','.join(_REQUIRED_COLUMNS)}[,{','.join(_OPTIONAL_COLUMNS)}])")
+        rows: list[ForceRow] = []
+        seen: dict[str, int] = {}
+        for record in reader:
+            values = {c: (record.get(columns[c]) or "").strip() for c in columns}
+            if not any(values.values()):
+                continue
+            where = f"{path} line {reader.line_num}"
+            name = values["file"]
+            if not name:
+                raise InputError(f"{where}: empty 'file'")
+            key = Path(name).name
+            if key in seen:
+                raise InputError(f"{where}: {name!r} is already listed on line {seen[key]}")
+            seen[key] = reader.line_num
+            force = np.array([_number(values[c], c, where) for c in ("fx", "fy", "fz")])
+            sequence = values.get("sequence") or None
+            if sequence is not None:
+                number = _number(sequence, "sequence", where)
+                if number != int(number):
+                    raise InputError(f"{where}: sequence = {sequence!r} is not an integer")
+                sequence = int(number)
+            rows.append(ForceRow(
+                line=reader.line_num, file=name, force=force,
+                time_s=_number(values["t"], "t", where) if values.get("t") else float("nan"),
+                subject=values.get("subject") or None,
+                reference=values.get("reference") or None,
+                sequence=sequence))
+    if not rows:
+        raise InputError(f"{path}: the forces CSV has a header but no rows")
+    return rows
+
+
+# --- the import plan, shared by every kind ---------------------------------------------------
+@dataclass
+class _Sample:
+    source: object
+    reference: int
+    force: np.ndarray
+    name: str
+    time_s: float = float("nan")
+    subject: int = 0
+    sequence: int = -1
+    extra: dict = field(default_factory=dict)
+
+
+def _target_grid(shape, spacing_mm, target):
+    """Spacing after resampling ``shape`` to ``target`` (None keeps the native grid)."""
+    if target is None:
+        return tuple(shape), tuple(spacing_mm)
+    target = tuple(int(s) for s in target)
+    if len(target) != 3 or min(target) < 1:
+        raise InputError(f"working grid must be three positive sizes (Z, Y, X), got {target}")
+    return target, tuple(float(d) * n / t for d, n, t in zip(spacing_mm, shape, target))
+
+
+def _to_grid(volume: np.ndarray, target) -> np.ndarray:
+    if tuple(volume.shape) == tuple(target):
+        return volume
+    factors = [n // t if n % t == 0 else 0 for n, t in zip(volume.shape, target)]
+    if all(factors):
+        return block_average(volume, factors)
+    return np.clip(resample_volume(volume, target), 0.0, 1.0)
+
+
+def _write_dataset(output, *, kind: str, references: list, reference_names: list[str],
+                   samples: list[_Sample], load: Callable[[object], np.ndarray], shape,
+                   spacing_mm, target_shape=None, config: dict, volume_dtype="float16",
+                   extra_fields=None) -> Path:
+    grid, spacing = _target_grid(shape, spacing_mm, target_shape)
+    if target_shape is not None and tuple(grid) != tuple(shape):
+        volume_dtype = "float16"
+
+    def checked(source, name):
+        volume = load(source)
+        if tuple(volume.shape) != tuple(shape):
+            raise InputError(f"{name}: volume shape {tuple(volume.shape)} differs from the "
+                             f"reference's {tuple(shape)}")
+        return _to_grid(volume, grid)
+
+    config = {"importer": kind, "native_shape": list(shape), **config}
+    writer = DatasetWriter(output, shape=grid, spacing_mm=spacing,
+                           n_references=len(references), n_samples=len(samples),
+                           config=config, source=f"import:{kind}", volume_dtype=volume_dtype,
+                           store_names=True, extra_fields=extra_fields)
+    with writer:
+        for j, (source, name) in enumerate(zip(references, reference_names)):
+            writer.write_reference(j, checked(source, name), name=name)
+        for i, s in enumerate(progress(samples, total=len(samples), desc=f"import {kind}")):
+            writer.write_sample(i, reference_index=s.reference, deformed=checked(s.source, s.name),
+                                force=s.force, subject=s.subject, sequence=s.sequence,
+                                time_s=s.time_s, extra=s.extra, name=s.name)
+    logger.info("imported %d samples (%d references) into %s", len(samples), len(references),
+                output)
+    return Path(output)
+
+
+def _spacing_or_error(spacing_mm, found, what: str):
+    if spacing_mm is not None:
+        spacing = tuple(float(s) for s in spacing_mm)
+        if len(spacing) != 3 or not all(np.isfinite(s) and s > 0 for s in spacing):
+            raise InputError(f"spacing must be three positive numbers (dz, dy, dx) in mm, "
+                             f"got {list(spacing_mm)}")
+        return spacing
+    if found is not None:
+        return tuple(found)
+    raise InputError(f"{what} carries no voxel spacing; pass --spacing DZ DY DX (mm)")
+
+
+def _list_volumes(sources, suffixes: Sequence[str], what: str) -> dict[str, Path]:
+    """Volume files by file name: the files of one folder, or the given files."""
+    sources = [Path(s) for s in ([sources] if isinstance(sources, (str, os.PathLike))
+                                 else sources)]
+    if not sources:
+        raise InputError(f"no {what} given")
+    files: list[Path] = []
+    for src in sources:
+        if src.is_dir():
+            files.extend(sorted(p for p in src.iterdir()
+                                if p.is_file() and p.suffix.lower() in suffixes))
+        elif src.is_file():
+            files.append(src)
+        else:
+            raise InputError(f"{src}: no such file or folder")
+    if not files:
+        raise InputError(f"{', '.join(map(str, sources))}: no {what} "
+                         f"({', '.join(suffixes)}) found")
+    by_name: dict[str, Path] = {}
+    for p in files:
+        if p.name in by_name:
+            raise InputError(f"{p}: file name also used by {by_name[p.name]}; names must be "
+                             "unique across the sources")
+        by_name[p.name] = p
+    return by_name
+
+
+def _plan_from_csv(volumes: dict[str, Path], forces_csv, reference, what: str):
+    """Match a forces CSV to volume files; returns (reference paths, samples, labels)."""
+    if forces_csv is None:
+        raise InputError(f"the {what} importer needs a forces CSV (--forces FILE.csv with "
+                         f"columns {','.join(_REQUIRED_COLUMNS)})")
+    rows = read_forces_csv(forces_csv)
+
+    def resolve(name: str, where: str) -> Path:
+        if Path(name).name in volumes:
+            return volumes[Path(name).name]
+        if Path(name).is_file():
+            return Path(name)
+        raise InputError(f"{where}: no volume {name!r} among the {len(volumes)} volumes "
+                         f"({', '.join(list(volumes)[:5])}{', ...' if len(volumes) > 5 else ''})")
+
+    default_ref = (resolve(str(reference), "--reference") if reference is not None
+                   else next(iter(volumes.values())))
+    subject_labels = _subject_ids([row.subject or "0" for row in rows])
+    ref_paths: list[Path] = []
+    samples: list[_Sample] = []
+    for row in rows:
+        where = f"{forces_csv} line {row.line}"
+        path = resolve(row.file, where)
+        ref = resolve(row.reference, where) if row.reference else default_ref
+        if ref not in ref_paths:
+            ref_paths.append(ref)
+        samples.append(_Sample(source=path, reference=ref_paths.index(ref), force=row.force,
+                               name=path.name, time_s=row.time_s,
+                               subject=subject_labels[row.subject or "0"],
+                               sequence=-1 if row.sequence is None else row.sequence))
+    listed = {s.name for s in samples} | {p.name for p in ref_paths}
+    unlisted = [name for name in volumes if name not in listed]
+    if unlisted:
+        last = rows[-1].line
+        raise InputError(
+            f"{forces_csv}: {len(volumes)} volumes but {len(rows)} rows (lines 2-{last}); "
+            f"no row for {', '.join(map(repr, unlisted[:5]))}"
+            f"{' ...' if len(unlisted) > 5 else ''} (add them after line {last} or remove "
+            "them from the folder)")
+    if all(row.sequence is None for row in rows) and any(np.isfinite(s.time_s) for s in samples):
+        runs: dict[tuple[int, int], int] = {}
+        for s in samples:
+            s.sequence = runs.setdefault((s.subject, s.reference), len(runs))
+    return ref_paths, samples, subject_labels
+
+
+def _subject_ids(labels: list[str]) -> dict[str, int]:
+    """Subject id of each label: integers keep their value, otherwise all labels are
+    numbered in order of first appearance."""
+    unique = list(dict.fromkeys(labels))
+    if all(label.lstrip("-").isdigit() for label in unique):
+        return {label: int(label) for label in unique}
+    return {label: k for k, label in enumerate(unique)}
+
+
+# --- the kinds ------------------------------------------------------------------------------
+def import_folder(sources, output, *, forces_csv=None, spacing_mm=None, reference=None,
+                  shape=None) -> Path:
+    """Import a folder of volumes (or a list of volume files) labelled by a forces CSV.
+
+    Parameters
+    ----------
+    sources : path or sequence of paths
+        One or more folders (their files with a readable suffix, in name order) or files.
+    output : path
+        Dataset file to write.
+    forces_csv : path
+        See :func:`read_forces_csv`. Every volume that is not a reference needs a row;
+        a reference with a row is also a sample (paired with itself).
+    spacing_mm : sequence of 3 float, optional
+        ``(dz, dy, dx)`` in mm; default: read from the reference file (NRRD, NPZ).
+    reference : str, optional
+        File name of the reference volume of rows without a ``reference`` column entry;
+        default: the first volume in name order.
+    shape : sequence of 3 int, optional
+        Resample every volume to this working grid (block averaging when it divides).
+
+    Returns
+    -------
+    Path
+        The dataset file.
+    """
+    volumes = _list_volumes(sources, volume_suffixes(), "volume files")
+    ref_paths, samples, labels = _plan_from_csv(volumes, forces_csv, reference, "folder")
+    first, found = read_volume(ref_paths[0])
+    spacing = _spacing_or_error(spacing_mm, found, str(ref_paths[0]))
+    return _write_dataset(
+        output, kind="folder", references=ref_paths,
+        reference_names=[p.name for p in ref_paths], samples=samples,
+        load=lambda p: read_volume(p)[0], shape=first.shape, spacing_mm=spacing,
+        target_shape=shape,
+        config={"sources": [str(s) for s in np.atleast_1d(sources)],
+                "forces_csv": str(forces_csv), "subject_labels": labels})
+
+
+def import_thorlabs(sources, output, *, forces_csv=None, spacing_mm=None, reference=None,
+                    shape=None) -> Path:
+    """Import Thorlabs ``.oct`` archives labelled by a forces CSV (as :func:`import_folder`).
+
+    dB intensities are mapped to [0, 1] through one window for all files, set by the first
+    reference volume (:func:`~hybridforce.data.thorlabs.db_window`, 60 dB below its 99.9th
+    percentile); ``Raw`` integer data are scaled by their type's maximum.
+    """
+    from hybridforce.data.thorlabs import db_to_unit, db_window, read_thorlabs_oct
+
+    volumes = _list_volumes(sources, [".oct"], "Thorlabs .oct files")
+    ref_paths, samples, labels = _plan_from_csv(volumes, forces_csv, reference, "thorlabs")
+    first = read_thorlabs_oct(ref_paths[0])
+    window = db_window(first.data) if first.is_db else None
+    spacing = _spacing_or_error(spacing_mm, first.spacing_mm, str(ref_paths[0]))
+
+    def load(path):
+        vol = read_thorlabs_oct(path)
+        return db_to_unit(vol.data, window) if vol.is_db else to_unit_intensity(vol.data)
+
+    return _write_dataset(
+        output, kind="thorlabs", references=ref_paths,
+        reference_names=[p.name for p in ref_paths], samples=samples, load=load,
+        shape=first.data.shape, spacing_mm=spacing, target_shape=shape,
+        config={"sources": [str(s) for s in np.atleast_1d(sources)],
+                "forces_csv": str(forces_csv), "subject_labels": labels,
+                "db_window": None if window is None else list(window)})
+
+
+_TIME_KEYS = ("time_s", "t", "times", "timestamps")
+
+
+def _recording_volume(vols, t: int, what: str) -> np.ndarray:
+    frame = np.asarray(vols[t])
+    frame = frame.reshape([n for n in frame.shape if n != 1] or [1])
+    if frame.ndim != 3:
+        raise InputError(f"{what}: 'vols' frames have shape {vols.shape[1:]}, expected "
+                         "(Z, Y, X) (a singleton channel axis is allowed)")
+    return to_unit_intensity(frame, what=what)
+
+
+def import_recording4d(sources, output, *, forces_csv=None, spacing_mm=None, reference=None,
+                       shape=None) -> Path:
+    """Import HDF5 recordings of the 4D follow-up, one sequence per file.
+
+    How the keys are read:
+
+    - ``vols`` (T, Z, Y, X), optionally with a singleton channel axis: volume ``t`` of the
+      time series, depth first; intensities scaled as in :mod:`hybridforce.data.readers`.
+    - ``forces_t_mean`` (T, 3): the force (N, Fx Fy Fz in the volume frame) averaged over
+      volume ``t``'s acquisition window; the label of sample ``t``.
+    - ``indices_0``: which frames are references (unloaded volumes). With T entries it is
+      read as the reference frame of each sample; otherwise as the list of reference frames,
+      and each frame pairs with the latest reference at or before it (the first reference
+      for frames before it). Reference frames are samples too (paired with themselves).
+    - Times from ``time_s``/``t``/``times``/``timestamps`` (s) when present, else from a
+      ``volume_rate_hz`` attribute, else NaN. Spacing from a ``spacing_mm`` attribute of the
+      file or of ``vols``, else ``spacing_mm``.
+
+    Every file becomes one sequence (id = its position in ``sources``); subject 0.
+    """
+    import h5py
+
+    if forces_csv is not None or reference is not None:
+        raise InputError("recording4d files carry their own forces and references; drop "
+                         "--forces/--reference")
+    files = [Path(s) for s in ([sources] if isinstance(sources, (str, os.PathLike))
+                               else sources)]
+    references: list[tuple[Path, int]] = []
+    samples: list[_Sample] = []
+    native_shape = found_spacing = None
+    for k, path in enumerate(files):
+        if not path.is_file():
+            raise InputError(f"{path}: no such recording file")
+        try:
+            f = h5py.File(path, "r")
+        except OSError:
+            raise InputError(f"{path}: not a readable HDF5 recording (truncated or "
+                             "foreign)") from None
+        with f:
+            missing = [key for key in ("vols", "forces_t_mean", "indices_0") if key not in f]
+            if missing:
+                raise InputError(f"{path}: recording lacks key(s) {', '.join(missing)} "
+                                 f"(has {', '.join(f.keys())})")
+            vols, forces = f["vols"], np.asarray(f["forces_t_mean"], dtype=np.float64)
+            n_frames = vols.shape[0]
+            if forces.shape != (n_frames, 3):
+                raise InputError(f"{path}: 'forces_t_mean' has shape {forces.shape}, expected "
+                                 f"({n_frames}, 3) for {n_frames} volumes")
+            frame_refs = _reference_frames(np.asarray(f["indices_0"]).reshape(-1), n_frames,
+                                           path)
+            times = next((np.asarray(f[key], dtype=np.float64).reshape(-1)
+                          for key in _TIME_KEYS if key in f), None)
+            if times is None and "volume_rate_hz" in f.attrs:
+                times = np.arange(n_frames) / float(f.attrs["volume_rate_hz"])
+            if times is None:
+                times = np.full(n_frames, np.nan)
+            if times.shape != (n_frames,):
+                raise InputError(f"{path}: times have shape {times.shape}, expected "
+                                 f"({n_frames},)")
+            spacing = f.attrs.get("spacing_mm", vols.attrs.get("spacing_mm"))
+            if found_spacing is None and spacing is not None:
+                found_spacing = tuple(float(s) for s in np.asarray(spacing).reshape(3))
+            if native_shape is None:
+                native_shape = _recording_volume(vols, 0, str(path)).shape
+        for t in range(n_frames):
+            key = (path, int(frame_refs[t]))
+            if key not in references:
+                references.append(key)
+            samples.append(_Sample(source=(path, t), reference=references.index(key),
+                                   force=forces[t], name=f"{path.name}:{t}",
+                                   time_s=float(times[t]), sequence=k))
+    spacing = _spacing_or_error(spacing_mm, found_spacing, str(files[0]))
+
+    def load(source):
+        path, t = source
+        with h5py.File(path, "r") as f:
+            return _recording_volume(f["vols"], t, f"{path} frame {t}")
+
+    return _write_dataset(
+        output, kind="recording4d", references=references,
+        reference_names=[f"{p.name}:{t}" for p, t in references], samples=samples, load=load,
+        shape=native_shape, spacing_mm=spacing, target_shape=shape,
+        config={"sources": [str(p) for p in files]})
+
+
+def _reference_frames(indices: np.ndarray, n_frames: int, path: Path) -> np.ndarray:
+    """The reference frame of every frame, from ``indices_0`` (see import_recording4d)."""
+    if indices.size == 0:
+        raise InputError(f"{path}: 'indices_0' is empty; it must name the reference frames")
+    if indices.dtype.kind not in "iu" and not np.all(indices == np.round(indices)):
+        raise InputError(f"{path}: 'indices_0' must hold frame indices, got {indices[:5]}")
+    indices = indices.astype(np.int64)
+    if indices.min() < 0 or indices.max() >= n_frames:
+        raise InputError(f"{path}: 'indices_0' values must lie in [0, {n_frames}), got "
+                         f"{indices.min()}..{indices.max()}")
+    if indices.size == n_frames:
+        return indices
+    refs = np.unique(indices)
+    latest = np.searchsorted(refs, np.arange(n_frames), side="right") - 1
+    return refs[np.maximum(latest, 0)]
+
+
+def import_needle_poses(sources, output, *, forces_csv=None, spacing_mm=None, reference=None,
+                        shape=None) -> Path:
+    """Import the 3DOCT 6-DoF needle-pose ``.npz`` files: real volumes, no forces.
+
+    Each file holds ``data`` (uint8, (512, 64, 64), depth first: taken as (Z, Y, X)) and
+    ``pos`` (6,), the hexapod pose (three translations in mm, three rotations in degrees).
+    Files are taken in name order (their names are acquisition timestamps); the reference
+    is ``reference`` or the first file (the zero pose). Every file is a sample paired with
+    the reference, forces NaN (unknown), the hexapod pose in ``ds.extra["hexapod_pose"]``
+    and ``meta["extra"]``. Volumes are stored unchanged (uint8), including the device's
+    reflection artefact in the first ~8 depth rows. Spacing: ``spacing_mm`` or
+    :data:`NEEDLE_POSES_SPACING_MM`.
+    """
+    if forces_csv is not None:
+        raise InputError("the needle-pose data carry no forces; use the 'folder' importer "
+                         "to label .npz volumes with a forces CSV")
+    volumes = _list_volumes(sources, [".npz"], "needle-pose .npz files")
+    ref_path = volumes[Path(reference).name] if reference is not None and \
+        Path(reference).name in volumes else None
+    if reference is not None and ref_path is None:
+        raise InputError(f"--reference {reference!r}: not among the {len(volumes)} .npz files")
+    ref_path = ref_path or next(iter(volumes.values()))
+    poses = {}
+    native_shape = None
+    for name, path in volumes.items():
+        try:
+            with np.load(path, allow_pickle=False) as archive:
+                if "data" not in archive.files or "pos" not in archive.files:
+                    raise InputError(f"{path}: expected arrays 'data' and 'pos', found "
+                                     f"{archive.files}")
+                pos = np.asarray(archive["pos"], dtype=np.float64).reshape(-1)
+                shape_here = archive["data"].shape
+        except (OSError, ValueError, EOFError) as exc:
+            if isinstance(exc, InputError):
+                raise
+            raise InputError(f"{path}: not a readable .npz archive ({exc})") from None
+        if pos.shape != (6,):
+            raise InputError(f"{path}: 'pos' has {pos.size} values, expected 6 (x, y, z mm; "
+                             "three rotations, degrees)")
+        if native_shape is None:
+            native_shape = shape_here
+        poses[name] = pos
+    spacing = _spacing_or_error(NEEDLE_POSES_SPACING_MM if spacing_mm is None else spacing_mm,
+                                None, "")
+    samples = [_Sample(source=path, reference=0, force=np.full(3, np.nan), name=name,
+                       extra={"hexapod_pose": poses[name]}) for name, path in volumes.items()]
+    return _write_dataset(
+        output, kind="needle_poses", references=[ref_path], reference_names=[ref_path.name],
+        samples=samples, load=lambda p: read_volume(p)[0], shape=tuple(native_shape),
+        spacing_mm=spacing, target_shape=shape, volume_dtype="uint8",
+        extra_fields={"hexapod_pose": (6,)},
+        config={"sources": [str(s) for s in np.atleast_1d(sources)],
+                "hexapod_pose_units": "x, y, z (mm), three rotations (degrees)"})
+
+
+#: Importers by kind (``hybridforce import KIND``).
+IMPORTERS: dict[str, Callable[..., Path]] = {
+    "folder": import_folder,
+    "thorlabs": import_thorlabs,
+    "recording4d": import_recording4d,
+    "needle_poses": import_needle_poses,
+}
+
+
+def import_dataset(kind: str, sources, output, *, forces_csv=None, spacing_mm=None,
+                   reference=None, shape=None) -> Path:
+    """Import real data of ``kind`` (one of :data:`IMPORTERS`) into a dataset file.
+
+    Parameters
+    ----------
+    kind : str
+        ``folder``, ``thorlabs``, ``recording4d`` or ``needle_poses``.
+    sources : path or sequence of paths
+        Input folder(s) or file(s).
+    output : path
+        Dataset file to write (``.h5``).
+    forces_csv : path, optional
+        Forces CSV (``folder`` and ``thorlabs``; see :func:`read_forces_csv`).
+    spacing_mm : sequence of 3 float, optional
+        ``(dz, dy, dx)`` in mm, when the source does not carry it (or to override it).
+    reference : str, optional
+        The reference volume's file name (``folder``, ``thorlabs``, ``needle_poses``).
+    shape : sequence of 3 int, optional
+        Resample to this working grid (Z, Y, X).
+
+    Returns
+    -------
+    Path
+    """
+    kind = look_up_option(kind, IMPORTERS, what="importer")
+    return IMPORTERS[kind](sources, output, forces_csv=forces_csv, spacing_mm=spacing_mm,
+                           reference=reference, shape=shape)

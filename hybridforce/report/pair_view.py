@@ -1,0 +1,188 @@
+"""A picture of one sample: what the reference and deformed volumes show, and the force.
+
+``hybridforce view PATH --index I -o FILE.png`` draws, for the reference (top row) and the
+deformed volume (bottom row): the two B-scans through the contact point (X–Z and Y–Z), the
+maximum-intensity projection and the argmax depth map; a last column shows the change of the
+depth map (the indentation) and the force vector in mN. Axes are in millimetres, depth
+growing downwards.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+from scipy.ndimage import gaussian_filter
+
+from hybridforce.data.container import Pair, load_dataset
+from hybridforce.errors import InputError
+from hybridforce.features.surfaces import max_intensity_projection, surface_depth_map
+
+__all__ = ["contact_point", "plot_pair", "save_pair_view"]
+
+
+def contact_point(pair: Pair) -> tuple[int, int, int]:
+    """The voxel ``(z, y, x)`` where the tool deforms the tissue most.
+
+    From the stored displacement when there is one (largest |u|), else from the largest
+    (smoothed) change of the argmax depth map between reference and deformed, at the
+    reference surface's depth. The volume centre when nothing changes.
+    """
+    ref = np.asarray(pair.reference, dtype=np.float32)
+    nz, ny, nx = ref.shape
+    if pair.displacement is not None:
+        magnitude = np.linalg.norm(np.asarray(pair.displacement, dtype=np.float32), axis=0)
+        if np.any(magnitude > 0):
+            z, y, x = np.unravel_index(int(np.argmax(magnitude)), magnitude.shape)
+            return int(z), int(y), int(x)
+    depth_ref = surface_depth_map(ref, subvoxel=False)
+    change = np.abs(surface_depth_map(pair.deformed, subvoxel=False) - depth_ref)
+    change = gaussian_filter(change, sigma=max(1.0, min(ny, nx) / 32))
+    if not np.any(change > 1e-6):
+        return nz // 2, ny // 2, nx // 2
+    y, x = np.unravel_index(int(np.argmax(change)), change.shape)
+    return int(depth_ref[y, x]), int(y), int(x)
+
+
+def _force_text(force) -> str:
+    force = np.asarray(force, dtype=np.float64).reshape(3)
+    if not np.all(np.isfinite(force)):
+        return "force unknown"
+    mn = force * 1e3
+    return (f"F = ({mn[0]:.1f}, {mn[1]:.1f}, {mn[2]:.1f}) mN,  "
+            f"|F| = {np.linalg.norm(mn):.1f} mN")
+
+
+def _arrow(ax, start, direction, length, color="tab:red"):
+    norm = float(np.hypot(*direction))
+    if norm < 1e-12:
+        ax.plot(*start, marker="o", color=color, ms=5)
+        return
+    dx, dy = (np.asarray(direction) / norm) * length
+    ax.annotate("", xy=(start[0] + dx, start[1] + dy), xytext=start,
+                arrowprops={"arrowstyle": "-|>", "color": color, "lw": 2})
+
+
+def plot_pair(pair: Pair, spacing_mm, *, title: str | None = None) -> Figure:
+    """Draw one sample.
+
+    Parameters
+    ----------
+    pair : Pair
+        Reference and deformed volumes (Z, Y, X), force (N), optional displacement.
+    spacing_mm : sequence of 3 float
+        ``(dz, dy, dx)`` in mm.
+    title : str, optional
+        First line of the figure title.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Not attached to pyplot (safe with the Agg backend and in worker processes).
+    """
+    dz, dy, dx = (float(s) for s in spacing_mm)
+    ref = np.asarray(pair.reference, dtype=np.float32)
+    dfm = np.asarray(pair.deformed, dtype=np.float32)
+    if ref.ndim != 3 or ref.shape != dfm.shape:
+        raise ValueError(f"reference {ref.shape} and deformed {dfm.shape} must be equal "
+                         "(Z, Y, X) volumes")
+    nz, ny, nx = ref.shape
+    z0, y0, x0 = contact_point(pair)
+    force = np.asarray(pair.force, dtype=np.float64).reshape(3)
+
+    fig = Figure(figsize=(17, 7), layout="constrained")
+    axes = fig.subplots(2, 5)
+    depth_extent = [0, ny * dy, nz * dz, 0]
+    xz_extent = [0, nx * dx, nz * dz, 0]
+    en_face = [0, nx * dx, ny * dy, 0]
+    px, py, pz = (x0 + 0.5) * dx, (y0 + 0.5) * dy, (z0 + 0.5) * dz
+    depths = [surface_depth_map(v) * dz for v in (ref, dfm)]
+    arrow_len = 0.3 * nz * dz
+    for row, (name, vol, depth) in enumerate(zip(("reference", "deformed"), (ref, dfm), depths)):
+        ax = axes[row, 0]
+        ax.imshow(vol[:, y0, :], cmap="gray", vmin=0, vmax=1, extent=xz_extent, aspect="auto",
+                  interpolation="nearest")
+        ax.axvline(px, color="tab:orange", lw=0.6, ls=":")
+        ax.set(xlabel="x (mm)", ylabel=f"{name.upper()}\nz (mm)")
+        ax.set_title(f"X–Z slice at y = {py:.2f} mm", fontsize=10)
+        ax = axes[row, 1]
+        ax.imshow(vol[:, :, x0], cmap="gray", vmin=0, vmax=1, extent=depth_extent,
+                  aspect="auto", interpolation="nearest")
+        ax.axvline(py, color="tab:orange", lw=0.6, ls=":")
+        ax.set(xlabel="y (mm)", ylabel="z (mm)")
+        ax.set_title(f"Y–Z slice at x = {px:.2f} mm", fontsize=10)
+        if row == 1 and np.all(np.isfinite(force)):
+            _arrow(axes[1, 0], (px, pz), (force[0], force[2]), arrow_len)
+            _arrow(axes[1, 1], (py, pz), (force[1], force[2]), arrow_len)
+        ax = axes[row, 2]
+        ax.imshow(max_intensity_projection(vol), cmap="gray", vmin=0, vmax=1, extent=en_face,
+                  interpolation="nearest")
+        ax.plot(px, py, "+", color="tab:orange", ms=10)
+        ax.set(xlabel="x (mm)", ylabel="y (mm)")
+        ax.set_title("max. intensity projection", fontsize=10)
+        ax = axes[row, 3]
+        image = ax.imshow(depth, cmap="viridis", extent=en_face, interpolation="nearest",
+                          vmin=float(min(d.min() for d in depths)),
+                          vmax=float(max(d.max() for d in depths)))
+        fig.colorbar(image, ax=ax, label="depth (mm)", shrink=0.8)
+        ax.set(xlabel="x (mm)", ylabel="y (mm)")
+        ax.set_title("argmax depth", fontsize=10)
+
+    ax = axes[0, 4]
+    change_um = (depths[1] - depths[0]) * 1e3
+    limit = float(np.max(np.abs(change_um))) or 1.0
+    image = ax.imshow(change_um, cmap="RdBu_r", vmin=-limit, vmax=limit, extent=en_face,
+                      interpolation="nearest")
+    fig.colorbar(image, ax=ax, label="µm (> 0: pressed in)", shrink=0.8)
+    ax.set(xlabel="x (mm)", ylabel="y (mm)")
+    ax.set_title("depth change, deformed − reference", fontsize=10)
+
+    ax = axes[1, 4]
+    ax.set_axis_off()
+    lines = ["force of the tool on the tissue", "(volume frame, z into the tissue;",
+             "red arrows in the slices)"]
+    if np.all(np.isfinite(force)):
+        lines += [f"  Fx {force[0] * 1e3:8.1f} mN", f"  Fy {force[1] * 1e3:8.1f} mN",
+                  f"  Fz {force[2] * 1e3:8.1f} mN", f"  |F| {np.linalg.norm(force) * 1e3:7.1f} mN"]
+    else:
+        lines.append("  unknown")
+    lines += ["", f"contact voxel (z, y, x): {z0}, {y0}, {x0}", f"grid {nz} × {ny} × {nx}",
+              f"spacing {dz:.4g} × {dy:.4g} × {dx:.4g} mm"]
+    meta = pair.meta or {}
+    pose = np.asarray(meta.get("pose", [np.nan] * 4), dtype=np.float64)
+    if pose.size == 4 and np.all(np.isfinite(pose)):
+        lines += [f"tool θx {pose[0]:.1f}°, θy {pose[1]:.1f}°, θz {pose[2]:.1f}°",
+                  f"     depth d {pose[3]:.2f} mm"]
+    for key in ("subject", "reference_index", "sequence", "name"):
+        if key in meta and meta[key] not in (-1, None):
+            lines.append(f"{key}: {meta[key]}")
+    ax.text(0.02, 1.0, "\n".join(lines), va="top", ha="left", family="monospace",
+            fontsize=9, transform=ax.transAxes)
+    head = title or "OCT sample"
+    fig.suptitle(f"{head}   —   {_force_text(force)}", fontsize=13)
+    return fig
+
+
+def save_pair_view(dataset_path: str | os.PathLike, index: int,
+                   output_png: str | os.PathLike) -> Path:
+    """Draw sample ``index`` of a dataset file into a PNG (see :func:`plot_pair`).
+
+    Raises
+    ------
+    InputError
+        The dataset cannot be read, or ``index`` is out of range.
+    """
+    output = Path(output_png)
+    with load_dataset(dataset_path) as ds:
+        n = len(ds)
+        if not -n <= int(index) < n:
+            raise InputError(f"{dataset_path}: sample index {index} out of range; the dataset "
+                             f"has {n} samples (0..{n - 1})")
+        pair = ds[int(index)]
+        fig = plot_pair(pair, ds.spacing_mm,
+                        title=f"{Path(dataset_path).name} sample {int(index) % n}")
+    output.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(output, dpi=110)
+    return output
