@@ -87,15 +87,20 @@ def _cmd_info(args):
 
 # --- import ---------------------------------------------------------------------------------
 def _add_import(sub):
-    p = sub.add_parser("import", help="import real OCT data into a dataset file")
-    p.add_argument("kind", help="importer: folder, recording4d or thorlabs")
-    p.add_argument("source", nargs="+", help="input folder or file(s)")
+    p = sub.add_parser("import", help="import real OCT data into a dataset file",
+                       description="Import real OCT data; see data/README.md for each kind.")
+    p.add_argument("kind", help="importer: folder, thorlabs, recording4d or needle_poses")
+    p.add_argument("source", nargs="+", help="input folder(s) or file(s)")
     p.add_argument("-o", "--output", required=True, help="dataset file to write (.h5)")
-    p.add_argument("--forces", help="forces CSV (folder importer)")
+    p.add_argument("--forces", help="forces CSV: file,fx,fy,fz[,t,subject,reference,sequence] "
+                   "in N (folder, thorlabs)")
     p.add_argument("--spacing", type=float, nargs=3, metavar=("DZ", "DY", "DX"),
                    help="voxel spacing in mm when the source does not carry it")
     p.add_argument("--reference", default=None,
-                   help="which volume is the reference (folder importer; default: the first)")
+                   help="file name of the reference volume (default: the first in name order)")
+    p.add_argument("--shape", type=_positive_int, nargs=3, metavar=("Z", "Y", "X"),
+                   default=None, help="resample to this working grid (default: keep the "
+                   "native grid)")
     p.set_defaults(func=_cmd_import)
 
 
@@ -103,7 +108,8 @@ def _cmd_import(args):
     from hybridforce.data.importers import import_dataset
 
     path = import_dataset(args.kind, args.source, args.output, forces_csv=args.forces,
-                          spacing_mm=args.spacing, reference=args.reference)
+                          spacing_mm=args.spacing, reference=args.reference,
+                          shape=args.shape)
     print(f"wrote {path}")
 
 
