@@ -151,10 +151,11 @@ def _add_study(sub):
 
 
 def _cmd_study_run(args):
-    from hybridforce.study import run_study
+    from hybridforce.study import format_results_table, run_study
 
     out = run_study(args.file, out=args.out, resume=args.resume, executor=args.executor,
                     scheduler=args.scheduler)
+    print(format_results_table(out / "results.json"))
     print(f"study finished: {out}")
 
 
