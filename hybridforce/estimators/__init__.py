@@ -1,1 +1,56 @@
-"""hybridforce.estimators"""
+"""Force estimators: scikit-learn regressors on descriptor matrices, Kalman smoothing, CNNs.
+
+- :class:`LinearForceEstimator` — standardised ridge, readable coefficients.
+- :class:`GaussianProcessForceEstimator` — ARD GP per force component with predictive std;
+  subset-of-data hyperparameters and a DTC posterior for large training sets.
+- :class:`KalmanForceSmoother` — Kalman filter / RTS smoother / live ``step`` on sequences of
+  force estimates, process noise fitted by innovation likelihood.
+- :func:`save_estimator` / :func:`load_estimator` — pickle-free persistence
+  (``model.json`` + ``model.safetensors``).
+
+The torch CNNs live in :mod:`hybridforce.estimators.nets`, imported only on use
+(``from hybridforce.estimators.nets import CNNForceEstimator``), so importing this package
+does not import torch.
+"""
+
+from hybridforce.estimators.gaussian_process import GaussianProcessForceEstimator
+from hybridforce.estimators.kalman import KalmanForceSmoother
+from hybridforce.estimators.linear import LinearForceEstimator
+from hybridforce.estimators.persistence import (
+    load_estimator,
+    register_model_class,
+    save_estimator,
+)
+
+__all__ = [
+    "LinearForceEstimator",
+    "GaussianProcessForceEstimator",
+    "KalmanForceSmoother",
+    "save_estimator",
+    "load_estimator",
+    "register_model_class",
+    "ESTIMATORS",
+    "SMOOTHERS",
+]
+
+for _cls in (LinearForceEstimator, GaussianProcessForceEstimator, KalmanForceSmoother):
+    register_model_class(_cls)
+
+#: Estimators on feature matrices, by the name a study YAML uses.
+ESTIMATORS = {
+    "ridge": LinearForceEstimator,
+    "linear": LinearForceEstimator,
+    "gaussian_process": GaussianProcessForceEstimator,
+}
+
+#: Sequence smoothers, by name.
+SMOOTHERS = {"kalman": KalmanForceSmoother}
+
+
+def __getattr__(name):
+    # Lazy access to the CNN estimator without importing torch with this package.
+    if name == "CNNForceEstimator":
+        from hybridforce.estimators.nets import CNNForceEstimator
+
+        return CNNForceEstimator
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
