@@ -137,20 +137,6 @@ def _coverage(y_true, mean, std, k: float) -> float | None:
     return float(np.mean(np.abs(y_true - mean) <= k * std))
 
 
-def _smooth_all(pipe, y_pred, y_std, split, sequences, times):
-    """Filter the estimates of every (split, sequence) run in time order."""
-    mean = np.full_like(y_pred, np.nan)
-    std = np.full_like(y_pred, np.nan)
-    for part in np.unique(split):
-        for seq in np.unique(sequences[split == part]):
-            rows = np.flatnonzero((split == part) & (sequences == seq))
-            rows = rows[np.argsort(times[rows], kind="stable")]
-            m, s = pipe.smooth(y_pred[rows], None if y_std is None else y_std[rows],
-                               times[rows])
-            mean[rows], std[rows] = m, s
-    return mean, std
-
-
 def pipeline_cell(spec: dict) -> dict:
     """Fit, evaluate and save one pipeline × seed; returns its ``results.json`` entry.
 
@@ -240,8 +226,14 @@ def _pipeline_cell(spec: dict) -> dict:
         arrays["time_s"] = ds.times_s[used]
         arrays["sequence"] = ds.sequences[used]
     if spec["streaming"] and pipe.smoother is not None:
-        y_s, s_s = _smooth_all(pipe, y_pred[used], None if y_std is None else y_std[used],
-                               split[used], ds.sequences[used], ds.times_s[used])
+        # noise levels from held-out estimates (train estimates are overfit), then each
+        # (split, sequence) run is filtered on its own, in time order
+        tune = idx["val"] if has_val else idx["train"]
+        pipe.fit_smoother(y_pred[tune], None if y_std is None else y_std[tune],
+                          ds.times_s[tune], ds.sequences[tune])
+        groups = split[used] * (int(ds.sequences.max()) + 1) + ds.sequences[used]
+        y_s, s_s = pipe.smooth(y_pred[used], None if y_std is None else y_std[used],
+                               ds.times_s[used], groups)
         arrays["y_smooth"], arrays["y_smooth_std"] = y_s, s_s
         test = split[used] == 2
         if test.any():

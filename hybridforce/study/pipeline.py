@@ -104,7 +104,7 @@ class ForcePipeline:
     Attributes
     ----------
     feature_names_ : list of str
-        Names of the concatenated features (prefixed by the stage), after fitting.
+        Names of the concatenated features, after fitting.
     """
 
     def __init__(self, features=None, estimator=None, smoother=None, *, name: str | None = None):
@@ -239,38 +239,53 @@ class ForcePipeline:
         return np.asarray(self.estimator.predict(X), dtype=np.float64)
 
     # -- smoothing ---------------------------------------------------------------------------
-    def smooth(self, y_pred, y_std, times_s):
-        """Filter one sequence of estimates in time order with the smoother.
+    def fit_smoother(self, y_pred, y_std, times_s, groups) -> ForcePipeline:
+        """Fit the smoother's noise levels on held-out estimates of whole sequences.
+
+        Parameters
+        ----------
+        y_pred, y_std : ndarray of shape (n, 3)
+            Estimates (N) and their std (N, or None) on pairs the estimator was not fit on.
+        times_s, groups : ndarray of shape (n,)
+            Acquisition times (s) and sequence labels.
+        """
+        if self.smoother is None:
+            raise InputError(f"pipeline {self.name!r} has no smoother")
+        Rs = None if y_std is None else np.asarray(y_std, dtype=np.float64) ** 2
+        self.smoother.fit(np.asarray(y_pred, dtype=np.float64), Rs=Rs,
+                          ts=np.asarray(times_s, dtype=np.float64), groups=groups)
+        return self
+
+    def smooth(self, y_pred, y_std, times_s, groups=None):
+        """Filter sequences of estimates, each in time order, with the smoother.
+
+        The estimator's variance ``y_std ** 2`` is the measurement noise when given; a
+        smoother with ``causal=False`` runs the offline RTS smoother instead of the filter.
 
         Parameters
         ----------
         y_pred : ndarray of shape (n, 3)
-            Raw estimates (N), in time order.
+            Raw estimates (N).
         y_std : ndarray of shape (n, 3) or None
-            Their standard deviations (N), used as the measurement noise R when given.
+            Their standard deviations (N).
         times_s : ndarray of shape (n,)
             Acquisition times (s).
+        groups : ndarray of shape (n,), optional
+            Sequence label of each row (default: one sequence).
 
         Returns
         -------
         mean, std : ndarray of shape (n, 3)
-            Filtered forces and their standard deviations (N).
+            Filtered forces and their standard deviations (N), in the rows' order.
         """
         if self.smoother is None:
             raise InputError(f"pipeline {self.name!r} has no smoother")
-        zs = np.asarray(y_pred, dtype=np.float64)
-        Rs = None if y_std is None else np.stack([np.diag(s ** 2) for s in np.asarray(y_std)])
-        if hasattr(self.smoother, "reset"):
-            self.smoother.reset()
-        out = self.smoother.filter(zs, Rs, np.asarray(times_s, dtype=np.float64))
-        mean, cov = out[0], out[1]
-        mean = np.asarray(mean, dtype=np.float64).reshape(len(zs), -1)[:, :3]
-        cov = np.asarray(cov, dtype=np.float64)
-        if cov.ndim == 3:
-            std = np.sqrt(np.stack([np.diag(c)[:3] for c in cov]))
-        else:
-            std = np.sqrt(cov.reshape(len(zs), -1)[:, :3])
-        return mean, std
+        Rs = None if y_std is None else np.asarray(y_std, dtype=np.float64) ** 2
+        run = self.smoother.filter if getattr(self.smoother, "causal", True) \
+            else self.smoother.smooth
+        mean, std = run(np.asarray(y_pred, dtype=np.float64), Rs=Rs,
+                        ts=np.asarray(times_s, dtype=np.float64), groups=groups)
+        return np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
 
     # -- persistence -------------------------------------------------------------------------
     def save(self, directory: str | os.PathLike) -> Path:
@@ -280,6 +295,8 @@ class ForcePipeline:
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         save_estimator(self.estimator, directory / "estimator")
+        if self.smoother is not None:
+            save_estimator(self.smoother, directory / "smoother")
         doc = {
             "schema": _SCHEMA,
             "schema_version": _SCHEMA_VERSION,
@@ -288,9 +305,8 @@ class ForcePipeline:
             "features": [{"name": _registry_name("feature", t), "params": _public_params(t)}
                          for t in self.features],
             "feature_names": list(getattr(self, "feature_names_", [])),
-            "smoother": None if self.smoother is None else {
-                "name": _registry_name("smoother", self.smoother),
-                "params": _public_params(self.smoother)},
+            "smoother": None if self.smoother is None else _registry_name("smoother",
+                                                                          self.smoother),
         }
         tmp = directory / (PIPELINE_FILE + ".tmp")
         tmp.write_text(json.dumps(doc, indent=2))
@@ -315,10 +331,7 @@ class ForcePipeline:
                              f"got {doc.get('schema')!r} version {doc.get('schema_version')}")
         features = [registry.build_component("feature", f["name"], f["params"])
                     for f in doc["features"]]
-        smoother = None
-        if doc.get("smoother"):
-            smoother = registry.build_component("smoother", doc["smoother"]["name"],
-                                                doc["smoother"]["params"])
+        smoother = load_estimator(directory / "smoother") if doc.get("smoother") else None
         pipe = cls(features, load_estimator(directory / "estimator"), smoother,
                    name=doc.get("name"))
         pipe.feature_names_ = list(doc.get("feature_names", []))
