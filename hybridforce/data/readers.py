@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridforce.errors import HybridforceError, InputError, look_up_option
+from hybridforce.errors import HybridforceError, InputError, nearest_name
 
 __all__ = ["READERS", "MissingBackendError", "register_reader", "reader_for", "read_volume",
            "to_unit_intensity", "volume_suffixes"]
@@ -210,7 +210,10 @@ def reader_for(path: str | os.PathLike) -> Reader:
     """The registered reader of ``path``'s suffix; InputError with suggestions otherwise."""
     suffix = Path(path).suffix.lower()
     if suffix not in READERS:
-        look_up_option(suffix or "(no suffix)", READERS, what=f"volume file type of {path}:")
+        hint = nearest_name(suffix, READERS)
+        raise InputError(f"{path}: unknown volume file type {suffix or '(no suffix)'!r}"
+                         + (f"; did you mean {hint!r}?" if hint else "")
+                         + f" (readable: {', '.join(volume_suffixes())})")
     return READERS[suffix]
 
 
