@@ -271,6 +271,11 @@ def run_study(file: str | os.PathLike, out: str | os.PathLike | None = None, res
         logger.info("wrote %s", path)
         logger.info("\n%s", format_results_table(path))
         if cfg.report.enabled:
+            try:
+                _write_example_pair(out, ds, test, specs, entries)
+            except Exception as exc:  # noqa: BLE001 - an illustration must not fail a study
+                logger.warning("no example pair for the report: %s: %s",
+                               type(exc).__name__, exc)
             _build_report(out)
     finally:
         logging.getLogger("hybridforce").removeHandler(handler)
@@ -314,6 +319,36 @@ def format_results_table(results_path: str | os.PathLike) -> str:
                          f"{_fmt(p['train_time_s'], 1):>8} "
                          f"{_fmt(p.get('latency_ms_median'), 1):>8}")
     return "\n".join(lines)
+
+
+def _write_example_pair(out: Path, ds, test: np.ndarray, specs, entries) -> None:
+    """``example_pair.npz`` for the report: the first test pair, its flow and estimate."""
+    if test.size == 0 or (out / "example_pair.npz").is_file():
+        return
+    try:
+        from hybridforce.features import optical_flow_3d
+        from hybridforce.features.surfaces import surface_depth_map
+    except ImportError as exc:
+        logger.warning("no example pair for the report: %s", exc)
+        return
+    i = int(test[0])
+    pair = ds[i]
+    arrays = {"reference": pair.reference, "deformed": pair.deformed,
+              "flow": np.asarray(optical_flow_3d(pair.reference, pair.deformed), np.float32),
+              "spacing_mm": np.asarray(ds.spacing_mm), "force_N": pair.force,
+              "depth_reference": surface_depth_map(pair.reference),
+              "depth_deformed": surface_depth_map(pair.deformed)}
+    done = [entries[s["run"]] for s in specs if entries.get(s["run"], {}).get("status") == "done"]
+    if done:
+        best = min(done, key=lambda e: e["metrics"]["test"]["mae_mN"])
+        with np.load(out / best["predictions"]) as z:
+            row = np.flatnonzero(z["index"] == i)
+            if row.size:
+                arrays["force_pred_N"] = z["y_pred"][row[0]]
+                arrays["pipeline"] = np.asarray(best["run"])
+    from hybridforce.study.cells import atomic_savez
+
+    atomic_savez(out / "example_pair.npz", **arrays)
 
 
 def _build_report(out: Path) -> None:
