@@ -189,7 +189,7 @@ def test_text_names_every_pipeline_and_its_metrics(full_report):
     for entry in results["pipelines"]:
         assert entry["name"] in text
         by_name.setdefault(entry["name"], []).append(entry)
-    assert "failed: RuntimeError: out of memory" in pages[1]
+    assert "Failed: diffcnn_minus: RuntimeError: out of memory" in pages[1]
     for name, entries in by_name.items():
         done = [e for e in entries if e["status"] == "done"]
         for entry in done:  # every run's values, as printed (results or per-run page)

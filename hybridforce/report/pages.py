@@ -23,11 +23,13 @@ from hybridforce.report.tables import (
     PAPER_LATENCY,
     Table,
     errors_table,
+    failures,
     format_number,
     paper_table,
     ranked_pipelines,
     results_table,
     runs_table,
+    test_errors,
 )
 
 __all__ = [
@@ -59,8 +61,12 @@ def _page(study: StudyResults, title: str) -> Figure:
 
 
 def _short(text: str, width: int) -> str:
+    """``text`` cut to ``width`` characters by an ellipsis in the middle (ends stay legible)."""
     text = str(text)
-    return text if len(text) <= width else text[: width - 1] + "…"
+    if len(text) <= width:
+        return text
+    head = (width - 1) // 2
+    return text[:head] + "…" + text[len(text) - (width - 1 - head):]
 
 
 def _text_width_em(text: str, bold: bool) -> float:
@@ -227,6 +233,7 @@ def results_page(study: StudyResults) -> list[Figure]:
     if repeated:
         notes.append("Pipelines with several runs: every value is mean ± std over the runs "
                      "(the per-run values follow on the next page).")
+    notes += [f"Failed: {name}: {error}" for name, error in failures(study)][:4]
     y = bottom - 0.02
     for note in notes:
         fig.text(0.03, y, note, fontsize=8, color="0.3", va="top")
@@ -369,34 +376,38 @@ def error_breakdown_page(study: StudyResults) -> list[Figure]:
     if not table.rows:
         return []
     fig = _page(study, "Error per component, force magnitude and direction (test set)")
-    ax_comp, ax_mag, ax_angle = (fig.add_axes(box) for box in ((0.07, 0.5, 0.42, 0.36),
-                                                               (0.56, 0.5, 0.18, 0.36),
-                                                               (0.80, 0.5, 0.18, 0.36)))
-    names = [row[0] for row in table.rows]
-    positions = np.arange(len(names))
+    summary = test_errors(study)
+    names = [_short(name, 30) for name, _ in summary]
+    positions = np.arange(len(names))[::-1]  # best on top
+    label_room = min(0.25, 0.01 + 0.0065 * max(len(n) for n in names))
+    chart_width = 0.97 - label_room - 0.06
+    boxes = ((label_room, 0.5, 0.45 * chart_width, 0.36),
+             (label_room + 0.53 * chart_width, 0.5, 0.2 * chart_width, 0.36),
+             (label_room + 0.8 * chart_width, 0.5, 0.2 * chart_width, 0.36))
+    ax_comp, ax_mag, ax_angle = (fig.add_axes(box) for box in boxes)
 
-    def column(index):
-        return np.array([float(row[index]) if row[index] != "–" else np.nan
-                         for row in table.rows])
+    def values(key, k=None):
+        return np.array([np.nan if (v := (e[key] if k is None else e[key][k])) is None else v
+                         for _, e in summary], dtype=float)
 
-    width = 0.8 / 3
+    height = 0.8 / 3
     for k, component in enumerate(COMPONENTS):
-        ax_comp.bar(positions + (k - 1) * width, column(1 + k), width=width,
-                    color=COMPONENT_COLORS[k], label=component)
-    ax_comp.set_ylabel("MAE (mN)")
-    ax_comp.legend(frameon=False, ncols=3)
-    ax_mag.bar(positions, column(7), color="0.45", width=0.6)
-    ax_mag.set_ylabel("magnitude error (mN)")
-    ax_angle.bar(positions, column(8), color="0.65", width=0.6)
-    ax_angle.set_ylabel("angle error (°)")
+        ax_comp.barh(positions - (k - 1) * height, values("mae_per_component_mN", k),
+                     height=height, color=COMPONENT_COLORS[k], label=component)
+    ax_comp.set_xlabel("MAE (mN)")
+    ax_comp.legend(frameon=False, fontsize=8, ncols=3, loc="lower left",
+                   bbox_to_anchor=(0.0, 1.0))
+    ax_mag.barh(positions, values("magnitude_error_mN"), color="0.45", height=0.6)
+    ax_mag.set_xlabel("magnitude error (mN)")
+    ax_angle.barh(positions, values("angle_error_deg"), color="0.65", height=0.6)
+    ax_angle.set_xlabel("angle error (°)")
     for ax in (ax_comp, ax_mag, ax_angle):
-        ax.set_xticks(positions)
-        ax.set_xticklabels([_short(n, 18) for n in names], rotation=35, ha="right",
-                           fontsize=7 if len(names) > 6 else 8)
-        ax.grid(axis="y", alpha=0.3)
-    _draw_table(fig, table, left=0.03, top=0.27, width=0.94, max_height=0.25)
-    fig.text(0.03, 0.285, "Angle error: mean angle between F and F̂ over samples with "
+        ax.set_yticks(positions)
+        ax.set_yticklabels(names if ax is ax_comp else [], fontsize=7 if len(names) > 8 else 8)
+        ax.grid(axis="x", alpha=0.3)
+    fig.text(0.03, 0.415, "Angle error: mean angle between F and F̂ over samples with "
              "|F| > 5 mN. Best of each column in bold.", fontsize=8, color="0.3")
+    _draw_table(fig, table, left=0.03, top=0.4, width=0.94, max_height=0.38)
     return [fig]
 
 
@@ -466,6 +477,31 @@ def _inversion_panel(ax, run: PipelineRun) -> bool:
     return True
 
 
+def _fits(values, n_features: int) -> bool:
+    """Whether ``values`` holds one row (or three) of ``n_features`` numbers."""
+    try:
+        array = np.atleast_2d(np.asarray(values, dtype=float))
+    except (TypeError, ValueError):
+        return False
+    return array.ndim == 2 and n_features in array.shape and array.size > 0
+
+
+def _summary_items(summary: dict) -> list[str]:
+    """``key = value`` strings of a JSON summary: numbers to 4 significant digits, short
+    vectors in full, long ones by their length."""
+    items = []
+    for key, value in summary.items():
+        if _is_number(value):
+            items.append(f"{key} = {value:.4g}")
+        elif isinstance(value, list) and len(value) <= 3 and all(map(_is_number, value)):
+            items.append(f"{key} = (" + ", ".join(f"{v:.4g}" for v in value) + ")")
+        elif isinstance(value, list | dict):
+            items.append(f"{key}: {len(value)} values")
+        else:
+            items.append(f"{key} = {_short(value, 40)}")
+    return items
+
+
 def interpretability_pages(study: StudyResults) -> list[Figure]:
     """Linear coefficients, GP length-scales and Boussinesq–Cerruti estimates, per pipeline."""
     figures = []
@@ -473,27 +509,27 @@ def interpretability_pages(study: StudyResults) -> list[Figure]:
         run = runs[0]
         info = run.entry.get("interpretability") or {}
         names = [str(n) for n in info.get("feature_names") or []]
+        coef, scales = info.get("linear_coef"), info.get("gp_length_scales")
         panels: list[Callable] = []
-        if names and info.get("linear_coef") is not None:
-            panels.append(partial(_coefficient_panel, names=names, coef=info["linear_coef"]))
-        if names and info.get("gp_length_scales") is not None:
-            panels.append(partial(_length_scale_panel, names=names,
-                                  length_scales=info["gp_length_scales"]))
+        if names and coef is not None and np.size(coef) == 3 * len(names):
+            panels.append(partial(_coefficient_panel, names=names, coef=coef))
+        if names and scales is not None and _fits(scales, len(names)):
+            panels.append(partial(_length_scale_panel, names=names, length_scales=scales))
         if run.predictions is not None and "y_inversion" in run.predictions:
             panels.append(partial(_inversion_panel, run=run))
-        inversion_info = info.get("inversion") or {}
-        if not panels and not inversion_info:
+        inversion = info.get("inversion")
+        inversion = inversion if isinstance(inversion, dict) else {}
+        if not panels:
             continue
         fig = _page(study, f"Interpretability: {name}")
         width = 0.97 / max(len(panels), 1)
         for i, panel in enumerate(panels):
             # room on the left of each panel for the feature names
             panel(fig.add_axes((0.03 + i * width + 0.12, 0.2, width - 0.16, 0.64)))
-        if inversion_info:
-            items = [f"{key} = {value:.4g}" if _is_number(value) else f"{key} = {value}"
-                     for key, value in inversion_info.items()]
-            fig.text(0.06, 0.1, "Boussinesq–Cerruti inversion: " + "; ".join(items),
-                     fontsize=9, va="top", wrap=True)
+        if inversion:
+            text = "Boussinesq–Cerruti inversion: " + "; ".join(_summary_items(inversion))
+            fig.text(0.06, 0.11, "\n".join(textwrap.wrap(text, 150)[:4]), fontsize=9,
+                     va="top")
         figures.append(fig)
     return figures
 

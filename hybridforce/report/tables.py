@@ -20,6 +20,7 @@ from hybridforce.report.study_folder import PipelineRun, StudyResults
 __all__ = [
     "PAPER_LABEL", "PAPER_RESULTS", "PAPER_LATENCY", "Table", "format_number",
     "results_table", "runs_table", "errors_table", "paper_table", "ranked_pipelines",
+    "failures", "test_errors",
 ]
 
 #: How the founding paper's numbers are labelled wherever they appear.
@@ -156,11 +157,20 @@ def results_table(study: StudyResults) -> Table:
     done = {name for name, _ in ranked_pipelines(study)}
     for name, runs in study.groups().items():
         if name not in done:
-            error = str(runs[0].entry.get("error") or "failed")
-            error = error if len(error) <= 60 else error[:57] + "..."
             table.rows.append([name, str(runs[0].entry.get("kind", "")), str(len(runs)),
-                               f"failed: {error}"] + [""] * (len(_RESULT_COLUMNS) - 1))
+                               "failed"] + [""] * (len(_RESULT_COLUMNS) - 1))
     return table
+
+
+def failures(study: StudyResults) -> list[tuple[str, str]]:
+    """``(run, error)`` of every run that failed, the error cut to one line of 100 characters."""
+    failed = []
+    for run in study.runs:
+        if not run.done:
+            error = " ".join(str(run.entry.get("error") or "no error recorded").split())
+            label = run.name if run.repeat == 0 else f"{run.name} (repeat {run.repeat})"
+            failed.append((label, error if len(error) <= 100 else error[:99] + "…"))
+    return failed
 
 
 def runs_table(study: StudyResults) -> Table:
@@ -185,31 +195,41 @@ def runs_table(study: StudyResults) -> Table:
     return Table(header=header, rows=rows)
 
 
+def test_errors(study: StudyResults) -> list[tuple[str, dict]]:
+    """Per pipeline (best first), the test-set error metrics, each the mean over repeats.
+
+    Keys: ``mae_per_component_mN`` and ``r_per_component`` (lists of three),
+    ``magnitude_error_mN``, ``angle_error_deg``, ``rmse_mN``; None where not recorded.
+    """
+    summary = []
+    for name, runs in ranked_pipelines(study):
+        errors = {}
+        for key in ("mae_per_component_mN", "r_per_component"):
+            errors[key] = [_mean_std((run.metric("test", key) or [None] * 3)[k]
+                                     for run in runs)[0] for k in range(3)]
+        for key in ("magnitude_error_mN", "angle_error_deg", "rmse_mN"):
+            errors[key] = _mean_std(run.metric("test", key) for run in runs)[0]
+        summary.append((name, errors))
+    return summary
+
+
 def errors_table(study: StudyResults) -> Table:
     """Per-component, magnitude and angle errors on the test set (mean over repeats)."""
     header = ["Pipeline", "MAE Fx (mN)", "MAE Fy (mN)", "MAE Fz (mN)", "r Fx", "r Fy", "r Fz",
               "Magnitude error (mN)", "Angle error (°)", "RMSE (mN)"]
-    table = Table(header=header, rows=[])
-    ranking: dict[int, list[float | None]] = {}
-    lower = {}
-
-    def add(row, column, value, digits, lower_is_better):
-        row.append(format_number(value, digits))
-        ranking.setdefault(column, []).append(value)
-        lower[column] = lower_is_better
-
-    for name, runs in ranked_pipelines(study):
-        row = [name]
-        for list_key, digits, lower_is_better in (("mae_per_component_mN", 2, True),
-                                                  ("r_per_component", 3, False)):
-            for k in range(3):
-                values = [(run.metric("test", list_key) or [None] * 3)[k] for run in runs]
-                add(row, len(row), _mean_std(values)[0], digits, lower_is_better)
-        for key, digits in (("magnitude_error_mN", 2), ("angle_error_deg", 1), ("rmse_mN", 2)):
-            add(row, len(row), _mean_std(run.metric("test", key) for run in runs)[0], digits,
-                True)
-        table.rows.append(row)
-    _mark_best(table, ranking, lower)
+    # (value of a pipeline's errors, decimals, lower is better) per numeric column
+    columns = [(lambda e, k=k: e["mae_per_component_mN"][k], 2, True) for k in range(3)]
+    columns += [(lambda e, k=k: e["r_per_component"][k], 3, False) for k in range(3)]
+    columns += [(lambda e, key=key: e[key], digits, True)
+                for key, digits in (("magnitude_error_mN", 2), ("angle_error_deg", 1),
+                                    ("rmse_mN", 2))]
+    summary = test_errors(study)
+    table = Table(header=header, rows=[[name] + [format_number(value(errors), digits)
+                                                 for value, digits, _ in columns]
+                                       for name, errors in summary])
+    _mark_best(table, {1 + c: [value(errors) for _, errors in summary]
+                       for c, (value, _, _) in enumerate(columns)},
+               {1 + c: lower for c, (_, _, lower) in enumerate(columns)})
     return table
 
 
