@@ -84,6 +84,9 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         Halve (``lr_factor``) the learning rate after this many epochs without improvement.
     lr_factor : float
         Factor applied to the learning rate on a plateau.
+    tol : float
+        Relative improvement of the monitored loss that counts as progress (for both the
+        learning-rate schedule and early stopping).
     weight_decay : float
         Adam L2 penalty.
     max_train_time_s : float or None
@@ -125,7 +128,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
     def __init__(self, architecture: str = "siamcnn", *, width: int = 16, n_blocks: int = 9,
                  concat_after: int = 5, learning_rate: float = 1e-4, batch_size: int = 16,
                  max_epochs: int = 30, patience: int = 10, lr_patience: int = 4,
-                 lr_factor: float = 0.5, weight_decay: float = 0.0,
+                 lr_factor: float = 0.5, tol: float = 1e-4, weight_decay: float = 0.0,
                  max_train_time_s: float | None = None, device: str = "auto",
                  mixed_precision: bool = True, num_workers: int = 0,
                  n_threads: int | None = None, random_state: int = 0):
@@ -139,6 +142,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         self.patience = patience
         self.lr_patience = lr_patience
         self.lr_factor = lr_factor
+        self.tol = tol
         self.weight_decay = weight_decay
         self.max_train_time_s = max_train_time_s
         self.device = device
@@ -167,6 +171,8 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         if not 0 < self.lr_factor < 1:
             raise InputError(f"CNNForceEstimator: lr_factor must lie in (0, 1), got "
                              f"{self.lr_factor!r}")
+        if not 0 <= self.tol < 1:
+            raise InputError(f"CNNForceEstimator: tol must lie in [0, 1), got {self.tol!r}")
         if self.weight_decay < 0:
             raise InputError(f"CNNForceEstimator: weight_decay must be >= 0, got "
                              f"{self.weight_decay!r}")
@@ -245,14 +251,21 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         batch_size = min(int(self.batch_size), n)
         # A last batch of one sample breaks batch norm where space has shrunk to one voxel.
         drop_last = n > batch_size and n % batch_size == 1
+        dataset = PairDataset(X, self.architecture, y_scaled)
+        # The sampler owns the shuffling generator, so that the order of samples does not
+        # depend on how many worker seeds the loader draws (one per epoch without workers,
+        # one in all with persistent workers).
+        sampler = torch.utils.data.RandomSampler(dataset, generator=generator)
         loader = torch.utils.data.DataLoader(
-            PairDataset(X, self.architecture, y_scaled), batch_size=batch_size, shuffle=True,
-            drop_last=drop_last, generator=generator, num_workers=int(self.num_workers),
-            pin_memory=device.type == "cuda", persistent_workers=self.num_workers > 0)
+            dataset, batch_size=batch_size, sampler=sampler, drop_last=drop_last,
+            generator=torch.Generator().manual_seed(int(self.random_state)),
+            num_workers=int(self.num_workers), pin_memory=device.type == "cuda",
+            persistent_workers=self.num_workers > 0)
         optimizer = torch.optim.Adam(network.parameters(), lr=float(self.learning_rate),
                                      weight_decay=float(self.weight_decay))
         scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
-            optimizer, mode="min", factor=float(self.lr_factor), patience=int(self.lr_patience))
+            optimizer, mode="min", factor=float(self.lr_factor), patience=int(self.lr_patience),
+            threshold=float(self.tol), threshold_mode="rel", eps=0.0)
         grad_scaler = runtime.make_grad_scaler(device, self.mixed_precision)
         history = []
         best_loss, best_state, best_epoch, stale = np.inf, None, 0, 0
@@ -283,7 +296,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                             "time_s": time.perf_counter() - start})
             logger.debug("%s epoch %d: train %.4g, val %s", self.architecture, epoch,
                          train_loss, "-" if val_loss is None else f"{val_loss:.4g}")
-            if monitored < best_loss:
+            if monitored < best_loss * (1.0 - self.tol):
                 best_loss, best_epoch, stale = monitored, epoch, 0
                 best_state = copy.deepcopy(network.state_dict())
             else:

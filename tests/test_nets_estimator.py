@@ -1,0 +1,156 @@
+"""CNNForceEstimator: training, determinism, persistence and input checks (16³, width 4)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.numpy import load_file, save_file
+from scipy import ndimage
+
+from hybridforce.data import DatasetWriter, load_dataset
+from hybridforce.errors import InputError
+from hybridforce.estimators.nets import ARCHITECTURES, CNNForceEstimator
+
+SIZE = 16
+
+
+def _pairs(n, seed=0, size=SIZE):
+    """Pairs whose deformed volume is the reference translated in proportion to the force.
+
+    Fz (0 to 0.3 N) pushes the texture up to 2.4 voxels along Z, Fx and Fy (±0.05 N) up to
+    ±1 voxel laterally: a force the networks can read from the images.
+    """
+    rng = np.random.default_rng(seed)
+    ref = ndimage.gaussian_filter(rng.random((size,) * 3), 1.5)
+    ref = ((ref - ref.min()) / (ref.max() - ref.min())).astype(np.float32)
+    y = np.column_stack([rng.uniform(-0.05, 0.05, n), rng.uniform(-0.05, 0.05, n),
+                         rng.uniform(0.0, 0.3, n)])
+    X = np.empty((n, 2, size, size, size), np.float32)
+    for i, (fx, fy, fz) in enumerate(y):
+        X[i, 0] = ref
+        X[i, 1] = ndimage.shift(ref, (8 * fz, 20 * fy, 20 * fx), order=1, mode="nearest")
+    return X, y
+
+
+def _tiny(**params):
+    base = dict(width=4, batch_size=4, max_epochs=2, learning_rate=3e-3, device="cpu",
+                n_threads=1)
+    base.update(params)
+    return CNNForceEstimator(**base)
+
+
+def _same_weights(a, b):
+    sa, sb = a.network_.state_dict(), b.network_.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_tiny_siamcnn_overfits_16_pairs():
+    X, y = _pairs(16)
+    est = _tiny(batch_size=8, max_epochs=100, patience=100, lr_patience=100).fit(X, y)
+    losses = [h["train_loss"] for h in est.history_]
+    assert losses[-1] <= 0.1 * losses[0]  # training loss falls by at least 90 %
+    # Eval-mode predictions beat predicting the mean force by a wide margin.
+    mse = np.mean(((est.predict(X) - y) / est.y_scale_) ** 2)
+    baseline = np.mean(((y - y.mean(axis=0)) / est.y_scale_) ** 2)
+    assert mse < 0.3 * baseline
+    assert est.train_time_s_ > 0 and est.n_epochs_ == 100
+
+
+@pytest.mark.parametrize("name", sorted(ARCHITECTURES))
+def test_every_variant_fits_and_predicts_forces(name):
+    X, y = _pairs(6)
+    est = _tiny(architecture=name, max_epochs=1).fit(X, y)
+    pred = est.predict(X[:5], batch_size=2)
+    assert pred.shape == (5, 3) and pred.dtype == np.float64 and np.all(np.isfinite(pred))
+    assert est.volume_shape_ == (SIZE,) * 3
+
+
+def test_two_cpu_runs_with_one_seed_give_identical_weights():
+    X, y = _pairs(8)
+    a = _tiny(random_state=3).fit(X, y)
+    b = _tiny(random_state=3).fit(X, y)
+    c = _tiny(random_state=4).fit(X, y)
+    assert _same_weights(a, b)
+    assert not _same_weights(a, c)
+    np.testing.assert_array_equal(a.predict(X), b.predict(X))
+    assert [h["train_loss"] for h in a.history_] == [h["train_loss"] for h in b.history_]
+
+
+def test_save_load_through_safetensors_gives_identical_predictions(tmp_path):
+    X, y = _pairs(8)
+    est = _tiny(architecture="diffcnn_minus").fit(X, y)
+    config, arrays = est._get_state()
+    (tmp_path / "model.json").write_text(json.dumps(config))
+    save_file(arrays, str(tmp_path / "model.safetensors"))
+    loaded = CNNForceEstimator._from_state(json.loads((tmp_path / "model.json").read_text()),
+                                           load_file(str(tmp_path / "model.safetensors")))
+    np.testing.assert_array_equal(loaded.predict(X), est.predict(X))
+    np.testing.assert_array_equal(loaded.y_scale_, est.y_scale_)
+    assert loaded.get_params() == est.get_params()
+    assert loaded.history_ == est.history_
+
+
+def test_best_checkpoint_is_kept_and_validation_drives_it():
+    X, y = _pairs(12, seed=1)
+    X_val, y_val = _pairs(6, seed=2)
+    est = _tiny(max_epochs=5, patience=5, learning_rate=3e-2).fit(X, y, X_val, y_val)
+    val = [h["val_loss"] for h in est.history_]
+    assert est.best_epoch_ == int(np.argmin(val)) + 1
+    mse = np.mean(((est.predict(X_val) - y_val) / est.y_scale_) ** 2)
+    np.testing.assert_allclose(mse, min(val), rtol=1e-4)
+
+
+def test_learning_rate_halves_on_plateau_and_training_stops_early():
+    X, y = _pairs(4)
+    # Steps too small to gain 1 % per epoch: a plateau from the first epoch on.
+    est = _tiny(max_epochs=20, patience=3, lr_patience=1, learning_rate=1e-9,
+                tol=0.01).fit(X, y)
+    assert est.n_epochs_ == 4 and est.best_epoch_ == 1
+    lrs = [h["lr"] for h in est.history_]
+    assert lrs[-1] < lrs[0] and all(b in (a, a / 2) for a, b in zip(lrs, lrs[1:]))
+
+
+def test_time_budget_stops_training():
+    X, y = _pairs(8)
+    est = _tiny(max_epochs=50, patience=50, max_train_time_s=1e-3).fit(X, y)
+    assert est.n_epochs_ == 1
+
+
+def _write_dataset(path, X, y):
+    with DatasetWriter(path, shape=X.shape[2:], spacing_mm=(0.04, 0.16, 0.16),
+                       n_references=len(X), n_samples=len(X)) as w:
+        for i, (pair, force) in enumerate(zip(X, y)):
+            w.write_reference(i, pair[0])
+            w.write_sample(i, reference_index=i, deformed=pair[1], force=force)
+    return load_dataset(path)
+
+
+def test_training_streams_from_the_hdf5_file_with_workers(tmp_path):
+    X, y = _pairs(8)
+    ds = _write_dataset(tmp_path / "pairs.h5", X, y)
+    pairs = ds.pairs()
+    in_memory = _tiny().fit(np.asarray(pairs), ds.forces)
+    streamed = _tiny(num_workers=2).fit(pairs, ds.forces)
+    assert _same_weights(in_memory, streamed)
+    np.testing.assert_array_equal(streamed.predict(pairs.subset(slice(2, 6))),
+                                  in_memory.predict(np.asarray(pairs)[2:6]))
+
+
+def test_wrong_shapes_and_names_are_refused_clearly():
+    X, y = _pairs(4)
+    est = _tiny(max_epochs=1).fit(X, y)
+    with pytest.raises(InputError, match=r"trained on \(16, 16, 16\).*\(n, 2, 16, 16, 16\)"):
+        est.predict(np.zeros((2, 2, 16, 16, 8), np.float32))
+    with pytest.raises(InputError, match=r"expected pairs of volumes of shape"):
+        est.predict(X[:, 1])
+    with pytest.raises(InputError, match=r"expected pairs"):
+        _tiny().fit(X[:, :1], y)
+    with pytest.raises(InputError, match=r"y: expected forces of shape \(4, 3\)"):
+        _tiny().fit(X, y[:, :2])
+    with pytest.raises(InputError, match="did you mean 'siamcnn'"):
+        _tiny(architecture="siamcn").fit(X, y)
+    with pytest.raises(InputError, match="concat_after"):
+        _tiny(concat_after=12).fit(X, y)
+    with pytest.raises(InputError, match="X_val"):
+        _tiny().fit(X, y, X_val=X)
