@@ -128,6 +128,8 @@ def _key_value_block(fig: Figure, x: float, y: float, heading: str, items, *,
     for key, value in items:
         lines = textwrap.wrap(f"{key}: {value}", width=width, subsequent_indent="    ") or [""]
         for line in lines:
+            if y < 0.04:  # the page is full
+                return y
             fig.text(x, y, line, fontsize=9, va="top", family="monospace")
             y -= 0.024
     return y - 0.02
