@@ -5,11 +5,12 @@ import json
 import numpy as np
 import pytest
 import torch
-from safetensors.numpy import load_file, save_file
+from safetensors.numpy import load_file
 from scipy import ndimage
 
 from hybridforce.data import DatasetWriter, load_dataset
 from hybridforce.errors import InputError
+from hybridforce.estimators import load_estimator, save_estimator
 from hybridforce.estimators.nets import ARCHITECTURES, CNNForceEstimator
 
 SIZE = 16
@@ -77,14 +78,17 @@ def test_two_cpu_runs_with_one_seed_give_identical_weights():
     assert [h["train_loss"] for h in a.history_] == [h["train_loss"] for h in b.history_]
 
 
-def test_save_load_through_safetensors_gives_identical_predictions(tmp_path):
+def test_save_load_gives_identical_predictions(tmp_path):
     X, y = _pairs(8)
     est = _tiny(architecture="diffcnn_minus").fit(X, y)
-    config, arrays = est._get_state()
-    (tmp_path / "model.json").write_text(json.dumps(config))
-    save_file(arrays, str(tmp_path / "model.safetensors"))
-    loaded = CNNForceEstimator._from_state(json.loads((tmp_path / "model.json").read_text()),
-                                           load_file(str(tmp_path / "model.safetensors")))
+    save_estimator(est, tmp_path / "cnn")
+    document = json.loads((tmp_path / "cnn" / "model.json").read_text())
+    assert document["class"] == "CNNForceEstimator"
+    weights = load_file(str(tmp_path / "cnn" / "model.safetensors"))
+    assert len([k for k in weights if k.startswith("network.")]) == \
+        len(est.network_.state_dict())
+    loaded = load_estimator(tmp_path / "cnn")
+    assert isinstance(loaded, CNNForceEstimator)
     np.testing.assert_array_equal(loaded.predict(X), est.predict(X))
     np.testing.assert_array_equal(loaded.y_scale_, est.y_scale_)
     assert loaded.get_params() == est.get_params()

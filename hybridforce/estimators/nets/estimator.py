@@ -31,6 +31,7 @@ from hybridforce.estimators.nets.data import (
     iter_batches,
 )
 from hybridforce.estimators.nets.network import ForceResNet, count_parameters
+from hybridforce.estimators.persistence import register_model_class
 from hybridforce.progress import progress
 
 __all__ = ["CNNForceEstimator"]
@@ -57,6 +58,7 @@ def _train_batch(network, optimizer, grad_scaler, x, y, device, mixed_precision)
     return float(loss.detach())
 
 
+@register_model_class
 class CNNForceEstimator(RegressorMixin, BaseEstimator):
     """Force regression with the Siamese / difference / surface CNNs of Gessert et al.
 
@@ -367,7 +369,11 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
 
     # -- persistence (hybridforce.estimators.persistence) -----------------------------------
     def _get_state(self) -> tuple[dict, dict[str, np.ndarray]]:
-        """JSON-safe configuration and the arrays (weights, scaler) of a fitted model."""
+        """JSON-safe configuration and the arrays (weights, scaler) of a fitted model.
+
+        Arrays: ``y_min``, ``y_scale`` and ``network.<name>`` for every entry of the
+        network's ``state_dict`` (weights, batch-norm statistics), as numpy arrays.
+        """
         check_is_fitted(self, "network_")
         config = {
             "params": self.get_params(),
@@ -378,6 +384,10 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
             "best_epoch": self.best_epoch_,
             "best_loss": self.best_loss_,
             "n_parameters": self.n_parameters_,
+            "label_scaling": {"kind": "minmax", "unit": "N",
+                              "y_scaled": "(y - y_min) / y_scale",
+                              "y_min": [float(v) for v in self.y_min_],
+                              "y_scale": [float(v) for v in self.y_scale_]},
         }
         arrays = {"y_min": np.asarray(self.y_min_, np.float64),
                   "y_scale": np.asarray(self.y_scale_, np.float64)}
