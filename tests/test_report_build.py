@@ -96,6 +96,8 @@ def make_study_folder(folder, *, full=True, seed=0):
         time_s = (np.arange(n) % FRAMES_PER_SEQUENCE) * 0.1
         metrics = _metrics(y_true, y_pred, split)
         metrics["test_smoothed"] = force_metrics(y_true[split == 2], y_smooth[split == 2])
+        metrics["test_smoothed"]["coverage_2sigma"] = float(
+            np.mean(np.abs(y_smooth - y_true)[split == 2] <= 2 * 0.004))
         entries.append({
             "name": "flow_gp_kalman", "kind": "hybrid", "description": "streaming",
             "features": ["flow"], "estimator": "gaussian_process", "smoother": "kalman",
@@ -208,6 +210,8 @@ def test_text_names_every_pipeline_and_its_metrics(full_report):
             assert f"{_fmt(np.mean(acc), 3)} ± {_fmt(np.std(acc, ddof=1), 3)}" in pages[1]
     smoothed = by_name["flow_gp_kalman"][0]["metrics"]["test_smoothed"]["mae_mN"]
     assert f"smoothed {_fmt(smoothed, 2)} mN" in pages[-1]
+    coverage = by_name["flow_gp_kalman"][0]["metrics"]["test_smoothed"]["coverage_2sigma"]
+    assert f"±2σ band: {100 * coverage:.0f} %" in pages[-1]
 
 
 def test_every_page_is_a_png_and_every_table_a_csv(full_report):
@@ -230,9 +234,11 @@ def test_every_page_is_a_png_and_every_table_a_csv(full_report):
         assert (folder / "report" / f"table_{name}.csv").is_file()
 
 
-def test_pages_without_data_are_left_out(tmp_path):
+def test_pages_without_data_are_left_out(tmp_path, capsys):
     make_study_folder(tmp_path, full=False)
-    pages = _pages_text(build_report(tmp_path))
+    assert main(["report", str(tmp_path)]) == 0  # the CLI builds the same report
+    assert capsys.readouterr().out.strip() == f"wrote {tmp_path / 'report.pdf'}"
+    pages = _pages_text(tmp_path / "report.pdf")
     assert len(pages) == 5
     text = "\n".join(pages)
     for absent in ("Results per run", "Interpretability", "Example pair", "Streaming"):

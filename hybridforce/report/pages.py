@@ -654,8 +654,14 @@ def streaming_pages(study: StudyResults) -> list[Figure]:
                    bbox_to_anchor=(0.98, 0.93))
         raw_mae, smooth_mae = run.metric("test", "mae_mN"), run.metric("test_smoothed",
                                                                        "mae_mN")
-        fig.text(0.03, 0.905, f"test MAE raw {format_number(raw_mae, 2)} mN, smoothed "
-                 f"{format_number(smooth_mae, 2)} mN", fontsize=10)
+        summary = (f"test MAE raw {format_number(raw_mae, 2)} mN, smoothed "
+                   f"{format_number(smooth_mae, 2)} mN")
+        smoothed = (run.entry.get("metrics") or {}).get("test_smoothed") or {}
+        for key, value in smoothed.items():  # e.g. coverage_2sigma, a fraction of samples
+            if key.startswith("coverage_") and _is_number(value):
+                band = key.removeprefix("coverage_").replace("sigma", "σ")
+                summary += f"; true component inside the ±{band} band: {100 * value:.0f} %"
+        fig.text(0.03, 0.905, summary, fontsize=10)
         figures.append(fig)
     return figures
 
