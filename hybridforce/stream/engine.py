@@ -66,9 +66,10 @@ class FrameQueue:
         """
         with self._cond:
             if len(self._items) >= self.maxsize:
-                victim = next((f for f in self._items if not f.reference), None)
-                if victim is not None:
-                    self._items.remove(victim)
+                at = next((i for i, f in enumerate(self._items) if not f.reference), None)
+                if at is not None:
+                    victim = self._items[at]
+                    del self._items[at]
                     self.dropped += 1
                     log = logger.warning if self.dropped == 1 or self.dropped % 100 == 0 \
                         else logger.debug
@@ -124,7 +125,8 @@ class StreamEngine:
         optionally ``prepare_reference(reference)`` and a ``shape`` attribute (the grid it
         was trained on; otherwise the first reference sets it).
     smoother : object, optional
-        A Kalman smoother with ``step(z, R, t)`` (``z=None``: predict only) and
+        A Kalman smoother with ``step(z, R, t)`` (``z=None``: predict only; ``R`` the
+        measurement variances (3,) in N²; returns the filtered mean and std (3,)) and
         ``reset()``, e.g. :class:`~hybridforce.estimators.KalmanForceSmoother`
         (default: a new one with its default parameters).
     measurement_std_N : float
@@ -268,8 +270,8 @@ class StreamEngine:
             result = self.smoother.step(None, None, t)
         else:
             std = z_std if z_std is not None else np.full(3, self.measurement_std_N)
-            R = np.diag(np.maximum(std, 1e-6) ** 2)
-            result = self.smoother.step(z, R, t)
+            variance = np.maximum(std, 1e-6) ** 2             # R = diag(std²), per component
+            result = self.smoother.step(z, variance, t)
         self._state = _mean_std(result)
         return self._state
 

@@ -60,7 +60,7 @@ class FrameError(ValueError):
     """A frame that breaks the protocol (bad magic, header, type or size)."""
 
 
-@dataclass
+@dataclass(eq=False)
 class Frame:
     """One volume arriving at the engine.
 

@@ -1,0 +1,137 @@
+"""The streaming engine: validation, Kalman smoothing with real time steps, dropping, policy."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from hybridforce.estimators import KalmanForceSmoother
+from hybridforce.stream import StreamEngine, TcpSource, send_frames
+from hybridforce.stream.protocol import Frame
+
+SHAPE = (4, 4, 4)
+
+
+class VoxelForceModel:
+    """A model that reads its 'measured' force from the first three voxels of the volume.
+
+    Lets a test choose exactly what the estimator measures (true force + known noise) and
+    what std it reports, so that the engine's smoothing can be checked against the truth.
+    """
+
+    shape = SHAPE
+
+    def __init__(self, std_N=0.01, delay_s=0.0):
+        self.std_N = std_N
+        self.delay_s = delay_s
+        self.prepared = 0
+
+    def prepare_reference(self, reference):
+        self.prepared += 1
+
+    def estimate(self, reference, deformed):
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        return deformed.reshape(-1)[:3] - reference.reshape(-1)[:3], np.full(3, self.std_N)
+
+
+def _volume_with(force):
+    v = np.zeros(SHAPE, dtype=np.float32)
+    v.reshape(-1)[:3] = force
+    return v
+
+
+def _press_hold_release(n=120, rate_hz=20.0):
+    t = np.arange(n) / rate_hz
+    # smooth press (0 -> 0.2 N in Fz, small shear) then hold then release
+    ramp = np.clip(np.minimum(t, t[-1] - t) / 1.5, 0, 1)
+    force = np.stack([0.02 * ramp, -0.01 * ramp, 0.2 * ramp], axis=1)
+    return t, force
+
+
+def _frames(t, measured, truth, reference=None):
+    frames = [Frame(np.zeros(SHAPE, np.float32) if reference is None else reference,
+                    t=float(t[0]), index=0, reference=True)]
+    for i, (ti, z, f) in enumerate(zip(t, measured, truth)):
+        frames.append(Frame(_volume_with(z), t=float(ti), index=i + 1, force_N=f,
+                            received=time.perf_counter()))
+    return frames
+
+
+def test_smoothing_beats_raw_and_two_sigma_band_is_honest():
+    rng = np.random.default_rng(0)
+    t, truth = _press_hold_release(n=300)
+    noise_std = 0.01
+    measured = truth + rng.normal(0, noise_std, truth.shape)
+    smoother = KalmanForceSmoother()
+    # fit the process noise on one sequence, stream another (as a study would)
+    other = truth + rng.normal(0, noise_std, truth.shape)
+    smoother.fit(other, truth, ts=t)
+    engine = StreamEngine(VoxelForceModel(std_N=noise_std), smoother)
+    estimates = [e for e in map(engine.process, _frames(t, measured, truth)) if e is not None]
+    summary = engine.summary.as_dict()
+    assert summary["valid"] == len(t) == len(estimates)
+    assert summary["mae_smoothed_mN"] <= 0.7 * summary["mae_raw_mN"]
+    assert 0.85 <= summary["coverage_2sigma"] <= 1.0
+    # the raw std is the model's, and the raw MAE is the noise's: E|N(0, s)| = s sqrt(2/pi)
+    assert summary["mae_raw_mN"] == pytest.approx(1e3 * noise_std * np.sqrt(2 / np.pi),
+                                                  rel=0.1)
+    assert summary["coverage_2sigma_raw"] == pytest.approx(0.954, abs=0.03)
+
+
+def test_bad_frames_are_flagged_and_the_run_goes_on():
+    t, truth = _press_hold_release(n=12)
+    frames = _frames(t, truth, truth)
+    frames[4].volume = frames[4].volume.copy()
+    frames[4].volume[1, 1, 1] = np.nan                         # NaN
+    frames[6].volume = np.zeros((3, 4, 4), np.float32)         # wrong shape
+    frames[8].t = float(t[2])                                  # out of order
+    frames[9].volume = np.full(SHAPE, np.inf, np.float32)      # inf
+    engine = StreamEngine(VoxelForceModel(), KalmanForceSmoother())
+    out = [engine.process(f) for f in frames]
+    assert out[0] is None                                      # the reference
+    flagged = {e["frame"]: e["reason"] for e in out[1:] if not e["valid"]}
+    assert set(flagged) == {4, 6, 8, 9}
+    assert "NaN" in flagged[4] and "shape" in flagged[6] and "timestamp" in flagged[8]
+    for e in out[1:]:
+        if not e["valid"]:
+            assert e["raw_force_N"] is None
+            assert all(np.isfinite(e["force_N"]))              # a prediction is still given
+    # a missing measurement widens the uncertainty
+    assert out[4]["std_N"][2] > out[3]["std_N"][2]
+    s = engine.summary.as_dict()
+    assert (s["valid"], s["invalid"], s["references"]) == (8, 4, 1)
+    assert out[-1]["valid"]                                    # the stream went on
+
+
+def test_new_reference_on_request_and_by_no_contact_policy():
+    model = VoxelForceModel()
+    engine = StreamEngine(model, KalmanForceSmoother(), rebaseline_after=3,
+                          contact_threshold_N=0.005)
+    engine.process(Frame(np.zeros(SHAPE, np.float32), t=0.0, reference=True))
+    for i in range(1, 4):  # three frames without contact -> the third becomes the reference
+        engine.process(Frame(_volume_with([0.0, 0.0, 0.001]), t=0.1 * i, index=i))
+    assert model.prepared == 2
+    assert engine.reference.reshape(-1)[2] == pytest.approx(0.001)
+    e = engine.process(Frame(_volume_with([0.0, 0.0, 0.101]), t=0.4, index=4))
+    assert e["raw_force_N"][2] == pytest.approx(0.1)          # measured against the new one
+    engine.request_reference()
+    assert engine.process(Frame(_volume_with([0, 0, 0.2]), t=0.5, index=5)) is None
+    assert model.prepared == 3
+
+
+def test_live_source_drops_the_oldest_frames_when_behind():
+    source = TcpSource("127.0.0.1", 0, idle_timeout_s=1.0).start()
+    engine = StreamEngine(VoxelForceModel(delay_s=0.03), KalmanForceSmoother(), queue_size=2)
+    results = {}
+    thread = threading.Thread(target=lambda: results.update(engine.run(source)), daemon=True)
+    thread.start()
+    frames = [(np.zeros(SHAPE, np.float32), 0.0, {"reference": True})]
+    frames += [(_volume_with([0, 0, 0.01 * i]), 0.01 * i) for i in range(1, 41)]
+    send_frames(source.address, frames)
+    thread.join(20)
+    assert not thread.is_alive()
+    assert results["dropped"] > 0
+    assert results["valid"] + results["dropped"] == 40
+    assert results["references"] == 1
