@@ -7,7 +7,6 @@ data the page shows, so that no page is drawn empty. Forces are drawn in mN.
 
 from __future__ import annotations
 
-import math
 import textwrap
 from collections.abc import Callable
 from functools import partial
@@ -17,11 +16,25 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from hybridforce.features.surfaces import surface_depth_map
+from hybridforce.report.layout import (
+    COMPONENT_COLORS,
+    COMPONENTS,
+    PAGE_SIZE,
+    TEST_COLOR,
+    TRAIN_COLOR,
+    draw_table,
+    format_vector,
+    is_number,
+    new_page,
+    r2_score,
+    shorten,
+    to_mN,
+    write_key_values,
+)
 from hybridforce.report.study_folder import SPLIT_CODES, PipelineRun, StudyResults
 from hybridforce.report.tables import (
     PAPER_LABEL,
     PAPER_LATENCY,
-    Table,
     errors_table,
     failures,
     format_number,
@@ -38,11 +51,6 @@ __all__ = [
     "example_pair_page", "streaming_pages",
 ]
 
-PAGE_SIZE = (11.69, 8.27)  # A4 landscape, inches
-COMPONENTS = ("Fx", "Fy", "Fz")
-COMPONENT_COLORS = ("tab:orange", "tab:green", "tab:purple")
-TRAIN_COLOR, TEST_COLOR = "tab:red", "tab:blue"
-BEST_CELL_COLOR = "#d9f2d9"
 #: How many of the best pipelines get the prediction and residual plots.
 N_BEST = 2
 #: Features shown per interpretability panel (the most influential ones).
@@ -51,106 +59,8 @@ MAX_FEATURES = 20
 MAX_SEQUENCES = 3
 
 
-# --- shared drawing helpers -------------------------------------------------------------------
-def _page(study: StudyResults, title: str) -> Figure:
-    fig = Figure(figsize=PAGE_SIZE)
-    fig.text(0.03, 0.965, title, fontsize=16, fontweight="bold", va="top")
-    fig.text(0.97, 0.965, f"hybridforce study: {study.name}", fontsize=9, color="0.4",
-             ha="right", va="top")
-    return fig
-
-
-def _short(text: str, width: int) -> str:
-    """``text`` cut to ``width`` characters by an ellipsis in the middle (ends stay legible)."""
-    text = str(text)
-    if len(text) <= width:
-        return text
-    head = (width - 1) // 2
-    return text[:head] + "…" + text[len(text) - (width - 1 - head):]
-
-
-def _text_width_em(text: str, bold: bool) -> float:
-    """Rough width of ``text`` in ems (DejaVu Sans digits are 0.64 em wide)."""
-    return max(len(line) for line in text.split("\n")) * (0.70 if bold else 0.64)
-
-
-def _draw_table(fig: Figure, table: Table, *, left: float, top: float, width: float,
-                max_height: float, fontsize: float = 9.0) -> float:
-    """Draw ``table`` below ``top`` (figure fraction): bold header, best cells bold on green.
-
-    The font shrinks until the table fits ``width`` and ``max_height``; returns the bottom of
-    the table in figure fraction.
-    """
-    if not table.rows:
-        return top
-    header = ["\n".join(textwrap.wrap(h, 14)) or h for h in table.header]
-    header_lines = max(h.count("\n") + 1 for h in header)
-    ems = np.array([
-        max(_text_width_em(header[c], True),
-            *(_text_width_em(row[c], (r, c) in table.best) for r, row in enumerate(table.rows)))
-        + 1.2 for c in range(len(header))])
-    width_pt = width * PAGE_SIZE[0] * 72
-    fontsize = min(fontsize, width_pt / ems.sum())
-    height_pt = max_height * PAGE_SIZE[1] * 72
-    lines = 1.9 * len(table.rows) + 1.25 * header_lines + 0.8
-    fontsize = min(fontsize, height_pt / lines)
-    row_height = 1.9 * fontsize / 72 / PAGE_SIZE[1]
-    header_height = (1.25 * header_lines + 0.8) * fontsize / 72 / PAGE_SIZE[1]
-    total = row_height * len(table.rows) + header_height
-    ax = fig.add_axes((left, top - total, width, total))
-    ax.axis("off")
-    drawn = ax.table(cellText=table.rows, colLabels=header, colWidths=list(ems / ems.sum()),
-                     bbox=(0, 0, 1, 1), cellLoc="center")
-    drawn.auto_set_font_size(False)
-    drawn.set_fontsize(fontsize)
-    for (row, column), cell in drawn.get_celld().items():
-        cell.set_edgecolor("0.75")
-        if row == 0:
-            cell.set_text_props(fontweight="bold")
-            cell.set_facecolor("0.92")
-            cell.set_height(header_height / total)
-        else:
-            cell.set_height(row_height / total)
-            if (row - 1, column) in table.best:
-                cell.set_text_props(fontweight="bold")
-                cell.set_facecolor(BEST_CELL_COLOR)
-        if column == 0 and row > 0:
-            cell.set_text_props(ha="left")
-            cell.PAD = 0.3 / ems[0]
-    return top - total
-
-
-def _key_value_block(fig: Figure, x: float, y: float, heading: str, items, *,
-                     width: int = 60) -> float:
-    """Write ``heading`` and ``key: value`` lines from ``(x, y)`` down; return the next y."""
-    fig.text(x, y, heading, fontsize=12, fontweight="bold", va="top")
-    y -= 0.035
-    for key, value in items:
-        lines = textwrap.wrap(f"{key}: {value}", width=width, subsequent_indent="    ") or [""]
-        for line in lines:
-            if y < 0.04:  # the page is full
-                return y
-            fig.text(x, y, line, fontsize=9, va="top", family="monospace")
-            y -= 0.024
-    return y - 0.02
-
-
-def _vector(values, digits: int = 2) -> str:
-    if values is None:
-        return "–"
-    return "(" + ", ".join(format_number(v, digits) for v in values) + ")"
-
-
-def _mN(forces_N) -> np.ndarray:
-    return np.asarray(forces_N, dtype=float) * 1e3
-
-
-def _r2(y_true, y_pred) -> float:
-    ss_tot = float(((y_true - y_true.mean()) ** 2).sum())
-    return 1.0 - float(((y_true - y_pred) ** 2).sum()) / ss_tot if ss_tot > 0 else math.nan
-
-
 def _evaluation_split(run: PipelineRun) -> tuple[str, tuple[np.ndarray, np.ndarray]] | None:
+    """The first of test, val, train that the run has predictions for, with them."""
     for split in ("test", "val", "train"):
         data = run.split_predictions(split)
         if data is not None:
@@ -178,15 +88,15 @@ def title_page(study: StudyResults) -> list[Figure]:
         ("samples / references / subjects",
          f"{data.get('n_samples', '–')} / {data.get('n_references', '–')} / "
          f"{data.get('n_subjects', '–')}"),
-        ("shape (Z, Y, X)", _vector(data.get("shape"), 0)),
-        ("spacing (dz, dy, dx) mm", _vector(data.get("spacing_mm"), 4)),
-        ("force mean (Fx, Fy, Fz) mN", _vector(data.get("force_mean_mN"))),
-        ("force std mN", _vector(data.get("force_std_mN"))),
-        ("force min mN", _vector(data.get("force_min_mN"))),
-        ("force max mN", _vector(data.get("force_max_mN"))),
+        ("shape (Z, Y, X)", format_vector(data.get("shape"), 0)),
+        ("spacing (dz, dy, dx) mm", format_vector(data.get("spacing_mm"), 4)),
+        ("force mean (Fx, Fy, Fz) mN", format_vector(data.get("force_mean_mN"))),
+        ("force std mN", format_vector(data.get("force_std_mN"))),
+        ("force min mN", format_vector(data.get("force_min_mN"))),
+        ("force max mN", format_vector(data.get("force_max_mN"))),
         ("sequences", "yes" if data.get("has_sequences") else "no"),
     ]
-    y_left = _key_value_block(fig, 0.05, top, "Data set", dataset_items)
+    y_left = write_key_values(fig, 0.05, top, "Data set", dataset_items)
     ratios = split.get("ratios")
     split_items = [
         ("kind", split.get("kind", "–")),
@@ -197,7 +107,7 @@ def title_page(study: StudyResults) -> list[Figure]:
     ]
     if split.get("test_subjects"):
         split_items.append(("test subjects", ", ".join(map(str, split["test_subjects"]))))
-    _key_value_block(fig, 0.05, y_left, "Split", split_items)
+    write_key_values(fig, 0.05, y_left, "Split", split_items)
 
     study_items = [
         ("config", info.get("config_file", "–")),
@@ -206,14 +116,14 @@ def title_page(study: StudyResults) -> list[Figure]:
         ("pipelines", f"{len(study.groups())} ({len(study.runs)} runs, "
                       f"{len(study.runs) - len(study.done_runs)} failed)"),
     ]
-    y_right = _key_value_block(fig, 0.53, top, "Study", study_items, width=62)
+    y_right = write_key_values(fig, 0.53, top, "Study", study_items, width=62)
     environment = study.section("environment")
     env_items = []
     for key, value in environment.items():
         if isinstance(value, dict):
             value = ", ".join(f"{k} {v}" for k, v in value.items())
-        env_items.append((key, _short(value, 150)))
-    _key_value_block(fig, 0.53, y_right, "Environment", env_items[:14], width=62)
+        env_items.append((key, shorten(value, 150)))
+    write_key_values(fig, 0.53, y_right, "Environment", env_items[:14], width=62)
     return [fig]
 
 
@@ -223,8 +133,8 @@ def results_page(study: StudyResults) -> list[Figure]:
     table = results_table(study)
     if not table.rows:
         return []
-    fig = _page(study, "Results")
-    bottom = _draw_table(fig, table, left=0.03, top=0.9, width=0.94, max_height=0.5)
+    fig = new_page(study, "Results")
+    bottom = draw_table(fig, table, left=0.03, top=0.9, width=0.94, max_height=0.5)
     repeated = any(row[2] != "1" for row in table.rows)
     notes = [
         "Best value of each column in bold on green. Test MAE: mean ± std of the per-sample "
@@ -242,7 +152,7 @@ def results_page(study: StudyResults) -> list[Figure]:
         y -= 0.025
     y -= 0.015
     fig.text(0.03, y, f"Reference: {PAPER_LABEL}", fontsize=11, fontweight="bold", va="top")
-    _draw_table(fig, paper_table(), left=0.03, top=y - 0.035, width=0.55,
+    draw_table(fig, paper_table(), left=0.03, top=y - 0.035, width=0.55,
                 max_height=y - 0.07, fontsize=8)
     fig.text(0.62, y - 0.04, "Inference in the paper: "
              f"{PAPER_LATENCY[0]} ± {PAPER_LATENCY[1]} ms per estimate\n"
@@ -258,8 +168,8 @@ def runs_page(study: StudyResults) -> list[Figure]:
     table = runs_table(study)
     if not table.rows:
         return []
-    fig = _page(study, "Results per run")
-    _draw_table(fig, table, left=0.03, top=0.9, width=0.94, max_height=0.85)
+    fig = new_page(study, "Results per run")
+    draw_table(fig, table, left=0.03, top=0.9, width=0.94, max_height=0.85)
     return [fig]
 
 
@@ -284,7 +194,7 @@ def mae_distribution_page(study: StudyResults) -> list[Figure]:
         times.append((np.mean(time), np.std(time)) if time else (np.nan, 0.0))
     if not names:
         return []
-    fig = _page(study, "Per-sample MAE and training time")
+    fig = new_page(study, "Per-sample MAE and training time")
     ax_box, ax_time = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": (3, 1.4)})
     fig.subplots_adjust(left=0.08, right=0.97, top=0.88, bottom=0.2, hspace=0.08)
     positions = np.arange(len(names), dtype=float)
@@ -316,7 +226,7 @@ def mae_distribution_page(study: StudyResults) -> list[Figure]:
         ax_time.set_ylabel("training time (s)")
     ax_time.grid(axis="y", alpha=0.3)
     ax_time.set_xticks(positions)
-    ax_time.set_xticklabels([_short(n, 28) for n in names], rotation=30, ha="right")
+    ax_time.set_xticklabels([shorten(n, 28) for n in names], rotation=30, ha="right")
     ax_time.set_xlim(-0.6, len(names) - 0.4)
     return [fig]
 
@@ -333,13 +243,13 @@ def best_pipelines_page(study: StudyResults) -> list[Figure]:
             break
     if not chosen:
         return []
-    fig = _page(study, f"Best {len(chosen)} pipeline{'s' if len(chosen) > 1 else ''}: "
+    fig = new_page(study, f"Best {len(chosen)} pipeline{'s' if len(chosen) > 1 else ''}: "
                 "estimated vs true force")
     axes = fig.subplots(len(chosen), 4, squeeze=False)
     fig.subplots_adjust(left=0.07, right=0.98, top=0.86, bottom=0.08, wspace=0.35,
                         hspace=0.45)
     for row, (name, split, (y_true, y_pred)) in enumerate(chosen):
-        true, pred = _mN(y_true), _mN(y_pred)
+        true, pred = to_mN(y_true), to_mN(y_pred)
         for k, component in enumerate(COMPONENTS):
             ax = axes[row, k]
             lo = min(true[:, k].min(), pred[:, k].min())
@@ -350,7 +260,7 @@ def best_pipelines_page(study: StudyResults) -> list[Figure]:
             ax.set_xlim(lo - pad, hi + pad)
             ax.set_ylim(lo - pad, hi + pad)
             ax.set_aspect("equal", adjustable="box")
-            ax.set_title(f"{component}: R² = {format_number(_r2(true[:, k], pred[:, k]), 3)}",
+            ax.set_title(f"{component}: R² = {format_number(r2_score(true[:, k], pred[:, k]), 3)}",
                          fontsize=10)
             ax.set_xlabel(f"true {component} (mN)")
             ax.set_ylabel(f"estimated {component} (mN)")
@@ -365,7 +275,7 @@ def best_pipelines_page(study: StudyResults) -> list[Figure]:
         ax.yaxis.set_major_locator(MaxNLocator(integer=True))
         ax.legend(fontsize=8, frameon=False)
         ax.set_title("residuals", fontsize=10)
-        axes[row, 0].annotate(f"{_short(name, 40)} ({split}, n = {len(true)})",
+        axes[row, 0].annotate(f"{shorten(name, 40)} ({split}, n = {len(true)})",
                               xy=(0, 1.22), xycoords="axes fraction", fontsize=11,
                               fontweight="bold")
     return [fig]
@@ -377,9 +287,9 @@ def error_breakdown_page(study: StudyResults) -> list[Figure]:
     table = errors_table(study)
     if not table.rows:
         return []
-    fig = _page(study, "Error per component, force magnitude and direction (test set)")
+    fig = new_page(study, "Error per component, force magnitude and direction (test set)")
     summary = test_errors(study)
-    names = [_short(name, 30) for name, _ in summary]
+    names = [shorten(name, 30) for name, _ in summary]
     positions = np.arange(len(names))[::-1]  # best on top
     label_room = min(0.25, 0.01 + 0.0065 * max(len(n) for n in names))
     chart_width = 0.97 - label_room - 0.06
@@ -409,7 +319,7 @@ def error_breakdown_page(study: StudyResults) -> list[Figure]:
         ax.grid(axis="x", alpha=0.3)
     fig.text(0.03, 0.415, "Angle error: mean angle between F and F̂ over samples with "
              "|F| > 5 mN. Best of each column in bold.", fontsize=8, color="0.3")
-    _draw_table(fig, table, left=0.03, top=0.4, width=0.94, max_height=0.38)
+    draw_table(fig, table, left=0.03, top=0.4, width=0.94, max_height=0.38)
     return [fig]
 
 
@@ -429,7 +339,7 @@ def _coefficient_panel(ax, names, coef):
         ax.barh(positions - (k - 1) * height, coef[k, keep], height=height,
                 color=COMPONENT_COLORS[k], label=component)
     ax.set_yticks(positions)
-    ax.set_yticklabels([_short(names[i], 30) for i in keep], fontsize=7)
+    ax.set_yticklabels([shorten(names[i], 30) for i in keep], fontsize=7)
     ax.axvline(0, color="0.3", linewidth=0.8)
     ax.set_xlabel("coefficient (N per feature unit)")
     shown = f"top {len(keep)} of {coef.shape[1]}" if len(keep) < coef.shape[1] else "all"
@@ -451,7 +361,7 @@ def _length_scale_panel(ax, names, length_scales):
                 color=color, label=labels[j])
     ax.set_xscale("log")
     ax.set_yticks(positions)
-    ax.set_yticklabels([_short(names[i], 30) for i in keep], fontsize=7)
+    ax.set_yticklabels([shorten(names[i], 30) for i in keep], fontsize=7)
     ax.set_xlabel("GP length-scale (feature units, log; shorter = more relevant)")
     shown = f"shortest {len(keep)} of {scales.shape[1]}" if len(keep) < scales.shape[1] else "all"
     ax.set_title(f"GP length-scales ({shown} features)", fontsize=10)
@@ -465,11 +375,11 @@ def _inversion_panel(ax, run: PipelineRun) -> bool:
         return False
     mask = arrays["split"] == SPLIT_CODES["test"]
     mask = mask if mask.any() else np.ones(len(mask), bool)
-    true, estimate = _mN(arrays["y_true"][mask]), _mN(arrays["y_inversion"][mask])
+    true, estimate = to_mN(arrays["y_true"][mask]), to_mN(arrays["y_inversion"][mask])
     lo, hi = min(true.min(), estimate.min()), max(true.max(), estimate.max())
     ax.plot([lo, hi], [lo, hi], color="0.6", linewidth=1)
     for k, component in enumerate(COMPONENTS):
-        r2 = format_number(_r2(true[:, k], estimate[:, k]), 3)
+        r2 = format_number(r2_score(true[:, k], estimate[:, k]), 3)
         ax.scatter(true[:, k], estimate[:, k], s=6, color=COMPONENT_COLORS[k],
                    label=f"{component} (R² = {r2})")
     ax.set_xlabel("true force (mN)")
@@ -493,14 +403,14 @@ def _summary_items(summary: dict) -> list[str]:
     vectors in full, long ones by their length."""
     items = []
     for key, value in summary.items():
-        if _is_number(value):
+        if is_number(value):
             items.append(f"{key} = {value:.4g}")
-        elif isinstance(value, list) and len(value) <= 3 and all(map(_is_number, value)):
+        elif isinstance(value, list) and len(value) <= 3 and all(map(is_number, value)):
             items.append(f"{key} = (" + ", ".join(f"{v:.4g}" for v in value) + ")")
         elif isinstance(value, list | dict):
             items.append(f"{key}: {len(value)} values")
         else:
-            items.append(f"{key} = {_short(value, 40)}")
+            items.append(f"{key} = {shorten(value, 40)}")
     return items
 
 
@@ -523,7 +433,7 @@ def interpretability_pages(study: StudyResults) -> list[Figure]:
         inversion = inversion if isinstance(inversion, dict) else {}
         if not panels:
             continue
-        fig = _page(study, f"Interpretability: {name}")
+        fig = new_page(study, f"Interpretability: {name}")
         width = 0.97 / max(len(panels), 1)
         for i, panel in enumerate(panels):
             # room on the left of each panel for the feature names
@@ -536,10 +446,6 @@ def interpretability_pages(study: StudyResults) -> list[Figure]:
     return figures
 
 
-def _is_number(value) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
-
-
 # --- 7. example pair --------------------------------------------------------------------------
 def example_pair_page(study: StudyResults) -> list[Figure]:
     """Reference and deformed slices, flow arrows over a slice, surface depth maps."""
@@ -550,7 +456,7 @@ def example_pair_page(study: StudyResults) -> list[Figure]:
     depth_z, size_y, size_x = pair.reference.shape
     y_mid = size_y // 2
     extent_xz = (0, size_x * dx, depth_z * dz, 0)
-    fig = _page(study, "Example pair" + (f" ({pair.pipeline})" if pair.pipeline else ""))
+    fig = new_page(study, "Example pair" + (f" ({pair.pipeline})" if pair.pipeline else ""))
     axes = fig.subplots(2, 3)
     fig.subplots_adjust(left=0.06, right=0.95, top=0.84, bottom=0.08, wspace=0.35,
                         hspace=0.35)
@@ -602,9 +508,9 @@ def example_pair_page(study: StudyResults) -> list[Figure]:
     ax.set_title("depth change", fontsize=10)
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
-    caption = f"true force (Fx, Fy, Fz) = {_vector(_mN(pair.force_N))} mN"
+    caption = f"true force (Fx, Fy, Fz) = {format_vector(to_mN(pair.force_N))} mN"
     if pair.force_pred_N is not None:
-        caption += f";   estimated = {_vector(_mN(pair.force_pred_N))} mN"
+        caption += f";   estimated = {format_vector(to_mN(pair.force_pred_N))} mN"
     fig.text(0.06, 0.89, caption, fontsize=10)
     return [fig]
 
@@ -622,7 +528,7 @@ def streaming_pages(study: StudyResults) -> list[Figure]:
         if sequences.size == 0:
             sequences = np.unique(arrays["sequence"])
         sequences = sequences[:MAX_SEQUENCES]
-        fig = _page(study, f"Streaming: {name}")
+        fig = new_page(study, f"Streaming: {name}")
         axes = fig.subplots(len(sequences), 3, squeeze=False, sharex="row")
         fig.subplots_adjust(left=0.07, right=0.98, top=0.84, bottom=0.08, wspace=0.25,
                             hspace=0.5)
@@ -630,10 +536,10 @@ def streaming_pages(study: StudyResults) -> list[Figure]:
             mask = arrays["sequence"] == sequence
             order = np.argsort(arrays["time_s"][mask])
             t = arrays["time_s"][mask][order]
-            true = _mN(arrays["y_true"][mask][order])
-            raw = _mN(arrays["y_pred"][mask][order])
-            smooth = _mN(arrays["y_smooth"][mask][order])
-            std = (_mN(arrays["y_smooth_std"][mask][order]) if "y_smooth_std" in arrays
+            true = to_mN(arrays["y_true"][mask][order])
+            raw = to_mN(arrays["y_pred"][mask][order])
+            smooth = to_mN(arrays["y_smooth"][mask][order])
+            std = (to_mN(arrays["y_smooth_std"][mask][order]) if "y_smooth_std" in arrays
                    else None)
             for k, component in enumerate(COMPONENTS):
                 ax = axes[row, k]
@@ -658,7 +564,7 @@ def streaming_pages(study: StudyResults) -> list[Figure]:
                    f"{format_number(smooth_mae, 2)} mN")
         smoothed = (run.entry.get("metrics") or {}).get("test_smoothed") or {}
         for key, value in smoothed.items():  # e.g. coverage_2sigma, a fraction of samples
-            if key.startswith("coverage_") and _is_number(value):
+            if key.startswith("coverage_") and is_number(value):
                 band = key.removeprefix("coverage_").replace("sigma", "σ")
                 summary += f"; true component inside the ±{band} band: {100 * value:.0f} %"
         fig.text(0.03, 0.905, summary, fontsize=10)
