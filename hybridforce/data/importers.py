@@ -250,8 +250,9 @@ def _plan_from_csv(volumes: dict[str, Path], forces_csv, reference, what: str):
     def resolve(name: str, where: str) -> Path:
         if Path(name).name in volumes:
             return volumes[Path(name).name]
-        if Path(name).is_file():
-            return Path(name)
+        for candidate in (Path(forces_csv).parent / name, Path(name)):
+            if candidate.is_file():
+                return candidate
         raise InputError(f"{where}: no volume {name!r} among the {len(volumes)} volumes "
                          f"({', '.join(list(volumes)[:5])}{', ...' if len(volumes) > 5 else ''})")
 
