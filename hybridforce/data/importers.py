@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridforce.data.container import DatasetWriter
-from hybridforce.data.preprocess import block_average, resample_volume
+from hybridforce.data.preprocess import resample_volume
 from hybridforce.data.readers import read_volume, to_unit_intensity, volume_suffixes
 from hybridforce.errors import InputError, look_up_option
 from hybridforce.progress import progress
@@ -161,12 +161,8 @@ def _target_grid(shape, spacing_mm, target):
 
 
 def _to_grid(volume: np.ndarray, target) -> np.ndarray:
-    if tuple(volume.shape) == tuple(target):
-        return volume
-    factors = [n // t if n % t == 0 else 0 for n, t in zip(volume.shape, target)]
-    if all(factors):
-        return block_average(volume, factors)
-    return np.clip(resample_volume(volume, target), 0.0, 1.0)
+    """Block averaging where the sizes divide, linear interpolation otherwise."""
+    return np.clip(resample_volume(volume, target, order=1), 0.0, 1.0)
 
 
 def _write_dataset(output, *, kind: str, references: list, reference_names: list[str],
