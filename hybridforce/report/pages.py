@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import textwrap
 from collections.abc import Callable
+from datetime import UTC, datetime
 from functools import partial
 
 import numpy as np
@@ -113,6 +114,7 @@ def title_page(study: StudyResults) -> list[Figure]:
         ("config", info.get("config_file", "–")),
         ("started", info.get("started", "–")),
         ("finished", info.get("finished") or "not finished"),
+        ("report built", datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")),
         ("pipelines", f"{len(study.groups())} ({len(study.runs)} runs, "
                       f"{len(study.runs) - len(study.done_runs)} failed)"),
     ]
