@@ -95,11 +95,12 @@ class PipelineRun:
         return arrays
 
     def split_predictions(self, split: str) -> tuple[np.ndarray, np.ndarray] | None:
-        """``(y_true, y_pred)`` in newtons restricted to one split, or None if unavailable."""
+        """``(y_true, y_pred)`` in newtons of one split's samples with finite estimates, or
+        None if there are none."""
         arrays = self.predictions
         if arrays is None:
             return None
-        mask = arrays["split"] == SPLIT_CODES[split]
+        mask = (arrays["split"] == SPLIT_CODES[split]) & np.isfinite(arrays["y_pred"]).all(1)
         if not mask.any():
             return None
         return arrays["y_true"][mask], arrays["y_pred"][mask]
