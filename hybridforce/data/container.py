@@ -75,10 +75,15 @@ def _encode(volume: np.ndarray, dtype: np.dtype) -> np.ndarray:
     return volume.astype(dtype)
 
 
-def _decode(stored: np.ndarray) -> np.ndarray:
+def _decode(stored: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Stored volume to float32 intensities, written into ``out`` when given."""
+    if out is None:
+        out = np.empty(stored.shape, dtype=np.float32)
     if stored.dtype == np.uint8:
-        return stored.astype(np.float32) * np.float32(1.0 / 255.0)
-    return stored.astype(np.float32)
+        np.multiply(stored, np.float32(1.0 / 255.0), out=out, casting="unsafe")
+    else:
+        out[...] = stored
+    return out
 
 
 @dataclass
@@ -223,13 +228,13 @@ class Dataset:
         return f"{self.uid}-{len(self)}"
 
     # -- volumes -----------------------------------------------------------------------
-    def reference(self, j: int) -> np.ndarray:
-        """Reference volume ``j`` as float32 (Z, Y, X)."""
-        return _decode(self._open()["references"][int(j)])
+    def reference(self, j: int, out: np.ndarray | None = None) -> np.ndarray:
+        """Reference volume ``j`` as float32 (Z, Y, X), written into ``out`` when given."""
+        return _decode(self._open()["references"][int(j)], out)
 
-    def deformed(self, i: int) -> np.ndarray:
-        """Deformed volume of sample ``i`` as float32 (Z, Y, X)."""
-        return _decode(self._open()["deformed"][int(i)])
+    def deformed(self, i: int, out: np.ndarray | None = None) -> np.ndarray:
+        """Deformed volume of sample ``i`` as float32 (Z, Y, X), into ``out`` when given."""
+        return _decode(self._open()["deformed"][int(i)], out)
 
     def displacement(self, i: int) -> np.ndarray | None:
         """Ground-truth displacement of sample ``i``, float32 (3, Z, Y, X), or None."""
@@ -316,19 +321,25 @@ class PairArray:
         fp = self.dataset.fingerprint
         return [f"{fp}:{int(i)}" for i in self.indices]
 
-    def _one(self, i: int) -> np.ndarray:
+    def _read(self, samples: np.ndarray) -> np.ndarray:
+        """Read pairs straight into one array; a reference shared in the batch is read once."""
         ds = self.dataset
-        out = np.empty((2, *ds.shape), dtype=np.float32)
-        out[0] = ds.reference(ds.reference_index[i])
-        out[1] = ds.deformed(i)
+        out = np.empty((len(samples), 2, *ds.shape), dtype=np.float32)
+        first_row_of_reference: dict[int, int] = {}
+        for row, i in enumerate(samples):
+            j = int(ds.reference_index[i])
+            if j in first_row_of_reference:
+                out[row, 0] = out[first_row_of_reference[j], 0]
+            else:
+                ds.reference(j, out=out[row, 0])
+                first_row_of_reference[j] = row
+            ds.deformed(int(i), out=out[row, 1])
         return out
 
     def __getitem__(self, item):
         if isinstance(item, (int, np.integer)):
-            return self._one(int(self.indices[item]))
-        sel = self.indices[item]
-        return np.stack([self._one(int(i)) for i in sel]) if len(sel) else np.empty(
-            (0, 2, *self.dataset.shape), dtype=np.float32)
+            return self._read(self.indices[[item]])[0]
+        return self._read(np.atleast_1d(self.indices[item]))
 
     def subset(self, item) -> PairArray:
         """A PairArray over ``indices[item]`` without reading any volume."""
