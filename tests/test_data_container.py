@@ -220,6 +220,10 @@ def test_pairs_is_a_lazy_n_2_z_y_x_array(tmp_path):
     np.testing.assert_array_equal(sub[np.array([1, 0])], X[[1, 4]])
     np.testing.assert_array_equal(X[1:3], np.stack([X[1], X[2]]))
     assert X[np.array([], dtype=int)].shape == (0, 2, *SHAPE)
+    batch = X[[0, 2, 4, 3]]                              # three pairs share reference 0
+    for row, i in enumerate([0, 2, 4, 3]):
+        np.testing.assert_array_equal(batch[row, 0], ds.reference(i % 2))
+        np.testing.assert_array_equal(batch[row, 1], ds.deformed(i))
     np.testing.assert_array_equal(np.asarray(sub), np.stack([X[4], X[1]]))
     assert X.subset([4, 1]).keys() == sub.keys()
     keys = X.keys()
