@@ -158,3 +158,14 @@ def test_wrong_shapes_and_names_are_refused_clearly():
         _tiny(concat_after=12).fit(X, y)
     with pytest.raises(InputError, match="X_val"):
         _tiny().fit(X, y, X_val=X)
+
+
+def test_inference_layout_does_not_change_the_estimates():
+    # Multi-threaded CPU inference switches to channels-last memory; same forces.
+    X, y = _pairs(4)
+    est = _tiny(max_epochs=1).fit(X, y)
+    one_thread = est.predict(X)
+    est.set_params(n_threads=2)
+    np.testing.assert_allclose(est.predict(X), one_thread, rtol=1e-4, atol=1e-6)
+    est.set_params(n_threads=1)
+    np.testing.assert_allclose(est.predict(X), one_thread, rtol=1e-4, atol=1e-6)

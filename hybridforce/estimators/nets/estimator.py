@@ -197,6 +197,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                               width=int(self.width), n_blocks=int(self.n_blocks),
                               concat_after=int(self.concat_after))
         self.network_ = network.to(device)
+        self._memory_format = torch.contiguous_format
         self.device_ = str(device)
         self.volume_shape_ = tuple(int(s) for s in volume_shape)
         self.input_shape_ = network_input_shape(self.architecture, self.volume_shape_)
@@ -323,24 +324,28 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                     self.n_epochs_, self.train_time_s_, best_loss, best_epoch)
 
     # -- predict ----------------------------------------------------------------------------
-    def _predict_scaled(self, X, device, batch_size: int | None = None) -> np.ndarray:
+    def _predict_scaled(self, X, device, batch_size: int | None = None, *,
+                        fast_layout: bool = False) -> np.ndarray:
+        """Network outputs (scaled units) for pairs ``X``, in eval mode without gradients.
+
+        ``fast_layout`` moves the network to the faster inference memory layout
+        (:func:`~.runtime.inference_memory_format`); validation during training does not.
+        """
         network = self.network_
-        network.eval()
-        channels_last = device.type == "cpu"
-        fmt = runtime.memory_format(ARCHITECTURES[self.architecture].spatial_dims)
-        if channels_last:
-            network.to(memory_format=fmt)
+        if network.training:
+            network.eval()
+        fmt = torch.contiguous_format
+        if fast_layout:
+            fmt = runtime.inference_memory_format(ARCHITECTURES[self.architecture].spatial_dims,
+                                                  device)
+        if getattr(self, "_memory_format", torch.contiguous_format) != fmt:
+            network.to(memory_format=fmt)  # weights re-laid out once, not on every call
+            self._memory_format = fmt
         out = []
-        try:
-            with torch.inference_mode(), runtime.autocast(device, self.mixed_precision):
-                for xb in iter_batches(X, self.architecture, batch_size or int(self.batch_size)):
-                    xb = xb.to(device, non_blocking=True)
-                    if channels_last:
-                        xb = xb.contiguous(memory_format=fmt)
-                    out.append(network(xb).float().cpu().numpy())
-        finally:
-            if channels_last:
-                network.to(memory_format=torch.contiguous_format)
+        with torch.inference_mode(), runtime.autocast(device, self.mixed_precision):
+            for xb in iter_batches(X, self.architecture, batch_size or int(self.batch_size)):
+                xb = xb.to(device, non_blocking=True).contiguous(memory_format=fmt)
+                out.append(network(xb).float().cpu().numpy())
         return np.concatenate(out).astype(np.float64)
 
     def predict(self, X, *, batch_size: int | None = None) -> np.ndarray:
@@ -364,7 +369,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         if device.type == "cpu":
             runtime.tune_cpu_allocator()
         with runtime.num_threads(self.n_threads):
-            scaled = self._predict_scaled(X, device, batch_size)
+            scaled = self._predict_scaled(X, device, batch_size, fast_layout=True)
         return scaled * self.y_scale_ + self.y_min_
 
     # -- persistence (hybridforce.estimators.persistence) -----------------------------------

@@ -6,7 +6,10 @@ CPU lessons applied here (see PERFORMANCE.md of the design documents):
   page faults on re-allocation cost about half the CPU time of a 64³ network.
   :func:`tune_cpu_allocator` keeps freed memory in the process (``mallopt``), at a higher
   peak memory; set ``HYBRIDFORCE_MALLOPT=0`` to leave the allocator alone.
-- ``channels_last_3d`` memory layout speeds CPU inference (not training) 1.7–1.9×.
+- ``channels_last(_3d)`` memory layout: measured here with SIAMCNN at 64³, batch 1, it
+  speeds CPU inference 1.6× with two threads but slows it 1.35× with one; so inference uses
+  it on CPU only with more than one thread (:func:`inference_memory_format`). Training
+  keeps the default layout.
 - ``torch.set_num_threads``: one thread is nearly as fast as two for batch-1 inference.
 """
 
@@ -23,7 +26,7 @@ import torch
 from hybridforce.errors import InputError
 
 __all__ = ["resolve_device", "deterministic", "autocast", "make_grad_scaler",
-           "tune_cpu_allocator", "memory_format", "num_threads", "seed_everything",
+           "tune_cpu_allocator", "inference_memory_format", "num_threads", "seed_everything",
            "synchronize"]
 
 logger = logging.getLogger(__name__)
@@ -116,9 +119,11 @@ def make_grad_scaler(device: torch.device, enabled: bool):
     return None
 
 
-def memory_format(spatial_dims: int) -> torch.memory_format:
-    """The channels-last layout of a 2D or 3D network."""
-    return torch.channels_last_3d if spatial_dims == 3 else torch.channels_last
+def inference_memory_format(spatial_dims: int, device: torch.device) -> torch.memory_format:
+    """The faster layout for inference: channels-last on multi-threaded CPU, else default."""
+    if device.type == "cpu" and torch.get_num_threads() > 1:
+        return torch.channels_last_3d if spatial_dims == 3 else torch.channels_last
+    return torch.contiguous_format
 
 
 def synchronize(device: torch.device) -> None:
