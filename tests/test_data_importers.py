@@ -10,6 +10,7 @@ import pytest
 from hybridforce.cli import main
 from hybridforce.data import load_dataset
 from hybridforce.data.importers import (
+    NEEDLE_POSES_ARTEFACT_ROWS,
     NEEDLE_POSES_SPACING_MM,
     import_dataset,
     read_forces_csv,
@@ -246,8 +247,11 @@ def test_needle_pose_npz_files_import_with_nan_forces_and_the_hexapod_pose(tmp_p
     assert ds.names == names and ds.reference_names == [names[0]]
     assert np.all(np.isnan(ds.forces))
     np.testing.assert_array_equal(ds.extra["hexapod_pose"], pos)
-    for k in range(3):   # uint8 survives bit for bit
-        np.testing.assert_array_equal(np.round(ds.deformed(k) * 255).astype(np.uint8), data[k])
+    rows = NEEDLE_POSES_ARTEFACT_ROWS
+    for k in range(3):   # uint8 survives bit for bit below the blanked artefact rows
+        stored = np.round(ds.deformed(k) * 255).astype(np.uint8)
+        np.testing.assert_array_equal(stored[rows:], data[k, rows:])
+        assert not stored[:rows].any()
     np.testing.assert_array_equal(ds[2].reference, ds.deformed(0))
     with pytest.raises(InputError, match="carry no forces"):
         import_dataset("needle_poses", tmp_path, tmp_path / "x.h5", forces_csv="f.csv")

@@ -40,12 +40,14 @@ from hybridforce.progress import progress
 
 __all__ = ["IMPORTERS", "import_dataset", "import_folder", "import_thorlabs",
            "import_recording4d", "import_needle_poses", "read_forces_csv", "ForceRow",
-           "NEEDLE_POSES_SPACING_MM"]
+           "NEEDLE_POSES_SPACING_MM", "NEEDLE_POSES_ARTEFACT_ROWS"]
 
 logger = logging.getLogger(__name__)
 
 #: Voxel spacing of the needle-pose volumes: 512 x 64 x 64 voxels over about 3 x 3 x 3 mm.
 NEEDLE_POSES_SPACING_MM = (3.0 / 512, 3.0 / 64, 3.0 / 64)
+#: Depth rows of the needle-pose volumes that hold the device's reflection artefact.
+NEEDLE_POSES_ARTEFACT_ROWS = 8
 
 _REQUIRED_COLUMNS = ("file", "fx", "fy", "fz")
 _OPTIONAL_COLUMNS = ("t", "subject", "reference", "sequence")
@@ -484,8 +486,10 @@ def import_needle_poses(sources, output, *, forces_csv=None, spacing_mm=None, re
     Files are taken in name order (their names are acquisition timestamps); the reference
     is ``reference`` or the first file (the zero pose). Every file is a sample paired with
     the reference, forces NaN (unknown), the hexapod pose in ``ds.extra["hexapod_pose"]``
-    and ``meta["extra"]``. Volumes are stored unchanged (uint8), including the device's
-    reflection artefact in the first ~8 depth rows. Spacing: ``spacing_mm`` or
+    and ``meta["extra"]``. Volumes are stored as uint8, bit for bit, except the first
+    :data:`NEEDLE_POSES_ARTEFACT_ROWS` depth rows: they hold the device's reflection
+    artefact, brighter than the needle, which would capture every argmax along Z (surface
+    depth maps, projections), so they are set to 0. Spacing: ``spacing_mm`` or
     :data:`NEEDLE_POSES_SPACING_MM`.
     """
     if forces_csv is not None:
@@ -521,13 +525,20 @@ def import_needle_poses(sources, output, *, forces_csv=None, spacing_mm=None, re
                                 None, "")
     samples = [_Sample(source=path, reference=0, force=np.full(3, np.nan), name=name,
                        extra={"hexapod_pose": poses[name]}) for name, path in volumes.items()]
+
+    def load(path):
+        volume = read_volume(path)[0]
+        volume[:NEEDLE_POSES_ARTEFACT_ROWS] = 0.0
+        return volume
+
     return _write_dataset(
         output, kind="needle_poses", references=[ref_path], reference_names=[ref_path.name],
-        samples=samples, load=lambda p: read_volume(p)[0], shape=tuple(native_shape),
+        samples=samples, load=load, shape=tuple(native_shape),
         spacing_mm=spacing, target_shape=shape, volume_dtype="uint8",
         extra_fields={"hexapod_pose": (6,)},
         config={"sources": [str(s) for s in np.atleast_1d(sources)],
-                "hexapod_pose_units": "x, y, z (mm), three rotations (degrees)"})
+                "hexapod_pose_units": "x, y, z (mm), three rotations (degrees)",
+                "artefact_rows_zeroed": NEEDLE_POSES_ARTEFACT_ROWS})
 
 
 #: Importers by kind (``hybridforce import KIND``).
