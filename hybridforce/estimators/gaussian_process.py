@@ -40,6 +40,7 @@ from sklearn.utils import check_random_state
 from sklearn.utils._param_validation import Interval, Options, StrOptions
 from sklearn.utils.validation import check_is_fitted, validate_data
 
+from hybridforce.errors import InputError
 from hybridforce.estimators._base import (
     feature_names,
     set_feature_names,
@@ -195,8 +196,8 @@ class GaussianProcessForceEstimator(RegressorMixin, BaseEstimator):
         "n_inducing": [Interval(Integral, 1, None, closed="left")],
         "n_hyperparameter_samples": [Interval(Integral, 1, None, closed="left")],
         "n_restarts_optimizer": [Interval(Integral, 0, None, closed="left")],
-        "length_scale_bounds": [tuple],
-        "noise_level_bounds": [tuple],
+        "length_scale_bounds": ["array-like"],
+        "noise_level_bounds": ["array-like"],
         "feature_names": ["array-like", None],
         "random_state": ["random_state"],
     }
@@ -269,10 +270,16 @@ class GaussianProcessForceEstimator(RegressorMixin, BaseEstimator):
         return self
 
     def _log_bounds(self, n_features):
-        low = [_AMPLITUDE_BOUNDS[0]] + [self.length_scale_bounds[0]] * n_features \
-            + [self.noise_level_bounds[0]]
-        high = [_AMPLITUDE_BOUNDS[1]] + [self.length_scale_bounds[1]] * n_features \
-            + [self.noise_level_bounds[1]]
+        bounds = {}
+        for name in ("length_scale_bounds", "noise_level_bounds"):
+            value = np.asarray(getattr(self, name), dtype=float)
+            if value.shape != (2,) or not (0 < value[0] < value[1] < np.inf):
+                raise InputError(f"GaussianProcessForceEstimator: {name} must be two numbers "
+                                 f"0 < low < high, got {getattr(self, name)!r}")
+            bounds[name] = value
+        length, noise = bounds["length_scale_bounds"], bounds["noise_level_bounds"]
+        low = np.r_[_AMPLITUDE_BOUNDS[0], np.full(n_features, length[0]), noise[0]]
+        high = np.r_[_AMPLITUDE_BOUNDS[1], np.full(n_features, length[1]), noise[1]]
         return np.log(low), np.log(high)
 
     def _optimise(self, X, y, rng):
@@ -424,8 +431,8 @@ class GaussianProcessForceEstimator(RegressorMixin, BaseEstimator):
     @classmethod
     def _from_state(cls, config, arrays):
         params = dict(config["params"])
-        params["length_scale_bounds"] = tuple(params["length_scale_bounds"])
-        params["noise_level_bounds"] = tuple(params["noise_level_bounds"])
+        for name in ("length_scale_bounds", "noise_level_bounds"):
+            params[name] = tuple(params[name])
         est = cls(**params)
         est.n_features_in_ = int(config["n_features_in"])
         if config.get("feature_names_in") is not None:
