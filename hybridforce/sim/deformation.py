@@ -1,0 +1,132 @@
+"""The deformation of a region under the tool, as seen by the scanner.
+
+From a contact's tractions the Boussinesq–Cerruti field (:mod:`.elasticity`) gives the
+physical displacement of every material point, tapered to zero at the bonded base;
+material that linear theory would push into the tool is projected back onto its surface.
+The scanner measures optical path length, so what an ideal optical flow recovers — and
+what the simulator stores as ground truth — is the *apparent* displacement: laterally the
+physical one, axially ``Δℓ = n Δz − (n − 1) Δz_surf`` (points under an indented surface
+appear to rise by (n − 1) times the surface depression, as the air path above them
+shortens).
+
+All fields live on the reference grid, in voxels, ordered (uz, uy, ux), Lagrangian:
+``reference(p) ≈ deformed(p + U(p))``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hybridforce.sim.contact import Contact, contact_tractions
+from hybridforce.sim.elasticity import bonded_base_taper, traction_displacement
+from hybridforce.sim.interpolate import sample_surface, sample_volume
+from hybridforce.sim.material import MaterialRegion
+from hybridforce.sim.tool import Tool
+
+__all__ = ["Deformation", "deform_region", "invert_displacement"]
+
+
+@dataclass
+class Deformation:
+    """The deformed state of a region.
+
+    Attributes
+    ----------
+    displacement : ndarray of shape (3, Z, Y, X), float32
+        Apparent displacement (uz, uy, ux) in voxels on the reference grid.
+    strain : ndarray of shape (Z, Y, X), float32
+        Magnitude of the physical displacement gradient (Frobenius norm), dimensionless.
+    """
+
+    displacement: np.ndarray
+    strain: np.ndarray
+
+
+def deform_region(region: MaterialRegion, contact: Contact, centre_yx_mm, *, tool: Tool,
+                  tip_centre_mm, pad: int = 2) -> Deformation:
+    """Apparent displacement and strain of ``region`` under ``contact``.
+
+    Parameters
+    ----------
+    region : MaterialRegion
+    contact : Contact
+        Forces and contact radius (:func:`~hybridforce.sim.contact.sphere_contact`).
+    centre_yx_mm : tuple of 2 float
+        Contact centre on the undeformed surface (material frame), mm.
+    tool : Tool
+    tip_centre_mm : array_like of shape (3,)
+        Centre (x, y, z) of the tip sphere in the deformed state, mm (z from window top).
+    pad : int
+        Lateral zero padding of the Fourier solution.
+    """
+    grid, mat = region.grid, region.material
+    nz, ny, nx = grid.shape
+    dz, dy, dx = grid.spacing_mm
+    n = mat.refractive_index
+    if contact.radius_mm <= 0:
+        zeros = np.zeros((3, nz, ny, nx), dtype=np.float32)
+        return Deformation(zeros, np.zeros(grid.shape, dtype=np.float32))
+    y_mm, x_mm = grid.lateral_mm()
+    E, nu = mat.youngs_modulus_pa, mat.poisson_ratio
+    p, qx, qy = contact_tractions(contact, centre_yx_mm, y_mm, x_mm, E, nu)
+    depth = region.depth_below_surface_mm()[:, 0, 0]
+    first = int(np.searchsorted(depth, 0.0))               # first voxel row in tissue
+    depths = np.concatenate([[0.0], depth[first:]])
+    u = traction_displacement(p, qx, qy, (dy, dx), depths, E, nu, pad=pad)
+    u *= bonded_base_taper(depths, mat.thickness_mm).astype(np.float32)[None, :, None, None]
+    surface_uz = u[0, 0].copy()                             # surface depression (Y, X), mm
+    # rows in air move with the surface (their "displacement" is an extrapolation)
+    rows = np.concatenate([np.zeros(first, dtype=np.int64), np.arange(1, len(depths))])
+    u = u[:, rows]                                          # (3, Z, Y, X) physical mm
+    zeta = np.clip(depth, 0.0, None).astype(np.float32)[:, None, None]
+
+    # no material inside the tool: lift the surface onto the tip where it would enter it
+    centre = np.asarray(tip_centre_mm, dtype=np.float64)
+    r2 = (y_mm[:, None] - centre[1]) ** 2 + (x_mm[None, :] - centre[0]) ** 2
+    lower = np.where(r2 < tool.radius_mm ** 2,
+                     centre[2] + np.sqrt(np.clip(tool.radius_mm ** 2 - r2, 0, None)), -np.inf)
+    lift = np.clip(lower - (region.surface_mm + surface_uz), 0.0, None).astype(np.float32)
+    if lift.any():
+        decay = np.exp(-zeta / np.float32(max(contact.radius_mm, 1e-3)))
+        u[0] += lift[None] * decay
+    h = surface_uz + lift
+
+    # strain of the physical field
+    grads = []
+    for comp in u:
+        grads.extend(np.gradient(comp, dz / n, dy, dx))
+    strain = np.sqrt(sum(g * g for g in grads)).astype(np.float32)
+
+    # apparent displacement in voxels: OPL change of each point, lateral shift
+    iz, iy, ix = np.indices(grid.shape, dtype=np.float32)
+    uy_v = u[1] / np.float32(dy)
+    ux_v = u[2] / np.float32(dx)
+    h_at = sample_surface(h, np.stack([iy + uy_v, ix + ux_v]))
+    uz_v = (np.float32(n) * u[0] - np.float32(n - 1.0) * h_at) / np.float32(dz)
+    in_air = (depth < 0)[:, None, None]
+    uz_v = np.where(in_air, h_at / np.float32(dz), uz_v)
+    return Deformation(np.stack([uz_v, uy_v, ux_v]).astype(np.float32), strain)
+
+
+def invert_displacement(displacement: np.ndarray, iterations: int = 4) -> np.ndarray:
+    """Material coordinates behind every deformed-grid voxel: X = x − U(X) by fixed point.
+
+    Parameters
+    ----------
+    displacement : ndarray of shape (3, Z, Y, X)
+        Lagrangian displacement U in voxels on the reference grid.
+    iterations : int
+        Fixed-point steps (the map contracts where |∇U| < 1; 3–4 suffice here).
+
+    Returns
+    -------
+    ndarray of shape (3, Z, Y, X), float32
+        Reference-grid coordinates (z, y, x) of the material imaged at each voxel.
+    """
+    grid = np.indices(displacement.shape[1:], dtype=np.float32)
+    coords = grid - displacement
+    for _ in range(max(0, int(iterations) - 1)):
+        coords = grid - sample_volume(displacement, coords)
+    return coords
