@@ -6,16 +6,20 @@ descriptors and the open3d surface registration.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-__all__ = ["max_intensity_projection", "surface_depth_map"]
+from hybridforce.errors import InputError, look_up_option
+from hybridforce.features._validation import check_spacing, check_volume
+
+__all__ = ["max_intensity_projection", "surface_depth_map", "surface_points",
+           "surface_point_cloud", "tool_shadow_mask", "register_surfaces",
+           "SurfaceRegistration", "indentation_map"]
 
 
 def _check_volume(volume) -> np.ndarray:
-    volume = np.asarray(volume)
-    if volume.ndim != 3:
-        raise ValueError(f"expected a volume of shape (Z, Y, X), got shape {volume.shape}")
-    return volume
+    return check_volume(volume)
 
 
 def max_intensity_projection(volume) -> np.ndarray:
@@ -62,3 +66,212 @@ def surface_depth_map(volume, *, subvoxel: bool = True) -> np.ndarray:
     offset = np.clip(offset, -0.5, 0.5)
     interior = (z >= 1) & (z <= nz - 2)
     return np.where(interior, zc + offset, z).astype(np.float32)
+
+
+# --- the surface as a point cloud and its rigid registration -----------------------------------
+@dataclass(frozen=True)
+class SurfaceRegistration:
+    """Result of :func:`register_surfaces`.
+
+    Attributes
+    ----------
+    transformation : ndarray of shape (4, 4)
+        Rigid motion, in mm, that maps deformed-surface points (x, y, z) onto the reference.
+    fitness : float
+        Fraction of the deformed points that found a reference point within reach.
+    inlier_rmse_mm : float
+        Root-mean-square point-to-plane distance of those points.
+    n_points : int
+        Number of deformed-surface points used (away from the tool).
+    """
+
+    transformation: np.ndarray
+    fitness: float
+    inlier_rmse_mm: float
+    n_points: int
+
+    @property
+    def translation_mm(self) -> np.ndarray:
+        """(tx, ty, tz) in mm."""
+        return self.transformation[:3, 3].copy()
+
+    @property
+    def rotation_deg(self) -> np.ndarray:
+        """Small-angle rotations (about x, about y, about z) in degrees."""
+        r = self.transformation[:3, :3]
+        return np.degrees([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / 2.0
+
+
+def _open3d():
+    try:
+        import open3d
+    except ImportError as exc:  # pragma: no cover - open3d is a dependency
+        raise ImportError("surface registration needs open3d: pip install open3d") from exc
+    return open3d
+
+
+def _check_depth_map(depth, name="depth map") -> np.ndarray:
+    depth = np.asarray(depth, dtype=np.float64)
+    if depth.ndim != 2:
+        raise InputError(f"{name} must have shape (Y, X), got shape {depth.shape}")
+    if not np.isfinite(depth).all():
+        raise InputError(f"{name} holds NaN or infinite values")
+    return depth
+
+
+def surface_points(depth_map, spacing_mm, *, mask=None) -> tuple[np.ndarray, np.ndarray]:
+    """Surface points and their normals in millimetres.
+
+    Parameters
+    ----------
+    depth_map : ndarray of shape (Y, X)
+        Surface depth in voxels along Z (see :func:`surface_depth_map`).
+    spacing_mm : (dz, dy, dx)
+    mask : ndarray of bool, shape (Y, X), optional
+        Pixels to keep (default all).
+
+    Returns
+    -------
+    points, normals : ndarray of shape (n, 3)
+        Columns (x, y, z) in mm, z the depth; unit normals pointing into the tissue (+z),
+        from the gradient of the height field.
+    """
+    depth = _check_depth_map(depth_map)
+    dz, dy, dx = check_spacing(spacing_mm)
+    height = depth * dz
+    yy, xx = np.indices(depth.shape, dtype=np.float64)
+    gy, gx = np.gradient(height, dy, dx)
+    normals = np.stack([-gx, -gy, np.ones_like(height)], axis=-1)
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    points = np.stack([xx * dx, yy * dy, height], axis=-1)
+    keep = np.ones(depth.shape, bool) if mask is None else np.asarray(mask, bool)
+    return points[keep], normals[keep]
+
+
+def surface_point_cloud(depth_map, spacing_mm, *, mask=None):
+    """The surface as an ``open3d.geometry.PointCloud`` (mm) with normals.
+
+    Parameters and coordinates as in :func:`surface_points`.
+    """
+    o3d = _open3d()
+    points, normals = surface_points(depth_map, spacing_mm, mask=mask)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.normals = o3d.utility.Vector3dVector(normals)
+    return cloud
+
+
+def tool_shadow_mask(reference_depth, deformed_depth, *, threshold_vox: float = 2.0):
+    """Pixels where the deformed surface lies well above the reference one: the tool.
+
+    The tool is opaque and enters from above, so the brightest voxel of a shadowed A-scan is
+    the tool's surface, shallower than the tissue surface of the reference.
+
+    Parameters
+    ----------
+    reference_depth, deformed_depth : ndarray of shape (Y, X)
+        Depth maps in voxels.
+    threshold_vox : float
+        How much shallower (voxels) the deformed surface must be.
+
+    Returns
+    -------
+    ndarray of bool, shape (Y, X)
+    """
+    ref = _check_depth_map(reference_depth, "reference depth map")
+    dfm = _check_depth_map(deformed_depth, "deformed depth map")
+    if ref.shape != dfm.shape:
+        raise InputError(f"depth maps differ in shape: {ref.shape} and {dfm.shape}")
+    shift = float(np.median(dfm - ref))
+    return (ref - (dfm - shift)) > threshold_vox
+
+
+_KERNELS = ("tukey", "huber", "cauchy", "none")
+
+
+def register_surfaces(reference_depth, deformed_depth, spacing_mm, *, exclude=None,
+                      kernel: str = "tukey", kernel_scale_mm: float | None = None,
+                      max_distance_mm: float | None = None,
+                      max_iterations: int = 30) -> SurfaceRegistration:
+    """Rigid motion of the deformed surface onto the reference, away from the tool.
+
+    Point-to-plane ICP (open3d) with a robust kernel, from the identity.
+
+    Parameters
+    ----------
+    reference_depth, deformed_depth : ndarray of shape (Y, X)
+        Depth maps in voxels.
+    spacing_mm : (dz, dy, dx)
+    exclude : ndarray of bool, shape (Y, X), optional
+        Deformed-surface pixels to leave out (the tool and the indentation around it).
+    kernel : {"tukey", "huber", "cauchy", "none"}
+        Robust loss of the point-to-plane residuals.
+    kernel_scale_mm : float, optional
+        Scale of the robust loss (default 2 dz).
+    max_distance_mm : float, optional
+        Correspondence reach (default max(3 dy, 3 dx, 10 dz)).
+    max_iterations : int
+
+    Returns
+    -------
+    SurfaceRegistration
+    """
+    o3d = _open3d()
+    kernel = look_up_option(kernel, _KERNELS, what="robust kernel")
+    dz, dy, dx = check_spacing(spacing_mm)
+    keep = None if exclude is None else ~np.asarray(exclude, bool)
+    source = surface_point_cloud(deformed_depth, spacing_mm, mask=keep)
+    target = surface_point_cloud(reference_depth, spacing_mm)
+    n_points = len(source.points)
+    if n_points < 6:
+        raise InputError(f"only {n_points} surface points are left away from the tool; "
+                         f"need at least 6 to register the surfaces")
+    scale = 2.0 * dz if kernel_scale_mm is None else float(kernel_scale_mm)
+    reach = max(3 * dy, 3 * dx, 10 * dz) if max_distance_mm is None else float(max_distance_mm)
+    reg = o3d.pipelines.registration
+    loss = {"tukey": lambda: reg.TukeyLoss(k=scale), "huber": lambda: reg.HuberLoss(k=scale),
+            "cauchy": lambda: reg.CauchyLoss(k=scale), "none": lambda: reg.L2Loss()}[kernel]()
+    result = reg.registration_icp(
+        source, target, reach, np.eye(4), reg.TransformationEstimationPointToPlane(loss),
+        reg.ICPConvergenceCriteria(max_iteration=int(max_iterations)))
+    return SurfaceRegistration(np.asarray(result.transformation, dtype=np.float64),
+                               float(result.fitness), float(result.inlier_rmse), n_points)
+
+
+def indentation_map(reference_depth, deformed_depth, spacing_mm, transformation=None):
+    """Depth of the deformed surface below the reference one, after rigid registration (mm).
+
+    Parameters
+    ----------
+    reference_depth, deformed_depth : ndarray of shape (Y, X)
+        Depth maps in voxels.
+    spacing_mm : (dz, dy, dx)
+    transformation : ndarray of shape (4, 4), optional
+        Rigid motion (mm) of deformed-surface points onto the reference, e.g.
+        ``register_surfaces(...).transformation``; default identity.
+
+    Returns
+    -------
+    ndarray of shape (Y, X), float32
+        Positive where the surface is pressed in. Under the tool's shadow the value is the
+        (negative) height of the tool above the reference surface.
+    """
+    from scipy.ndimage import map_coordinates
+
+    ref = _check_depth_map(reference_depth, "reference depth map")
+    dfm = _check_depth_map(deformed_depth, "deformed depth map")
+    if ref.shape != dfm.shape:
+        raise InputError(f"depth maps differ in shape: {ref.shape} and {dfm.shape}")
+    dz, dy, dx = check_spacing(spacing_mm)
+    t = np.eye(4) if transformation is None else np.asarray(transformation, dtype=np.float64)
+    if t.shape != (4, 4) or not np.isfinite(t).all():
+        raise InputError(f"transformation must be a finite (4, 4) matrix, got shape {t.shape}")
+    yy, xx = np.indices(ref.shape, dtype=np.float64)
+    grid = np.stack([xx * dx, yy * dy, ref * dz], axis=-1)
+    # deformed point whose registered image lands on this reference pixel (near-identity T)
+    inverse = np.linalg.inv(t)
+    source = grid @ inverse[:3, :3].T + inverse[:3, 3]
+    depth_at = map_coordinates(dfm, [source[..., 1] / dy, source[..., 0] / dx], order=1,
+                               mode="nearest")
+    moved = np.stack([source[..., 0], source[..., 1], depth_at * dz], axis=-1)
+    registered_z = moved @ t[2, :3] + t[2, 3]
+    return (registered_z - ref * dz).astype(np.float32)

@@ -1,0 +1,304 @@
+"""scikit-learn transformers from (reference, deformed) pairs to named feature vectors.
+
+Every transformer takes ``X`` of shape ``(n_pairs, 2, Z, Y, X)`` — a
+:class:`~hybridforce.data.container.PairArray` or an ndarray, channel 0 the reference and 1
+the deformed volume — and returns ``(n_pairs, n_features)`` float64 with names from
+``get_feature_names_out()``. ``fit`` is stateless (it only checks ``X``).
+
+- :class:`FlowFeatures`: displacement, strain and moment statistics of the 3D flow;
+- :class:`SurfaceFeatures`: indentation of the registered surface, tool footprint;
+- :class:`InversionFeatures`: the Boussinesq–Cerruti load estimate;
+- :class:`HybridFeatures`: any combination of the three families from **one** flow per
+  pair. Use it rather than several transformers side by side when the flow is shared:
+  the flow is the expensive part (tens of ms per pair), the descriptors are cheap.
+
+``spacing_mm=None`` takes the spacing of a PairArray's dataset, or for a plain ndarray the
+founding paper's field of view (2.66 × 10 × 10 mm) divided by the volume shape.
+``cache_dir`` stores each pair's vector on disk (:class:`~hybridforce.features.FeatureCache`),
+keyed by the pair (``PairArray.keys()`` or a content hash) and the transformer's parameters.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from sklearn.base import BaseEstimator, TransformerMixin
+
+from hybridforce.errors import InputError, look_up_option
+from hybridforce.features._validation import check_pair, check_pairs_input, check_spacing
+from hybridforce.features.cache import FeatureCache, feature_config_hash, pair_keys
+from hybridforce.features.descriptors import (
+    FLOW_FEATURE_NAMES,
+    INVERSION_FEATURE_NAMES,
+    SURFACE_FEATURE_NAMES,
+    analyse_surfaces,
+    flow_descriptors,
+    inversion_descriptors,
+    surface_descriptors,
+)
+from hybridforce.features.flow import optical_flow_3d
+from hybridforce.features.surfaces import surface_depth_map
+from hybridforce.progress import progress
+
+__all__ = ["FlowFeatures", "SurfaceFeatures", "InversionFeatures", "HybridFeatures",
+           "FAMILIES", "PAPER_FOV_MM"]
+
+logger = logging.getLogger(__name__)
+
+#: Descriptor families and their feature names.
+FAMILIES = {"flow": FLOW_FEATURE_NAMES, "surface": SURFACE_FEATURE_NAMES,
+            "inversion": INVERSION_FEATURE_NAMES}
+
+#: Field of view (Z, Y, X) in mm of the founding paper's volumes.
+PAPER_FOV_MM = (2.66, 10.0, 10.0)
+
+_LOADS = ("point", "hertz")
+
+
+class _PairFeatures(TransformerMixin, BaseEstimator):
+    """Shared machinery: validation, spacing, per-pair loop, cache, names."""
+
+    _families: tuple[str, ...] = ()
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.requires_fit = False
+        tags.input_tags.two_d_array = False
+        return tags
+
+    # parameters a subclass may not declare fall back to these
+    _param_defaults = {
+        "flow_method": "hybridforce", "flow_params": None, "device": None, "kernel": "tukey",
+        "shadow_threshold_vox": 2.0, "exclusion_radius_mm": 1.5, "load": "point",
+        "contact_radius_mm": 0.5, "modulus_pa": 1.0e5, "poisson": 0.45,
+    }
+
+    def _param(self, name):
+        return getattr(self, name, self._param_defaults[name])
+
+    def families_(self) -> tuple[str, ...]:
+        return self._families
+
+    def fit(self, X, y=None):
+        """Check ``X`` (no state is learned); return self."""
+        check_pairs_input(X)
+        self._check_params()
+        self.n_features_out_ = len(self.get_feature_names_out())
+        return self
+
+    def get_feature_names_out(self, input_features=None) -> np.ndarray:
+        """Names of the output columns, units included."""
+        self._check_params()
+        return np.asarray([n for f in self.families_() for n in FAMILIES[f]], dtype=object)
+
+    def _check_params(self):
+        for family in self.families_():
+            look_up_option(family, FAMILIES, what="feature family")
+        look_up_option(self._param("load"), _LOADS, what="load model")
+        flow_params = self._param("flow_params")
+        if flow_params is not None and not isinstance(flow_params, dict):
+            raise InputError(f"flow_params must be a mapping of optical_flow_3d parameters, "
+                             f"got {flow_params!r}")
+
+    def resolve_spacing(self, X) -> tuple[float, float, float]:
+        """The spacing used for ``X``: ``spacing_mm``, the dataset's, or the paper's grid."""
+        if self.spacing_mm is not None:
+            return check_spacing(self.spacing_mm)
+        dataset = getattr(X, "dataset", None)
+        if dataset is not None and getattr(dataset, "spacing_mm", None) is not None:
+            return check_spacing(dataset.spacing_mm)
+        _, shape = check_pairs_input(X)
+        return tuple(f / n for f, n in zip(PAPER_FOV_MM, shape))
+
+    def transform(self, X) -> np.ndarray:
+        """Feature vectors of every pair.
+
+        Parameters
+        ----------
+        X : PairArray or ndarray of shape (n_pairs, 2, Z, Y, X)
+
+        Returns
+        -------
+        ndarray of shape (n_pairs, n_features), float64
+        """
+        n, _ = check_pairs_input(X)
+        self._check_params()
+        spacing = self.resolve_spacing(X)
+        names = self.get_feature_names_out()
+        out = np.empty((n, len(names)), dtype=np.float64)
+        cache = FeatureCache(self.cache_dir) if self.cache_dir else None
+        if cache is not None:
+            config = feature_config_hash(self, spacing_mm_resolved=list(spacing))
+            keys = pair_keys(X)
+        for i in progress(range(n), total=n, desc=type(self).__name__):
+            def compute(i=i):
+                return self.pair_features(X[i], spacing)
+            out[i] = cache.get_or_compute(f"{config}/{keys[i]}", compute) if cache else compute()
+        return out
+
+    def pair_features(self, pair, spacing_mm=None) -> np.ndarray:
+        """Feature vector of one pair ``(2, Z, Y, X)`` (reference, deformed)."""
+        pair = np.asarray(pair)
+        if pair.ndim != 4 or pair.shape[0] != 2:
+            raise InputError(f"a pair must have shape (2, Z, Y, X), got {pair.shape}")
+        reference, deformed = check_pair(pair[0], pair[1])
+        if spacing_mm is None:
+            spacing_mm = self.resolve_spacing(pair[None])
+        families = self.families_()
+        parts = {}
+        analysis = None
+        if "surface" in families or "inversion" in families:
+            analysis = analyse_surfaces(
+                reference, deformed, spacing_mm, kernel=self._param("kernel"),
+                shadow_threshold_vox=self._param("shadow_threshold_vox"),
+                exclusion_radius_mm=self._param("exclusion_radius_mm"))
+        if "surface" in families:
+            parts["surface"] = surface_descriptors(analysis)
+        if "flow" in families or "inversion" in families:
+            flow, confidence = optical_flow_3d(
+                reference, deformed, method=self._param("flow_method"),
+                return_confidence=True, device=self._param("device"),
+                **(self._param("flow_params") or {}))
+            surface = (surface_depth_map(reference) if analysis is None
+                       else analysis.reference_depth)
+            if "flow" in families:
+                parts["flow"] = flow_descriptors(flow, spacing_mm, surface_depth=surface,
+                                                 confidence=confidence)
+            if "inversion" in families:
+                radius = (self._param("contact_radius_mm") if self._param("load") == "hertz"
+                          else 0.0)
+                parts["inversion"] = inversion_descriptors(
+                    flow, spacing_mm, surface_depth=surface, confidence=confidence,
+                    tool_center=analysis.tool_center if analysis.shadow.any() else None,
+                    modulus_pa=self._param("modulus_pa"), poisson=self._param("poisson"),
+                    contact_radius_mm=radius)
+        return np.concatenate([parts[f] for f in families])
+
+
+class FlowFeatures(_PairFeatures):
+    """Displacement, strain and moment statistics of the 3D optical flow (see
+    :data:`~hybridforce.features.descriptors.FLOW_FEATURE_NAMES`).
+
+    Parameters
+    ----------
+    spacing_mm : (dz, dy, dx), optional
+        Voxel size in mm (default: see the module docstring).
+    flow_method : {"hybridforce", "skimage_ilk", "skimage_tvl1"}
+    flow_params : dict, optional
+        Keyword arguments of :func:`~hybridforce.features.optical_flow_3d`.
+    device : str, optional
+        Torch device of the flow (``"cpu"``, ``"cuda"``).
+    cache_dir : str, optional
+        Folder of a :class:`~hybridforce.features.FeatureCache`.
+    """
+
+    _families = ("flow",)
+
+    def __init__(self, *, spacing_mm=None, flow_method="hybridforce", flow_params=None,
+                 device=None, cache_dir=None):
+        self.spacing_mm = spacing_mm
+        self.flow_method = flow_method
+        self.flow_params = flow_params
+        self.device = device
+        self.cache_dir = cache_dir
+
+
+class SurfaceFeatures(_PairFeatures):
+    """Indentation and tool-footprint descriptors of the registered surfaces (see
+    :data:`~hybridforce.features.descriptors.SURFACE_FEATURE_NAMES`).
+
+    Parameters
+    ----------
+    spacing_mm : (dz, dy, dx), optional
+    kernel : {"tukey", "huber", "cauchy", "none"}
+        Robust loss of the point-to-plane ICP.
+    shadow_threshold_vox : float
+        How much shallower than the reference surface the tool must appear (voxels).
+    exclusion_radius_mm : float
+        Margin around the tool and the indentation left out of the registration.
+    cache_dir : str, optional
+    """
+
+    _families = ("surface",)
+
+    def __init__(self, *, spacing_mm=None, kernel="tukey", shadow_threshold_vox=2.0,
+                 exclusion_radius_mm=1.5, cache_dir=None):
+        self.spacing_mm = spacing_mm
+        self.kernel = kernel
+        self.shadow_threshold_vox = shadow_threshold_vox
+        self.exclusion_radius_mm = exclusion_radius_mm
+        self.cache_dir = cache_dir
+
+
+class InversionFeatures(_PairFeatures):
+    """The Boussinesq–Cerruti load (Fx, Fy, Fz at a nominal modulus) explaining the flow
+    (see :data:`~hybridforce.features.descriptors.INVERSION_FEATURE_NAMES`).
+
+    Parameters
+    ----------
+    spacing_mm : (dz, dy, dx), optional
+    flow_method, flow_params, device
+        As in :class:`FlowFeatures`.
+    load : {"point", "hertz"}
+        A point load at the tool, or a Hertz pressure disk of ``contact_radius_mm``.
+    contact_radius_mm : float
+    modulus_pa, poisson : float
+        Nominal Young's modulus (Pa) and Poisson's ratio; the estimate scales with
+        ``modulus_pa / E_true``.
+    cache_dir : str, optional
+    """
+
+    _families = ("inversion",)
+
+    def __init__(self, *, spacing_mm=None, flow_method="hybridforce", flow_params=None,
+                 load="point", contact_radius_mm=0.5, modulus_pa=1.0e5, poisson=0.45,
+                 device=None, cache_dir=None):
+        self.spacing_mm = spacing_mm
+        self.flow_method = flow_method
+        self.flow_params = flow_params
+        self.load = load
+        self.contact_radius_mm = contact_radius_mm
+        self.modulus_pa = modulus_pa
+        self.poisson = poisson
+        self.device = device
+        self.cache_dir = cache_dir
+
+
+class HybridFeatures(_PairFeatures):
+    """Several descriptor families from one flow per pair.
+
+    Parameters
+    ----------
+    families : sequence of {"flow", "surface", "inversion"}
+        Families to output, in this order.
+    Other parameters
+        As in :class:`FlowFeatures`, :class:`SurfaceFeatures` and :class:`InversionFeatures`.
+    """
+
+    def __init__(self, *, families=("flow", "surface", "inversion"), spacing_mm=None,
+                 flow_method="hybridforce", flow_params=None, kernel="tukey",
+                 shadow_threshold_vox=2.0, exclusion_radius_mm=1.5, load="point",
+                 contact_radius_mm=0.5, modulus_pa=1.0e5, poisson=0.45, device=None,
+                 cache_dir=None):
+        self.families = families
+        self.spacing_mm = spacing_mm
+        self.flow_method = flow_method
+        self.flow_params = flow_params
+        self.kernel = kernel
+        self.shadow_threshold_vox = shadow_threshold_vox
+        self.exclusion_radius_mm = exclusion_radius_mm
+        self.load = load
+        self.contact_radius_mm = contact_radius_mm
+        self.modulus_pa = modulus_pa
+        self.poisson = poisson
+        self.device = device
+        self.cache_dir = cache_dir
+
+    def families_(self) -> tuple[str, ...]:
+        families = (self.families,) if isinstance(self.families, str) else self.families
+        families = tuple(families)
+        if not families:
+            raise InputError("families must name at least one of 'flow', 'surface', "
+                             "'inversion'")
+        return families
