@@ -2,6 +2,8 @@
 
 import importlib.util
 import os
+import subprocess
+import sys
 
 import pytest
 from sklearn.utils.estimator_checks import parametrize_with_checks
@@ -52,3 +54,10 @@ def _runnable_checks(estimators):
 )
 def test_sklearn_compatible(estimator, check):
     check(estimator)
+
+
+def test_importing_the_package_does_not_import_torch():
+    code = ("import sys, hybridforce.estimators as e; "
+            "assert 'torch' not in sys.modules, 'torch imported'; "
+            "assert set(e.ESTIMATORS) >= {'ridge', 'linear', 'gaussian_process'}")
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -306,9 +306,9 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
                     self._constant_velocity) for z, v, dt in pieces)
 
             start = np.log([q0[j], r0[j]])[: 2 if self.fit_measurement_scale else 1]
-            result = minimize(negative_log_likelihood, start, method="Nelder-Mead",
-                              bounds=[_LOG_BOUNDS] * len(start),
-                              options={"xatol": 1e-3, "fatol": 1e-6, "maxiter": 400})
+            # log q and log r: smooth, low-dimensional; finite-difference gradients suffice
+            result = minimize(negative_log_likelihood, start, method="L-BFGS-B",
+                              bounds=[_LOG_BOUNDS] * len(start))
             q_fit[j] = np.exp(result.x[0])
             r_fit[j] = np.exp(result.x[1]) if self.fit_measurement_scale else r0[j]
             ll_fit[j] = -result.fun
