@@ -146,26 +146,42 @@ def test_a_killed_writer_process_leaves_no_complete_file_and_resume_recovers(tmp
         import os, numpy as np
         from hybridforce.data import DatasetWriter
         w = DatasetWriter({str(path)!r}, shape={SHAPE}, spacing_mm={SPACING}, n_references=1,
-                          n_samples=4, config={{"k": 1}}).open()
-        w.write_reference(0, np.zeros({SHAPE}))
-        w.write_sample(0, reference_index=0, deformed=np.zeros({SHAPE}), force=[0, 0, 1])
-        os._exit(9)   # killed: no flush, no close
+                          n_samples=8, config={{"k": 1}}, flush_every=2).open()
+        w.write_reference(0, np.full({SHAPE}, 0.5))
+        for i in range(5):
+            w.write_sample(i, reference_index=0, deformed=np.full({SHAPE}, 0.1 * i),
+                           force=[0, 0, i])
+        os._exit(9)   # killed: no close
     """)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert proc.returncode == 9, proc.stderr
     assert not path.exists()
     partial = path.with_name(path.name + ".partial")
     assert partial.exists()
-    with pytest.raises(InputError):
+    with pytest.raises(InputError, match="incomplete"):
         load_dataset(partial)
-    # resume either continues the partial (if HDF5 kept it readable) or starts anew
-    with DatasetWriter(path, shape=SHAPE, spacing_mm=SPACING, n_references=1, n_samples=4,
-                       config={"k": 1}, resume=True) as w:
+
+    def resume():
+        return DatasetWriter(path, shape=SHAPE, spacing_mm=SPACING, n_references=1,
+                             n_samples=8, config={"k": 1}, resume=True).open()
+
+    w = resume()
+    kept = np.flatnonzero(w.written)
+    assert set(kept) <= set(range(5)) and len(kept) >= 2    # flushed batches survive
+    w.close(finalize=False)
+    with h5py.File(partial, "r") as f:                     # a sample marked written has data
+        for i in kept:
+            np.testing.assert_allclose(f["deformed"][i], 0.1 * i, atol=1e-3)
+    w = resume()
+    if not w.references_written.all():
         w.write_reference(0, np.full(SHAPE, 0.5))
-        for i in np.flatnonzero(~w.written):
-            w.write_sample(i, reference_index=0, deformed=np.full(SHAPE, 0.25), force=[0, 0, 2])
+    for i in np.flatnonzero(~w.written):
+        w.write_sample(i, reference_index=0, deformed=np.full(SHAPE, 0.1 * i), force=[0, 0, i])
+    assert w.close() == path
     ds = load_dataset(path)
-    assert len(ds) == 4 and np.all(np.isfinite(ds.forces))
+    np.testing.assert_array_equal(ds.forces[:, 2], np.arange(8))
+    for i in range(8):
+        np.testing.assert_allclose(ds.deformed(i), 0.1 * i, atol=1e-3)
 
 
 def test_truncated_file_is_an_input_error_naming_it(tmp_path):

@@ -24,7 +24,9 @@ Layout of a file (``format = "hybridforce-dataset"``, ``format_version = 1``)::
 
 A file is written as ``PATH.partial`` and renamed to ``PATH`` only when every sample is
 written, so a killed run never leaves a file that reads as complete; ``DatasetWriter``
-with ``resume=True`` continues a ``.partial`` file whose configuration matches.
+with ``resume=True`` continues a ``.partial`` file whose configuration matches. The
+``written`` flags of a batch of samples reach the file only after the batch's data were
+flushed, so a resumed run never trusts a sample that a kill lost.
 """
 
 from __future__ import annotations
@@ -444,11 +446,14 @@ class DatasetWriter:
     extra_fields : dict of str to tuple of int, optional
         Additional per-sample float64 values, by name and trailing shape (``{"hexapod_pose":
         (6,)}``), stored under ``/samples/extra`` and filled by ``write_sample(extra=...)``.
+    flush_every : int
+        Flush to disk (and record the flushed samples as written) after this many samples
+        or references; a kill loses at most the samples since the last flush.
     """
 
     def __init__(self, path, *, shape, spacing_mm, n_references, n_samples, config=None,
                  source="", store_displacement=False, volume_dtype="float16", resume=False,
-                 store_names=False, extra_fields=None):
+                 store_names=False, extra_fields=None, flush_every=16):
         self.path = Path(path)
         self.partial = self.path.with_name(self.path.name + ".partial")
         self.shape = tuple(int(s) for s in shape)
@@ -470,6 +475,8 @@ class DatasetWriter:
         self._written = None
         self._ref_written = None
         self._resume = resume
+        self.flush_every = max(1, int(flush_every))
+        self._unflushed = 0
         self.store_names = bool(store_names)
         self.extra_fields = {str(name): tuple(int(n) for n in np.atleast_1d(tail))
                              for name, tail in (extra_fields or {}).items()}
@@ -486,25 +493,39 @@ class DatasetWriter:
         h5py = _h5py()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self._resume and self.partial.exists():
-            try:
-                f = h5py.File(self.partial, "r+")
-                if f.attrs.get("config") != self._config_json or tuple(f.attrs["shape"]) != \
-                        self.shape or int(f.attrs["n_samples"]) != self.n_samples:
-                    f.close()
-                    raise InputError(f"{self.partial}: an unfinished dataset with another "
-                                     "configuration; delete it or drop --resume")
-                self._file = f
-                logger.info("resuming %s: %d of %d samples already written", self.partial,
-                            int(f["samples/written"][()].sum()), self.n_samples)
-            except OSError:
-                logger.warning("%s is unreadable (killed mid-write?); starting anew",
-                               self.partial)
-                self._file = None
+            self._file, self._written, self._ref_written = self._open_partial(h5py)
         if self._file is None:
             self._file = self._create()
-        self._written = self._file["samples/written"][()].astype(bool)
-        self._ref_written = self._file["references_written"][()].astype(bool)
+            self._written = np.zeros(self.n_samples, dtype=bool)
+            self._ref_written = np.zeros(self.n_references, dtype=bool)
+        self._unflushed = 0
         return self
+
+    def _open_partial(self, h5py):
+        """The ``.partial`` file and its written flags, or Nones when it is unreadable."""
+        try:
+            f = h5py.File(self.partial, "r+")
+        except OSError:
+            logger.warning("%s is unreadable (killed mid-write?); starting anew", self.partial)
+            return None, None, None
+        try:
+            same = (f.attrs.get("config") == self._config_json
+                    and tuple(f.attrs["shape"]) == self.shape
+                    and int(f.attrs["n_samples"]) == self.n_samples
+                    and int(f.attrs["n_references"]) == self.n_references)
+            written = f["samples/written"][()].astype(bool)
+            ref_written = f["references_written"][()].astype(bool)
+        except Exception as exc:  # any damage: HDF5 raises KeyError, OSError, RuntimeError
+            f.close()
+            logger.warning("%s is damaged (%s); starting anew", self.partial, exc)
+            return None, None, None
+        if not same:
+            f.close()
+            raise InputError(f"{self.partial}: an unfinished dataset with another "
+                             "configuration; delete it or drop --resume")
+        logger.info("resuming %s: %d of %d samples already written", self.partial,
+                    int(written.sum()), self.n_samples)
+        return f, written, ref_written
 
     def _create(self):
         h5py = _h5py()
@@ -555,6 +576,7 @@ class DatasetWriter:
         if self._file is None:
             return None
         f = self._file
+        self.flush()
         done = bool(self._written.all() and self._ref_written.all())
         if finalize and done:
             f.attrs["complete"] = True
@@ -563,7 +585,6 @@ class DatasetWriter:
             self._file = None
             os.replace(self.partial, self.path)
             return self.path
-        f.flush()
         f.close()
         self._file = None
         if finalize and not done:
@@ -589,7 +610,7 @@ class DatasetWriter:
         if self.store_names and name is not None:
             self._file["reference_names"][int(j)] = str(name)
         self._ref_written[int(j)] = True
-        self._file["references_written"][int(j)] = True
+        self._count_unflushed()
 
     def write_sample(self, i: int, *, reference_index: int, deformed: np.ndarray, force,
                      force_clean=None, pose=None, subject: int = 0, roi: int | None = None,
@@ -634,11 +655,25 @@ class DatasetWriter:
             g["name"][i] = str(name)
         for key, value in values.items():
             g[key][i] = value
-        g["written"][i] = True
         self._written[i] = True
+        self._count_unflushed()
+
+    def _count_unflushed(self) -> None:
+        self._unflushed += 1
+        if self._unflushed >= self.flush_every:
+            self.flush()
 
     def flush(self) -> None:
-        self._file.flush()
+        """Flush the data to disk, then record what it holds as written.
+
+        The flags are stored after the data flush, so on disk they never claim a sample
+        whose data a kill could still lose (they reach the disk with the next flush).
+        """
+        f = self._file
+        f.flush()
+        f["samples/written"][...] = self._written
+        f["references_written"][...] = self._ref_written
+        self._unflushed = 0
 
     def _check_volume(self, volume, what):
         if tuple(np.shape(volume)) != self.shape:
