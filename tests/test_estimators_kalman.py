@@ -100,7 +100,10 @@ def test_fit_recovers_the_generating_noise_levels():
         x = F @ x + rng.multivariate_normal(np.zeros(2), Q) if dt else x
         truth[k] = x[0]
     z = (truth + rng.normal(scale=sigma, size=n))[:, None]
-    smoother = KalmanForceSmoother(measurement_noise=sigma**2).fit(z, ts=t)
+    groups = np.arange(n) >= n // 2                  # two sequences (the second restarts)
+    smoother = KalmanForceSmoother(process_noise=100 * q, measurement_noise=sigma**2,
+                                   measurement_noise_scale=0.05)   # start far off
+    smoother.fit(z, ts=t, groups=groups)
     assert 0.5 * q < smoother.process_noise_[0] < 2.0 * q
     assert smoother.measurement_noise_scale_[0] == pytest.approx(1.0, abs=0.15)
 

@@ -41,7 +41,9 @@ __all__ = ["KalmanForceSmoother", "transition_matrix", "process_noise_matrix"]
 
 logger = logging.getLogger(__name__)
 
-_LOG_BOUNDS = (-35.0, 35.0)     # natural-log bounds of q and r in the fit (about 1e-15..1e15)
+# The fit searches q within 1e+-10 and r within 1e+-6 of their starting values.
+_LOG_RANGE_Q = 10 * np.log(10.0)
+_LOG_RANGE_R = 6 * np.log(10.0)
 
 
 def transition_matrix(dt: float, n_components: int, model: str = "constant_velocity"):
@@ -111,13 +113,17 @@ def _innovation_log_likelihood(z, var, dt, q, r, p0_force, p0_rate, constant_vel
         zk = z[k]
         if zk != zk:                      # NaN: missing, predict only
             continue
-        S = P00 + r * var[k]              # S = H P H^T + R
+        Rk = r * var[k]
+        S = P00 + Rk                      # S = H P H^T + R
+        if not S > 0.0:
+            return -np.inf
         nu = zk - x0                      # nu = z - H x
         total -= 0.5 * (log2pi + np.log(S) + nu * nu / S)
         K0, K1 = P00 / S, P01 / S         # K = P H^T S^-1
         x0 += K0 * nu                     # x = x + K nu
         x1 += K1 * nu
-        P00, P01, P11 = P00 - K0 * P00, P01 - K0 * P01, P11 - K1 * P01  # P = (I - K H) P
+        # P = (I - K H) P, in forms without cancellation: P00 R / S, P01 R / S, P11 - K1 P01
+        P00, P01, P11 = P00 * Rk / S, P01 * Rk / S, max(P11 - K1 * P01, 0.0)
     return total
 
 
@@ -301,14 +307,17 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
             def negative_log_likelihood(log_params, pieces=pieces, j=j):
                 q = np.exp(log_params[0])
                 r = np.exp(log_params[1]) if self.fit_measurement_scale else r0[j]
-                return -sum(_innovation_log_likelihood(
+                value = -sum(_innovation_log_likelihood(
                     z, v, dt, q, r, self.initial_force_std**2, self.initial_rate_std**2,
                     self._constant_velocity) for z, v, dt in pieces)
+                return value if np.isfinite(value) else 1e300
 
             start = np.log([q0[j], r0[j]])[: 2 if self.fit_measurement_scale else 1]
+            bounds = [(start[0] - _LOG_RANGE_Q, start[0] + _LOG_RANGE_Q),
+                      (start[-1] - _LOG_RANGE_R, start[-1] + _LOG_RANGE_R)][: len(start)]
             # log q and log r: smooth, low-dimensional; finite-difference gradients suffice
             result = minimize(negative_log_likelihood, start, method="L-BFGS-B",
-                              bounds=[_LOG_BOUNDS] * len(start))
+                              bounds=bounds)
             q_fit[j] = np.exp(result.x[0])
             r_fit[j] = np.exp(result.x[1]) if self.fit_measurement_scale else r0[j]
             ll_fit[j] = -result.fun
