@@ -162,6 +162,8 @@ def _pipeline_jobs(cfg, ds, ds_path, out, split, files, resume):
                     continue
                 logger.info("%s: configuration changed or run failed; refitting", run)
             todo.append(spec)
+    # the longest cells (CNN training) first, so the others fill the remaining workers
+    todo.sort(key=lambda s: s["entry"]["kind"] != "cnn")
     return specs, todo, done
 
 

@@ -1,0 +1,167 @@
+"""Study YAMLs: the shipped files and the template validate; bad files give one error block."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from hybridforce.cli import main
+from hybridforce.errors import InputError
+from hybridforce.study import StudyConfig, validate_study_file, write_template
+from hybridforce.study.template import TEMPLATE
+
+PIPELINES = Path(__file__).resolve().parents[1] / "pipelines"
+SHIPPED = sorted(PIPELINES.glob("*.yaml"))
+
+
+def test_the_four_studies_are_shipped():
+    names = {p.stem for p in SHIPPED}
+    assert {"quickstart", "paper_phantom", "tissue_subjects", "streaming"} <= names
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
+def test_shipped_study_validates(path):
+    cfg = validate_study_file(path)
+    assert isinstance(cfg, StudyConfig)
+    assert cfg.name == path.stem
+
+
+def test_shipped_studies_follow_their_protocols():
+    quick = validate_study_file(PIPELINES / "quickstart.yaml")
+    kinds = {p.name: p for p in quick.pipelines}
+    assert quick.dataset.simulate.shape == (32, 32, 32)
+    assert {p.cnn.architecture for p in quick.pipelines if p.cnn} == {"siamcnn",
+                                                                      "diffcnn_minus"}
+    assert all(p.cnn.params.get("max_train_time_s") for p in quick.pipelines if p.cnn)
+    assert {"flow_ridge", "flow_gp", "flow_inversion", "surface_gp"} <= set(kinds)
+
+    paper = validate_study_file(PIPELINES / "paper_phantom.yaml")
+    assert paper.split.ratios == (0.8, 0.1, 0.1)
+    assert paper.dataset.simulate.shape == (64, 64, 64)
+    assert {p.cnn.architecture for p in paper.pipelines if p.cnn} == {
+        "siamcnn", "diffcnn_minus", "diffcnn_plus", "surfcnn_mip", "surfcnn_depth"}
+
+    tissue = validate_study_file(PIPELINES / "tissue_subjects.yaml")
+    assert tissue.split.kind == "subject" and tissue.dataset.simulate.preset == "tissue"
+
+    stream = validate_study_file(PIPELINES / "streaming.yaml")
+    assert stream.split.kind == "sequence"
+    assert all(p.smoother is not None for p in stream.pipelines)
+
+
+def test_template_validates_and_is_commented(tmp_path):
+    path = write_template(tmp_path / "study.yaml")
+    cfg = validate_study_file(path)
+    assert {p.kind for p in cfg.pipelines} == {"hybrid", "cnn"}
+    assert sum(line.lstrip().startswith("#") for line in TEMPLATE.splitlines()) >= 5
+    with pytest.raises(InputError, match="exists"):
+        write_template(path)
+
+
+def test_cli_init_then_validate(tmp_path, capsys):
+    path = tmp_path / "s.yaml"
+    assert main(["study", "init", str(path)]) == 0
+    assert main(["study", "validate", str(path)]) == 0
+    assert "valid (3 pipelines)" in capsys.readouterr().out
+
+
+def _write(tmp_path, text):
+    path = tmp_path / "study.yaml"
+    path.write_text(text)
+    return path
+
+
+BASE = yaml.safe_load(TEMPLATE)
+
+
+def _variant(tmp_path, edit):
+    doc = yaml.safe_load(TEMPLATE)
+    edit(doc)
+    return _write(tmp_path, yaml.safe_dump(doc, sort_keys=False))
+
+
+def _error(path) -> str:
+    with pytest.raises(InputError) as exc:
+        validate_study_file(path)
+    return str(exc.value)
+
+
+def test_misspelled_component_names_suggest_the_nearest(tmp_path):
+    def edit(doc):
+        doc["pipelines"][1]["estimator"] = "gausian_process"
+        doc["pipelines"][0]["features"] = ["flwo"]
+        doc["pipelines"][2]["cnn"]["architecture"] = "siamcn"
+        doc["pipelines"][2]["cnn"]["widht"] = 4
+
+    message = _error(_variant(tmp_path, edit))
+    assert message.startswith(f"{tmp_path / 'study.yaml'}: 4 problems")
+    assert "pipelines[1].estimator: unknown estimator 'gausian_process'; did you mean " \
+           "'gaussian_process'?" in message
+    assert "pipelines[0].features[0]: unknown feature 'flwo'; did you mean 'flow'?" in message
+    assert "pipelines[2].cnn.architecture: unknown architecture 'siamcn'; did you mean " \
+           "'siamcnn'?" in message
+    assert "unknown parameter 'widht' of the CNN; did you mean 'width'?" in message
+
+
+def test_misspelled_keys_and_parameters(tmp_path):
+    def edit(doc):
+        doc["splitt"] = doc.pop("split")
+        doc["pipelines"][0]["estimator"] = {"ridge": {"alpah": 1.0}}
+
+    message = _error(_variant(tmp_path, edit))
+    assert "splitt: unknown key 'splitt'; did you mean 'split'?" in message
+    # schema problems come first; component parameters are checked once the schema holds
+    doc_fixed = yaml.safe_load(TEMPLATE)
+    doc_fixed["pipelines"][0]["estimator"] = {"ridge": {"alpah": 1.0}}
+    path = _write(tmp_path, yaml.safe_dump(doc_fixed))
+    message = _error(path)
+    assert "pipelines[0].estimator.ridge: unknown parameter 'alpah' of estimator 'ridge'; " \
+           "did you mean 'alpha'?" in message
+
+
+def test_bad_ratios_and_split_kind(tmp_path):
+    def edit(doc):
+        doc["split"]["ratios"] = [0.8, 0.1, 0.2]
+        doc["split"]["kind"] = "subjects"
+
+    message = _error(_variant(tmp_path, edit))
+    assert "split.ratios: ratios [train, val, test] must sum to 1, got [0.8, 0.1, 0.2]" \
+        in message
+    assert "split.kind: unknown value 'subjects'; did you mean 'subject'?" in message
+    assert "line " in message
+
+
+def test_missing_data_file(tmp_path):
+    def edit(doc):
+        del doc["dataset"]["simulate"]
+        doc["dataset"]["path"] = str(tmp_path / "nope.h5")
+
+    message = _error(_variant(tmp_path, edit))
+    assert "dataset.path: no such dataset file" in message and "nope.h5" in message
+
+
+def test_yaml_syntax_error_names_the_line(tmp_path):
+    path = _write(tmp_path, "name: x\npipelines:\n  - name: a\n   features: [flow]\n")
+    assert "YAML syntax error at line 4" in _error(path)
+
+
+def test_missing_study_file(tmp_path):
+    assert "no such study file" in _error(tmp_path / "absent.yaml")
+
+
+def test_cli_reports_the_block_with_exit_2_and_no_traceback(tmp_path):
+    def edit(doc):
+        doc["pipelines"][1]["estimator"] = "gausian_process"
+
+    path = _variant(tmp_path, edit)
+    for command in (["study", "validate", str(path)], ["study", "run", str(path),
+                                                       "--out", str(tmp_path / "out")]):
+        proc = subprocess.run([sys.executable, "-m", "hybridforce", *command],
+                              capture_output=True, text=True)
+        assert proc.returncode == 2
+        assert proc.stderr.startswith(f"error: {path}: 1 problem")
+        assert "did you mean 'gaussian_process'?" in proc.stderr
+        assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "out").exists()
