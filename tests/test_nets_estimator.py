@@ -169,3 +169,18 @@ def test_inference_layout_does_not_change_the_estimates():
     np.testing.assert_allclose(est.predict(X), one_thread, rtol=1e-4, atol=1e-6)
     est.set_params(n_threads=1)
     np.testing.assert_allclose(est.predict(X), one_thread, rtol=1e-4, atol=1e-6)
+
+
+def test_a_cuda_model_loads_on_a_machine_without_cuda(monkeypatch, caplog):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    X, y = _pairs(4)
+    est = _tiny(max_epochs=1).fit(X, y)
+    config, arrays = est._get_state()
+    config["params"]["device"] = "cuda"
+    loaded = CNNForceEstimator._from_state(config, arrays)
+    assert loaded.device_ == "cpu" and "loading it on the CPU" in caplog.text
+    np.testing.assert_array_equal(loaded.predict(X), est.predict(X))
+    with pytest.raises(InputError, match="CUDA is not available"):
+        _tiny(device="cuda").fit(X, y)
+    with pytest.raises(InputError, match="device 'tpu'"):
+        _tiny(device="tpu").fit(X, y)

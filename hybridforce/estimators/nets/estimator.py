@@ -406,7 +406,14 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         try:
             est = cls(**config["params"])
             est._validate_params()
-            est._build(config["volume_shape"])
+            try:
+                device = runtime.resolve_device(est.device)
+            except InputError:
+                logger.warning("model trained for device %r, which this machine lacks; "
+                               "loading it on the CPU", est.device)
+                device = torch.device("cpu")
+                est.device = "cpu"
+            est._build(config["volume_shape"], device)
             state = {key[len(_STATE_PREFIX):]: torch.from_numpy(np.asarray(value))
                      for key, value in arrays.items() if key.startswith(_STATE_PREFIX)}
             est.network_.load_state_dict(state, strict=True)

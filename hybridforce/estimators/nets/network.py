@@ -148,8 +148,11 @@ class ForceResNet(nn.Module):
         else:
             x = self.path(x)
         x = self.trunk(x)
-        x = torch.flatten(x, 2).mean(dim=2)  # global average pooling
-        return self.head(x)
+        # Global average pooling and the regression head in float32, also under autocast:
+        # a bfloat16 output would round the forces to about 0.4 % of their range.
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            x = torch.flatten(x.float(), 2).mean(dim=2)
+            return self.head(x)
 
 
 def count_parameters(module: nn.Module) -> int:
