@@ -1,1 +1,20 @@
-"""hybridforce.sim"""
+"""The physics-based OCT indentation simulator (see ``SIMULATOR.md`` in the design notes).
+
+Public API::
+
+    from hybridforce.sim import simulate_pair, simulate_dataset, PRESETS
+    pair = simulate_pair("phantom", shape=(64, 64, 64), seed=0)   # in memory, with GT
+    simulate_dataset("data/phantom.h5", preset="phantom", n_pairs=200, seed=0)
+
+Modules, one idea each: ``geometry`` (grids), ``material`` (the Lagrangian tissue
+model), ``tool``, ``contact`` (Sneddon / Dimitriadis / Mindlin–Coulomb), ``elasticity``
+(Boussinesq–Cerruti), ``deformation`` (apparent displacement), ``imaging`` (image
+formation), ``sensor``, ``protocols``, ``presets``, ``render``, ``pair``, ``dataset``.
+"""
+
+from hybridforce.sim.dataset import plan_dataset, simulate_dataset
+from hybridforce.sim.pair import simulate_pair
+from hybridforce.sim.presets import PRESETS, Preset, get_preset
+
+__all__ = ["simulate_pair", "simulate_dataset", "plan_dataset", "PRESETS", "Preset",
+           "get_preset"]

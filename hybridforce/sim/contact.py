@@ -190,15 +190,17 @@ def sphere_contact(depth_mm, tangential_shift_mm, radius_mm, E, nu, *, thickness
     return Contact(float(depth_mm), float(a), float(normal_force_N), ft, shift, slipping)
 
 
-def contact_tractions(contact: Contact, centre_yx_mm, y_mm, x_mm, E, nu):
+def contact_tractions(contact: Contact, centre_yx_mm, y_mm, x_mm, E, nu, *,
+                      thickness_mm=np.inf):
     """Surface tractions of a contact on a lateral grid, for the displacement field.
 
     The pressure has Hertz's shape ``p0 √(1 − r²/a²)`` with ``p0 = 2E* dn/(πa)``, the value
     for which the half-space surface under the contact centre sinks by exactly dn; the
     shear has Mindlin's shape ``∝ (1 − r²/a²)^{−1/2}`` (regularised at the rim) and carries
     the elastic tangential shift. Both are renormalised on the grid so that pixelation of
-    the disk does not change their resultants. The finite-thickness stiffening enters the
-    force, not the field (the field is tapered at the base instead).
+    the disk does not change their resultants. On a layer of finite thickness the pressure
+    is raised by the Dimitriadis factor (with χ = a/h), as the force is, so that the
+    stiffer layer still sinks by about dn under the tip.
 
     Parameters
     ----------
@@ -208,6 +210,8 @@ def contact_tractions(contact: Contact, centre_yx_mm, y_mm, x_mm, E, nu):
     y_mm, x_mm : ndarray of shape (Y,), (X,)
         Lateral grid coordinates (mm).
     E, nu : float
+    thickness_mm : float
+        Layer thickness (inf: half-space).
 
     Returns
     -------
@@ -234,6 +238,8 @@ def contact_tractions(contact: Contact, centre_yx_mm, y_mm, x_mm, E, nu):
     shape_q = shape_q.reshape(ny, s, nx, s).mean(axis=(1, 3))
     area = dy * dx
     p0 = 2.0 * _reduced_modulus(E, nu) * contact.depth_mm / (np.pi * a)
+    if np.isfinite(thickness_mm):
+        p0 *= float(dimitriadis_factor(a * a, 1.0, thickness_mm))   # χ = a / h
     total_p = 2.0 / 3.0 * np.pi * a * a * p0                  # Pa·mm²
     pressure = shape_p * (total_p / max(shape_p.sum() * area, 1e-30))
     ft = np.asarray(contact.tangential_force_N) / _PA_MM2_TO_N  # Pa·mm²

@@ -70,12 +70,19 @@ def deform_region(region: MaterialRegion, contact: Contact, centre_yx_mm, *, too
         return Deformation(zeros, np.zeros(grid.shape, dtype=np.float32))
     y_mm, x_mm = grid.lateral_mm()
     E, nu = mat.youngs_modulus_pa, mat.poisson_ratio
-    p, qx, qy = contact_tractions(contact, centre_yx_mm, y_mm, x_mm, E, nu)
+    p, qx, qy = contact_tractions(contact, centre_yx_mm, y_mm, x_mm, E, nu,
+                                  thickness_mm=mat.thickness_mm)
     depth = region.depth_below_surface_mm()[:, 0, 0]
     first = int(np.searchsorted(depth, 0.0))               # first voxel row in tissue
     depths = np.concatenate([[0.0], depth[first:]])
-    u = traction_displacement(p, qx, qy, (dy, dx), depths, E, nu, pad=pad)
+    u = traction_displacement(p, qx, qy, (dy, dx), depths, E, nu, pad=pad,
+                              thickness_mm=mat.thickness_mm)
     u *= bonded_base_taper(depths, mat.thickness_mm).astype(np.float32)[None, :, None, None]
+    # kinematic constraint: the surface under the tip's centre sinks by exactly dn
+    centre_uz = float(sample_surface(u[0, 0], np.array(
+        [[centre_yx_mm[0] / dy - 0.5], [centre_yx_mm[1] / dx - 0.5]], dtype=np.float32))[0])
+    if centre_uz > 0:
+        u *= np.float32(contact.depth_mm / centre_uz)
     surface_uz = u[0, 0].copy()                             # surface depression (Y, X), mm
     # rows in air move with the surface (their "displacement" is an extrapolation)
     rows = np.concatenate([np.zeros(first, dtype=np.int64), np.arange(1, len(depths))])

@@ -87,8 +87,20 @@ def point_load_displacement(x, y, z, P, Qx, Qy, E, nu):
     return ux, uy, uz
 
 
+def layer_factor(k_thickness) -> np.ndarray:
+    """Surface compliance of a bonded incompressible layer relative to a half-space.
+
+    ``Λ(kh) = (sinh 2kh − 2kh) / (cosh 2kh + 2(kh)² + 1)`` for wavenumber k and thickness
+    h: 1 for kh ≫ 1 (the half-space), ~ (2/3)(kh)³ for kh ≪ 1, so that long wavelengths —
+    the far field — are held by the rigid base.
+    """
+    x = np.clip(np.asarray(k_thickness, dtype=np.float64), 0.0, 300.0)
+    return (np.sinh(2 * x) - 2 * x) / (np.cosh(2 * x) + 2 * x * x + 1.0)
+
+
 def traction_displacement(pressure, shear_x, shear_y, spacing_yx_mm, depths_mm, E, nu, *,
-                          pad: int = 2, dtype=np.float32) -> np.ndarray:
+                          thickness_mm: float = np.inf, pad: int = 2,
+                          dtype=np.float32) -> np.ndarray:
     """Displacement under distributed surface tractions, per depth in Fourier space.
 
     With f̃(k) = ∫ f e^{−ik·x} d²x, k = |k| and G the shear modulus, the pressure p gives::
@@ -102,7 +114,12 @@ def traction_displacement(pressure, shear_x, shear_y, spacing_yx_mm, depths_mm, 
         ũy = −q̃ kx ky e^{−kz} (2ν + kz) / (2Gk³)
         ũz = −i kx q̃ e^{−kz} [(1−2ν) + kz] / (2Gk²)
 
-    (qy: x and y swapped). The loads are zero-padded ``pad`` times laterally. The k = 0
+    (qy: x and y swapped). For a layer of finite ``thickness_mm`` bonded to a rigid base
+    every component is multiplied by :func:`layer_factor` (exact for the surface normal
+    response of an incompressible layer, an engineering estimate below the surface and
+    for the tangential response) — the field then has zero mean and no k = 0 term, and
+    decays beyond a few thicknesses. For a half-space (the default) the loads are
+    zero-padded ``pad`` times laterally, the k = 0
     term, undefined for a half-space, is dropped; the constant it carries is restored by
     matching, at each depth, the point of the padded period farthest from the load to the
     even part of the point-load field of the total force (:func:`point_load_displacement`),
@@ -123,6 +140,8 @@ def traction_displacement(pressure, shear_x, shear_y, spacing_yx_mm, depths_mm, 
         Young's modulus in Pa.
     nu : float
         Poisson's ratio.
+    thickness_mm : float
+        Thickness of the layer above a bonded base (inf: half-space).
     pad : int
         Zero-padding factor of the lateral period (2–4).
     dtype : numpy dtype
@@ -166,6 +185,10 @@ def traction_displacement(pressure, shear_x, shear_y, spacing_yx_mm, depths_mm, 
                  - qyt * kx * ky * common)
     uyt = ckz * (1j * ky * pt * (a - kz) / k + qyt * (2.0 - ky * ky * common)
                  - qxt * kx * ky * common)
+    layered = np.isfinite(thickness_mm)
+    if layered:
+        lam = layer_factor(k * float(thickness_mm))
+        uzt, uyt, uxt = uzt * lam, uyt * lam, uxt * lam
     out = np.empty((3, depths.size, ny, nx), dtype=dtype)
     iy, ix, off_y, off_x = _far_point_offsets(p, qx, qy, dy, dx, my, mx)
     force = np.array([p.sum(), qx.sum(), qy.sum()]) * area * _PA_TO_N_PER_MM2
@@ -173,6 +196,8 @@ def traction_displacement(pressure, shear_x, shear_y, spacing_yx_mm, depths_mm, 
         ut[:, 0, 0] = 0.0
         field = scipy.fft.irfft2(ut, s=(my, mx), workers=1) / area
         out[c] = field[:, :ny, :nx]
+        if layered:
+            continue
         # The dropped k = 0 constant only matters for the parts of the field that are even
         # about the load (uz of P, ux of Qx, uy of Qy); the odd parts average to zero.
         loads = [(force[0], 0.0, 0.0), (0.0, 0.0, force[2]), (0.0, force[1], 0.0)][c]

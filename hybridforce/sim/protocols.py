@@ -33,7 +33,7 @@ from hybridforce.sim.material import Material
 from hybridforce.sim.tool import tool_axis
 
 __all__ = ["ReferencePlan", "SamplePlan", "Plan", "plan_pairs", "plan_sequences",
-           "pose_state"]
+           "pose_state", "draw_pose", "pair_sample", "reference_plan"]
 
 
 @dataclass
@@ -113,7 +113,8 @@ def _uniform(rng, bounds):
     return float(rng.uniform(lo, hi)) if hi > lo else float(lo)
 
 
-def _reference(preset, j, subject, materials, rng) -> ReferencePlan:
+def reference_plan(preset, j, subject, materials, rng) -> ReferencePlan:
+    """Reference ``j`` (a new region of subject ``subject``): seeds, surface, touch point."""
     centre = np.array(preset.fov_centre_yx_mm)
     jitter = rng.uniform(-preset.touch_jitter_mm, preset.touch_jitter_mm, size=2)
     return ReferencePlan(index=j, subject=int(subject), material=materials[subject],
@@ -121,6 +122,35 @@ def _reference(preset, j, subject, materials, rng) -> ReferencePlan:
                          surface_mm=_uniform(rng, preset.surface_depth_mm),
                          touch_yx_mm=tuple(float(v) for v in centre + jitter),
                          acquisition_seed=int(rng.integers(0, 2 ** 62)))
+
+
+def draw_pose(preset, rng: np.random.Generator) -> np.ndarray:
+    """A random pose (θx, θy, θz in degrees, d in mm) from the preset's uniform ranges."""
+    return np.array([_uniform(rng, preset.theta_x_deg), _uniform(rng, preset.theta_y_deg),
+                     _uniform(rng, preset.theta_z_deg), _uniform(rng, preset.depth_mm)])
+
+
+def pair_sample(preset, ref: ReferencePlan, pose, rng: np.random.Generator, *,
+                index: int = 0) -> SamplePlan:
+    """One quasi-static sample of the pairs protocol at ``pose`` (label not yet set).
+
+    The tip also travels sideways by a normal draw of ``preset.lateral_jitter_mm``; the
+    material has relaxed for ``preset.settle_time_s``.
+    """
+    mat = ref.material
+    radius = preset.tool.radius_mm
+    E = _effective_modulus(mat, preset.settle_time_s)
+    pose = np.asarray(pose, dtype=np.float64).reshape(4)
+    lateral = rng.normal(0.0, preset.lateral_jitter_mm, size=2)
+    dn, shift, tip, axis = pose_state(pose, lateral, ref.touch_yx_mm, ref.surface_mm, radius)
+    contact = sphere_contact(dn, shift, radius, E, mat.poisson_ratio,
+                             thickness_mm=mat.thickness_mm, friction=mat.friction)
+    slip = shift - contact.elastic_shift_mm
+    centre = (ref.touch_yx_mm[0] + slip[1], ref.touch_yx_mm[1] + slip[0])
+    return SamplePlan(index=index, reference=ref.index, pose=pose, contact=contact,
+                      contact_centre_yx_mm=centre, tip_centre_mm=tip, axis=axis,
+                      force_clean=contact.force,
+                      acquisition_seed=int(rng.integers(0, 2 ** 62)))
 
 
 def plan_pairs(preset, n_pairs: int, rng: np.random.Generator) -> Plan:
@@ -138,28 +168,14 @@ def plan_pairs(preset, n_pairs: int, rng: np.random.Generator) -> Plan:
     n_refs = int(math.ceil(n_pairs / per_ref))
     subjects = _subject_blocks(n_refs, len(materials))
     calibration = preset.sensor.calibration(rng)
-    radius = preset.tool.radius_mm
     references, samples = [], []
     for j in range(n_refs):
-        ref = _reference(preset, j, subjects[j], materials, rng)
+        ref = reference_plan(preset, j, subjects[j], materials, rng)
         references.append(ref)
-        mat = ref.material
-        E = _effective_modulus(mat, preset.settle_time_s)
         batch = []
         for _ in range(min(per_ref, n_pairs - len(samples))):
-            pose = np.array([_uniform(rng, preset.theta_x_deg), _uniform(rng, preset.theta_y_deg),
-                             _uniform(rng, preset.theta_z_deg), _uniform(rng, preset.depth_mm)])
-            lateral = rng.normal(0.0, preset.lateral_jitter_mm, size=2)
-            dn, shift, tip, axis = pose_state(pose, lateral, ref.touch_yx_mm, ref.surface_mm,
-                                              radius)
-            contact = sphere_contact(dn, shift, radius, E, mat.poisson_ratio,
-                                     thickness_mm=mat.thickness_mm, friction=mat.friction)
-            slip = shift - contact.elastic_shift_mm
-            centre = (ref.touch_yx_mm[0] + slip[1], ref.touch_yx_mm[1] + slip[0])
-            batch.append(SamplePlan(index=len(samples) + len(batch), reference=j, pose=pose,
-                                    contact=contact, contact_centre_yx_mm=centre,
-                                    tip_centre_mm=tip, axis=axis, force_clean=contact.force,
-                                    acquisition_seed=int(rng.integers(0, 2 ** 62))))
+            pose = draw_pose(preset, rng)
+            batch.append(pair_sample(preset, ref, pose, rng, index=len(samples) + len(batch)))
         labels = preset.sensor.measure(np.stack([s.force_clean for s in batch]), rng,
                                        calibration=calibration)
         for s, label in zip(batch, labels):
@@ -212,7 +228,7 @@ def plan_sequences(preset, n_pairs: int, rng: np.random.Generator) -> Plan:
     k = 0
     while len(samples) < n_pairs:
         subject = k % len(materials)
-        ref = _reference(preset, k, subject, materials, rng)
+        ref = reference_plan(preset, k, subject, materials, rng)
         references.append(ref)
         mat = ref.material
         E0, nu = mat.youngs_modulus_pa, mat.poisson_ratio

@@ -1,0 +1,155 @@
+"""Simulating a whole data set into an HDF5 container: :func:`simulate_dataset`.
+
+The plan (every reference, pose, force and seed) is computed first from the seed alone;
+then each reference is rendered once with all its samples, in worker processes if asked.
+Because each volume depends only on its own planned seeds, the output is identical for any
+number of workers, and an interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+from pathlib import Path
+
+import numpy as np
+
+from hybridforce.data.container import DatasetWriter
+from hybridforce.errors import InputError
+from hybridforce.progress import progress
+from hybridforce.sim.geometry import Grid
+from hybridforce.sim.pair import check_seed, resolve_preset
+from hybridforce.sim.protocols import plan_pairs, plan_sequences
+from hybridforce.sim.render import render_reference_group
+
+__all__ = ["simulate_dataset", "plan_dataset"]
+
+logger = logging.getLogger(__name__)
+
+_MAX_PAIRS = 10_000_000
+
+
+def plan_dataset(preset, *, n_pairs=None, seed: int = 0):
+    """The plan of a data set (references, samples, forces), without rendering."""
+    preset = resolve_preset(preset)
+    n = preset.n_pairs if n_pairs is None else n_pairs
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= _MAX_PAIRS:
+        raise InputError(f"number of pairs must be an integer in [1, {_MAX_PAIRS}], got {n!r}")
+    rng = np.random.default_rng(check_seed(seed))
+    protocol = plan_sequences if preset.protocol == "sequence" else plan_pairs
+    return protocol(preset, int(n), rng)
+
+
+def _render_task(args):
+    preset, reference, samples, shape, raw, with_displacement = args
+    ref_volume, rendered = render_reference_group(preset, reference, samples, shape=shape,
+                                                  raw=raw, with_displacement=with_displacement)
+    return reference.index, ref_volume, rendered
+
+
+def _worker_init():
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover
+        pass
+
+
+def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: int = 0,
+                     store_displacement: bool = False, resume: bool = False,
+                     workers: int | None = None, raw: bool = False) -> Path:
+    """Simulate a data set and write it to ``path`` (HDF5, see :mod:`hybridforce.data`).
+
+    Parameters
+    ----------
+    path : str or Path
+        Output file (``.h5``); written as ``path.partial`` and renamed when complete.
+    preset : str or Preset
+        ``"phantom"``, ``"tissue"`` or ``"sequence"``.
+    n_pairs : int, optional
+        Number of samples (default: the preset's).
+    shape : tuple of 3 int, optional
+        Working grid (Z, Y, X) (default: the preset's, 64³).
+    seed : int
+        Same seed, same data (for any number of workers).
+    store_displacement : bool
+        Also store the ground-truth apparent displacement (float16, voxels).
+    resume : bool
+        Continue an interrupted ``path.partial`` of the same configuration.
+    workers : int, optional
+        Rendering processes (default: up to 2, the CPUs available).
+    raw : bool
+        Render on the raw scanner grid and block-average (slow).
+
+    Returns
+    -------
+    Path
+        The completed file.
+    """
+    preset = resolve_preset(preset)
+    seed = check_seed(seed)
+    grid = Grid(tuple(preset.shape if shape is None else shape))
+    if raw:
+        Grid((512, 128, 128)).block_factors(grid.shape)
+    plan = plan_dataset(preset, n_pairs=n_pairs, seed=seed)
+    n = len(plan.samples)
+    config = {"generator": "hybridforce.sim", "preset": preset.name, "protocol":
+              preset.protocol, "n_pairs": n, "shape": list(grid.shape), "seed": seed,
+              "raw": bool(raw), "store_displacement": bool(store_displacement),
+              "description": preset.description}
+    by_reference: dict[int, list] = {}
+    for s in plan.samples:
+        by_reference.setdefault(s.reference, []).append(s)
+    writer = DatasetWriter(path, shape=grid.shape, spacing_mm=grid.spacing_mm,
+                           n_references=len(plan.references), n_samples=n, config=config,
+                           source=f"simulator:{preset.name}",
+                           store_displacement=store_displacement, resume=resume)
+    with writer:
+        done = writer.written
+        ref_done = writer.references_written
+        tasks = [(preset, ref, by_reference[ref.index], grid.shape, raw, store_displacement)
+                 for ref in plan.references
+                 if not (ref_done[ref.index] and all(done[s.index]
+                                                     for s in by_reference[ref.index]))]
+        if len(tasks) < len(plan.references):
+            logger.info("resuming: %d of %d references left", len(tasks), len(plan.references))
+        n_workers = _n_workers(workers, len(tasks))
+        logger.info("simulating %d %s samples (%d references) on %s with %d worker(s)", n,
+                    preset.name, len(plan.references), "x".join(map(str, grid.shape)),
+                    n_workers)
+        if n_workers > 1:
+            ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
+            with ctx.Pool(n_workers, initializer=_worker_init) as pool:
+                results = pool.imap(_render_task, tasks, chunksize=1)
+                _write_all(writer, plan, results, len(tasks))
+        else:
+            _write_all(writer, plan, map(_render_task, tasks), len(tasks))
+    if not Path(path).exists():
+        raise InputError(f"{path}: simulation did not complete")
+    logger.info("wrote %s", path)
+    return Path(path)
+
+
+def _n_workers(workers, n_tasks):
+    if workers is None:
+        available = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+        workers = min(2, available)
+    if int(workers) < 1:
+        raise InputError(f"workers must be a positive integer, got {workers!r}")
+    return max(1, min(int(workers), n_tasks))
+
+
+def _write_all(writer, plan, results, total):
+    for j, ref_volume, rendered in progress(results, total=total, desc="simulate"):
+        writer.write_reference(j, ref_volume)
+        ref = plan.references[j]
+        for r in rendered:
+            s = plan.samples[r.index]
+            writer.write_sample(r.index, reference_index=j, deformed=r.deformed,
+                                force=s.force, force_clean=s.force_clean, pose=s.pose,
+                                subject=ref.subject, roi=j, sequence=s.sequence,
+                                time_s=s.time_s, displacement=r.displacement)
