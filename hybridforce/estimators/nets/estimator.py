@@ -15,10 +15,12 @@ from __future__ import annotations
 import copy
 import logging
 import time
+from numbers import Integral, Real
 
 import numpy as np
 import torch
 from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.utils._param_validation import Interval, InvalidParameterError, StrOptions
 from sklearn.utils.validation import check_is_fitted
 
 from hybridforce.errors import InputError, look_up_option
@@ -153,40 +155,40 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         self.n_threads = n_threads
         self.random_state = random_state
 
+    _parameter_constraints: dict = {
+        "architecture": [StrOptions(set(ARCHITECTURES))],
+        "width": [Interval(Integral, 1, None, closed="left")],
+        "n_blocks": [Interval(Integral, 1, None, closed="left")],
+        "concat_after": [Interval(Integral, 0, None, closed="left")],
+        "learning_rate": [Interval(Real, 0, None, closed="neither")],
+        "batch_size": [Interval(Integral, 1, None, closed="left")],
+        "max_epochs": [Interval(Integral, 1, None, closed="left")],
+        "patience": [Interval(Integral, 1, None, closed="left")],
+        "lr_patience": [Interval(Integral, 1, None, closed="left")],
+        "lr_factor": [Interval(Real, 0, 1, closed="neither")],
+        "tol": [Interval(Real, 0, 1, closed="left")],
+        "weight_decay": [Interval(Real, 0, None, closed="left")],
+        "max_train_time_s": [Interval(Real, 0, None, closed="neither"), None],
+        "device": [str],
+        "mixed_precision": ["boolean"],
+        "num_workers": [Interval(Integral, 0, None, closed="left")],
+        "n_threads": [Interval(Integral, 1, None, closed="left"), None],
+        "random_state": [Interval(Integral, 0, None, closed="left")],
+    }
+
     # -- parameters -------------------------------------------------------------------------
-    def _validate_params(self) -> None:
-        look_up_option(self.architecture, ARCHITECTURES, what="CNN architecture")
-        positive = {"width": self.width, "n_blocks": self.n_blocks,
-                    "batch_size": self.batch_size, "max_epochs": self.max_epochs,
-                    "patience": self.patience, "lr_patience": self.lr_patience}
-        for name, value in positive.items():
-            if not isinstance(value, (int, np.integer)) or value < 1:
-                raise InputError(f"CNNForceEstimator: {name} must be a positive integer, "
-                                 f"got {value!r}")
-        if not isinstance(self.concat_after, (int, np.integer)) or \
-                not 0 <= self.concat_after <= self.n_blocks:
-            raise InputError(f"CNNForceEstimator: concat_after must be an integer in "
-                             f"[0, n_blocks={self.n_blocks}], got {self.concat_after!r}")
-        if not self.learning_rate > 0:
-            raise InputError(f"CNNForceEstimator: learning_rate must be > 0, got "
-                             f"{self.learning_rate!r}")
-        if not 0 < self.lr_factor < 1:
-            raise InputError(f"CNNForceEstimator: lr_factor must lie in (0, 1), got "
-                             f"{self.lr_factor!r}")
-        if not 0 <= self.tol < 1:
-            raise InputError(f"CNNForceEstimator: tol must lie in [0, 1), got {self.tol!r}")
-        if self.weight_decay < 0:
-            raise InputError(f"CNNForceEstimator: weight_decay must be >= 0, got "
-                             f"{self.weight_decay!r}")
-        if self.max_train_time_s is not None and not self.max_train_time_s > 0:
-            raise InputError(f"CNNForceEstimator: max_train_time_s must be > 0 or None, "
-                             f"got {self.max_train_time_s!r}")
-        if self.num_workers < 0:
-            raise InputError(f"CNNForceEstimator: num_workers must be >= 0, got "
-                             f"{self.num_workers!r}")
-        if self.n_threads is not None and self.n_threads < 1:
-            raise InputError(f"CNNForceEstimator: n_threads must be >= 1 or None, got "
-                             f"{self.n_threads!r}")
+    def _check_params(self) -> None:
+        """Validate the constructor parameters; raise :class:`InputError` naming the bad one."""
+        if isinstance(self.architecture, str):
+            look_up_option(self.architecture, ARCHITECTURES, what="CNN architecture")
+        try:
+            self._validate_params()
+        except InvalidParameterError as exc:
+            raise InputError(str(exc)) from None
+        if self.concat_after > self.n_blocks:
+            raise InputError(f"The 'concat_after' parameter of CNNForceEstimator must lie in "
+                             f"[0, n_blocks={self.n_blocks}]. Got {self.concat_after!r} "
+                             "instead.")
 
     # -- construction -----------------------------------------------------------------------
     def _build(self, volume_shape, device: torch.device | None = None) -> torch.nn.Module:
@@ -223,7 +225,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         -------
         self
         """
-        self._validate_params()
+        self._check_params()
         shape = check_pairs(X)
         y = check_forces(y, shape[0])
         if (X_val is None) != (y_val is None):
@@ -405,7 +407,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         """Rebuild a fitted estimator from :meth:`_get_state` output."""
         try:
             est = cls(**config["params"])
-            est._validate_params()
+            est._check_params()
             try:
                 device = runtime.resolve_device(est.device)
             except InputError:
