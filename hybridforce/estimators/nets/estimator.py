@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import os
 import time
 from numbers import Integral, Real
 
@@ -99,8 +100,9 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"`` or ``"cuda:N"``.
     mixed_precision : bool
         Use autocast (bfloat16, or float16 with gradient scaling) on CUDA; ignored on CPU.
-    num_workers : int
-        DataLoader worker processes reading training pairs.
+    num_workers : int or None
+        DataLoader worker processes reading training pairs (None: none on CPU, where the
+        network is the bottleneck; up to 8 on CUDA, where reading pairs is).
     n_threads : int or None
         torch CPU threads during ``fit`` and ``predict`` (None: leave torch's setting).
     random_state : int
@@ -134,7 +136,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                  max_epochs: int = 30, patience: int = 10, lr_patience: int = 4,
                  lr_factor: float = 0.5, tol: float = 1e-4, weight_decay: float = 0.0,
                  max_train_time_s: float | None = None, device: str = "auto",
-                 mixed_precision: bool = True, num_workers: int = 0,
+                 mixed_precision: bool = True, num_workers: int | None = None,
                  n_threads: int | None = None, random_state: int = 0):
         self.architecture = architecture
         self.width = width
@@ -171,7 +173,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         "max_train_time_s": [Interval(Real, 0, None, closed="neither"), None],
         "device": [str],
         "mixed_precision": ["boolean"],
-        "num_workers": [Interval(Integral, 0, None, closed="left")],
+        "num_workers": [Interval(Integral, 0, None, closed="left"), None],
         "n_threads": [Interval(Integral, 1, None, closed="left"), None],
         "random_state": [Interval(Integral, 0, None, closed="left")],
     }
@@ -257,6 +259,9 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         # A last batch of one sample breaks batch norm where space has shrunk to one voxel.
         drop_last = n > batch_size and n % batch_size == 1
         dataset = PairDataset(X, self.architecture, y_scaled)
+        workers = self.num_workers
+        if workers is None:
+            workers = 0 if device.type == "cpu" else min(8, max((os.cpu_count() or 1) - 1, 0))
         # The sampler owns the shuffling generator, so that the order of samples does not
         # depend on how many worker seeds the loader draws (one per epoch without workers,
         # one in all with persistent workers).
@@ -264,8 +269,8 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         loader = torch.utils.data.DataLoader(
             dataset, batch_size=batch_size, sampler=sampler, drop_last=drop_last,
             generator=torch.Generator().manual_seed(int(self.random_state)),
-            num_workers=int(self.num_workers), pin_memory=device.type == "cuda",
-            persistent_workers=self.num_workers > 0)
+            num_workers=int(workers), pin_memory=device.type == "cuda",
+            persistent_workers=workers > 0)
         optimizer = torch.optim.Adam(network.parameters(), lr=float(self.learning_rate),
                                      weight_decay=float(self.weight_decay))
         scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
