@@ -55,6 +55,7 @@ logger = logging.getLogger(__name__)
 _COMPONENTS = ("Fx", "Fy", "Fz")
 _JITTER = 1e-8          # relative to the signal variance, added to K_mm in the DTC
 _AMPLITUDE_BOUNDS = (1e-2, 1e2)
+_PREDICT_CHUNK = 4096   # rows of X predicted at once
 
 
 def _squared_distances(A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -348,21 +349,13 @@ class GaussianProcessForceEstimator(RegressorMixin, BaseEstimator):
         check_is_fitted(self)
         X = validate_predict_X(self, X)
         Xs = (X - self.x_mean_) / self.x_scale_
-        kind, nu = self.kernel, float(self.nu)
         t = self.theta_.shape[0]
         mean = np.empty((len(Xs), t))
         var = np.empty((len(Xs), t))
-        for j, theta in enumerate(self.theta_):
-            amplitude, lengths, noise = np.exp(theta[0]), np.exp(theta[1:-1]), np.exp(theta[-1])
-            Ks = _kernel(Xs / lengths, self.basis_ / lengths, amplitude, kind, nu)   # (n*, m)
-            mean[:, j] = Ks @ self.posterior_weights_[:, j]
-            if not return_std:
-                continue
-            v = solve_triangular(self.posterior_cholesky_[j], Ks.T, lower=True)
-            var[:, j] = amplitude + noise - np.sum(v**2, axis=0)  # k** - k*^T K^-1 k*
-            if self.dtc_cholesky_ is not None:                    # + s_n^2 |LA^-1 L^-1 k*|^2
-                w = solve_triangular(self.dtc_cholesky_[j], v, lower=True)
-                var[:, j] += noise * np.sum(w**2, axis=0)
+        for start in range(0, len(Xs), _PREDICT_CHUNK):        # bounded (chunk, m) memory
+            rows = slice(start, start + _PREDICT_CHUNK)
+            for j in range(t):
+                mean[rows, j], var[rows, j] = self._predict_component(j, Xs[rows], return_std)
         mean = mean * self.y_scale_ + self.y_mean_
         if self._y_ndim == 1:
             mean = mean[:, 0]
@@ -370,6 +363,22 @@ class GaussianProcessForceEstimator(RegressorMixin, BaseEstimator):
             return mean
         std = np.sqrt(np.maximum(var, 0.0)) * self.y_scale_
         return mean, (std[:, 0] if self._y_ndim == 1 else std)
+
+    def _predict_component(self, j, Xs, return_std):
+        """Standardised mean and variance (NaN unless ``return_std``) of component ``j``."""
+        theta = self.theta_[j]
+        amplitude, lengths, noise = np.exp(theta[0]), np.exp(theta[1:-1]), np.exp(theta[-1])
+        Ks = _kernel(Xs / lengths, self.basis_ / lengths, amplitude, self.kernel,
+                     float(self.nu))                                  # (n*, m)
+        mean = Ks @ self.posterior_weights_[:, j]                     # k*^T alpha
+        if not return_std:
+            return mean, np.nan
+        v = solve_triangular(self.posterior_cholesky_[j], Ks.T, lower=True)
+        var = amplitude + noise - np.sum(v**2, axis=0)                # k** - k*^T K^-1 k*
+        if self.dtc_cholesky_ is not None:                            # + s_n^2 |LA^-1 L^-1 k*|^2
+            w = solve_triangular(self.dtc_cholesky_[j], v, lower=True)
+            var += noise * np.sum(w**2, axis=0)
+        return mean, var
 
     def length_scale_table(self, *, top=None, as_text=False):
         """Length-scales per named feature, most relevant (shortest) first, for reports.
