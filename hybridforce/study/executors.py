@@ -151,7 +151,7 @@ class DaskExecutor(Executor):
                 logger.info("starting a local dask cluster of %d worker processes",
                             self.workers)
                 self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
-                                             processes=True, dashboard_address=None)
+                                             processes=True, dashboard_address=":0")
                 self._client = Client(self._cluster)
         return self._client
 

@@ -1,0 +1,254 @@
+"""A tiny study end to end: results, predictions, models, resume, interruption, dask."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import yaml
+
+from hybridforce.cli import main
+from hybridforce.data import load_dataset
+from hybridforce.study import cells, load_pipeline, run_study, runner
+from hybridforce.study.data import dataset_cache_path
+from hybridforce.study.metrics import force_metrics
+from hybridforce.study.schema import SimulateSpec
+
+SIM = {"preset": "phantom", "n_pairs": 36, "shape": [16, 16, 16], "seed": 3}
+TINY_CNN = {"width": 4, "max_epochs": 2, "batch_size": 8, "learning_rate": 1e-3,
+            "mixed_precision": False}
+PIPELINES = [
+    {"name": "flow_ridge", "features": ["flow"], "estimator": {"ridge": {"alpha": 1.0}}},
+    {"name": "flow_gp", "features": ["flow"], "estimator": "gaussian_process"},
+    {"name": "flow_inversion", "features": ["flow", "inversion"], "estimator": "ridge"},
+    {"name": "surface_gp", "features": ["surface"], "estimator": "gaussian_process"},
+    {"name": "siamcnn", "cnn": {"architecture": "siamcnn", **TINY_CNN}},
+    {"name": "diffcnn_minus", "cnn": {"architecture": "diffcnn_minus", **TINY_CNN}},
+]
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")
+
+
+def _study(tmp_path, cache_dir, *, pipelines=PIPELINES, name="tiny", executor=None,
+           dataset=None, split=None):
+    doc = {
+        "name": name,
+        "dataset": dataset or {"simulate": SIM, "cache_dir": str(cache_dir)},
+        "split": split or {"kind": "random", "ratios": [0.6, 0.2, 0.2], "seed": 1},
+        "pipelines": pipelines,
+        "metrics": {"latency_pairs": 2},
+        "executor": executor or {"kind": "local", "workers": 1, "feature_chunk": 12},
+        "report": {"enabled": False},
+    }
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory, cache_dir):
+    tmp = tmp_path_factory.mktemp("study")
+    path = _study(tmp, cache_dir)
+    out = tmp / "out"
+    assert main(["study", "run", str(path), "--out", str(out)]) == 0
+    return path, out
+
+
+def test_results_list_every_pipeline_with_the_paper_metrics(finished):
+    _, out = finished
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["schema"] == "hybridforce.results" and doc["schema_version"] == 1
+    assert doc["study"]["finished"] and doc["study"]["status"] == "complete"
+    assert doc["dataset"]["n_samples"] == SIM["n_pairs"]
+    assert doc["dataset"]["shape"] == SIM["shape"]
+    split = doc["split"]
+    assert split["n_train"] + split["n_val"] + split["n_test"] == SIM["n_pairs"]
+    assert [p["name"] for p in doc["pipelines"]] == [p["name"] for p in PIPELINES]
+    for p in doc["pipelines"]:
+        assert p["status"] == "done", p.get("error")
+        assert p["kind"] == ("cnn" if p["name"].endswith("cnn") or "cnn_" in p["name"]
+                             else "hybrid")
+        for part in ("train", "val", "test"):
+            m = p["metrics"][part]
+            for key in ("mae_mN", "mae_std_mN", "acc", "rmae", "r2"):
+                assert key in m
+            assert m["mae_mN"] > 0
+        assert p["train_time_s"] > 0
+        assert p["latency_ms_median"] > 0 and p["latency_ms_p95"] >= p["latency_ms_median"]
+    for name in ("config.yaml", "environment.json", "study.log"):
+        assert (out / name).is_file()
+    assert "flow_ridge: test MAE" in (out / "study.log").read_text()
+
+
+def test_predictions_match_the_recorded_metrics_and_the_data(finished):
+    _, out = finished
+    doc = json.loads((out / "results.json").read_text())
+    ds = load_dataset(doc["dataset"]["path"])
+    for p in doc["pipelines"]:
+        with np.load(out / p["predictions"]) as z:
+            index, split, y_true, y_pred = z["index"], z["split"], z["y_true"], z["y_pred"]
+            if p["estimator"] == "gaussian_process":
+                assert z["y_std"].shape == y_pred.shape and np.all(z["y_std"] > 0)
+        np.testing.assert_array_equal(y_true, ds.forces[index])
+        assert set(np.unique(split)) == {0, 1, 2}
+        test = split == 2
+        recomputed = force_metrics(y_true[test], y_pred[test])
+        assert recomputed["mae_mN"] == pytest.approx(p["metrics"]["test"]["mae_mN"])
+        assert recomputed["acc"] == pytest.approx(p["metrics"]["test"]["acc"])
+
+
+def test_ridge_on_the_cached_features_matches_a_direct_fit(finished):
+    from hybridforce.estimators import LinearForceEstimator
+
+    _, out = finished
+    doc = json.loads((out / "results.json").read_text())
+    ds = load_dataset(doc["dataset"]["path"])
+    pipe = load_pipeline(out, "flow_ridge")
+    with np.load(out / "predictions" / "flow_ridge.npz") as z:
+        index, split, y_pred = z["index"], z["split"], z["y_pred"]
+    train, test = index[split == 0], index[split == 2]
+    features = pipe.transform(ds.pairs(np.arange(len(ds))))
+    direct = LinearForceEstimator(alpha=1.0).fit(features[train], ds.forces[train])
+    np.testing.assert_allclose(direct.predict(features[test]), y_pred[split == 2],
+                               rtol=1e-6, atol=1e-9)
+
+
+def test_loaded_pipelines_reproduce_their_predictions(finished):
+    _, out = finished
+    doc = json.loads((out / "results.json").read_text())
+    ds = load_dataset(doc["dataset"]["path"])
+    best = min(doc["pipelines"], key=lambda p: p["metrics"]["test"]["mae_mN"])
+    assert load_pipeline(out).name == best["name"]
+    for name in ("flow_gp", "siamcnn"):
+        pipe = load_pipeline(out, name)
+        with np.load(out / "predictions" / f"{name}.npz") as z:
+            test = z["split"] == 2
+            index, y_pred = z["index"][test][:3], z["y_pred"][test][:3]
+        mean, std = pipe.predict(ds.pairs(index), return_std=True)
+        np.testing.assert_allclose(mean, y_pred, rtol=1e-4, atol=1e-6)
+        assert (std is not None) == (name == "flow_gp")
+
+
+def _count_calls(monkeypatch):
+    calls = {"feature": 0, "pipeline": 0}
+    feature_cell, pipeline_body = runner.feature_cell, cells._pipeline_cell
+
+    def counted_feature(spec):
+        calls["feature"] += 1
+        return feature_cell(spec)
+
+    def counted_pipeline(spec):
+        calls["pipeline"] += 1
+        return pipeline_body(spec)
+
+    monkeypatch.setattr(runner, "feature_cell", counted_feature)
+    monkeypatch.setattr(cells, "_pipeline_cell", counted_pipeline)
+    return calls
+
+
+def _mtimes(out):
+    return {p: p.stat().st_mtime_ns for sub in ("predictions", "models", "features")
+            for p in (out / sub).rglob("*") if p.is_file()}
+
+
+def test_resume_recomputes_nothing_that_finished(finished, monkeypatch):
+    path, out = finished
+    before = json.loads((out / "results.json").read_text())
+    stamps = _mtimes(out)
+    calls = _count_calls(monkeypatch)
+    run_study(path, out=out, resume=True)
+    assert calls == {"feature": 0, "pipeline": 0}
+    assert _mtimes(out) == stamps
+    after = json.loads((out / "results.json").read_text())
+    assert [p["metrics"] for p in after["pipelines"]] == [p["metrics"]
+                                                          for p in before["pipelines"]]
+
+
+def test_existing_output_needs_resume(finished):
+    path, out = finished
+    assert main(["study", "run", str(path), "--out", str(out)]) == 2
+
+
+def test_interrupted_study_resumes_where_it_stopped(tmp_path, cache_dir, monkeypatch):
+    pipelines = [PIPELINES[0], PIPELINES[3], {"name": "ridge_b", "features": ["surface"],
+                                              "estimator": "ridge"}]
+    path = _study(tmp_path, cache_dir, pipelines=pipelines, name="killed")
+    out = tmp_path / "out"
+    body = cells._pipeline_cell
+    seen = []
+
+    def interrupted_after_one(spec):
+        if seen:
+            raise KeyboardInterrupt
+        seen.append(spec["run"])
+        return body(spec)
+
+    monkeypatch.setattr(cells, "_pipeline_cell", interrupted_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        run_study(path, out=out)
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["study"]["status"] == "interrupted"
+    assert [p["name"] for p in doc["pipelines"]] == ["flow_ridge"]
+    assert not any(p.name.endswith(".tmp") for p in out.rglob("*"))
+
+    calls = _count_calls(monkeypatch)
+    monkeypatch.setattr(cells, "_pipeline_cell", lambda spec: (calls.__setitem__(
+        "pipeline", calls["pipeline"] + 1), body(spec))[1])
+    run_study(path, out=out, resume=True)
+    assert calls["pipeline"] == 2 and calls["feature"] == 0
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["study"]["status"] == "complete"
+    assert [p["status"] for p in doc["pipelines"]] == ["done"] * 3
+
+
+def test_dask_cluster_gives_the_same_metrics_as_local(tmp_path, cache_dir):
+    pipelines = [PIPELINES[1], PIPELINES[3], PIPELINES[4]]
+    local = run_study(_study(tmp_path, cache_dir, pipelines=pipelines, name="local"),
+                      out=tmp_path / "local")
+    dask = run_study(_study(tmp_path, cache_dir, pipelines=pipelines, name="dask",
+                            executor={"kind": "dask", "workers": 2, "feature_chunk": 12}),
+                     out=tmp_path / "dask")
+    a = json.loads((local / "results.json").read_text())
+    b = json.loads((dask / "results.json").read_text())
+    assert b["environment"]["executor"]["kind"] == "dask"
+    for pa, pb in zip(a["pipelines"], b["pipelines"]):
+        assert pa["name"] == pb["name"] and pb["status"] == "done"
+        for part in ("train", "val", "test"):
+            for key in ("mae_mN", "acc", "r2"):
+                assert pb["metrics"][part][key] == pytest.approx(pa["metrics"][part][key],
+                                                                 rel=1e-6, abs=1e-9)
+
+
+def test_streaming_study_smooths_each_sequence(tmp_path, cache_dir):
+    # two press-hold-release sequences: one to fit on, one to test
+    sim = {"preset": "sequence", "n_pairs": 60, "shape": [16, 16, 16], "seed": 0}
+    pipelines = [{"name": "flow_gp_kalman", "features": ["flow"],
+                  "estimator": "gaussian_process", "smoother": "kalman"}]
+    path = _study(tmp_path, cache_dir, pipelines=pipelines, name="stream",
+                  dataset={"simulate": sim, "cache_dir": str(cache_dir)},
+                  split={"kind": "sequence", "ratios": [0.5, 0.0, 0.5], "seed": 0})
+    out = run_study(path, out=tmp_path / "out")
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["dataset"]["has_sequences"]
+    (p,) = doc["pipelines"]
+    assert p["status"] == "done", p.get("error")
+    raw, smooth = p["metrics"]["test"], p["metrics"]["test_smoothed"]
+    assert smooth["n"] == raw["n"]
+    assert 0.0 <= smooth["coverage_2sigma"] <= 1.0
+    with np.load(out / p["predictions"]) as z:
+        assert z["y_smooth"].shape == z["y_pred"].shape
+        assert np.all(z["y_smooth_std"] > 0)
+        seq, t = z["sequence"], z["time_s"]
+        assert np.all(seq >= 0) and np.all(np.isfinite(t))
+
+
+def test_simulated_data_set_is_cached_by_configuration(finished, cache_dir):
+    cached = dataset_cache_path(SimulateSpec(**SIM), cache_dir)
+    assert cached.is_file()
+    stamp = cached.stat().st_mtime_ns
+    assert os.path.samefile(json.loads((finished[1] / "results.json").read_text())
+                            ["dataset"]["path"], cached)
+    assert cached.stat().st_mtime_ns == stamp
