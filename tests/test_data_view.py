@@ -55,14 +55,15 @@ def test_save_pair_view_writes_a_png_and_rejects_bad_indices(tmp_path, capsys):
                        n_samples=1) as w:
         w.write_reference(0, _volume(0))
         w.write_sample(0, reference_index=0, deformed=_volume(4), force=[0.0, 0.0, 0.1])
-    out = save_pair_view(path, 0, tmp_path / "figs" / "v.png")
+    out = tmp_path / "figs" / "v.png"
+    assert main(["view", str(path), "--index", "0", "-o", str(out)]) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
     head = out.read_bytes()[:24]
     assert head[:8] == b"\x89PNG\r\n\x1a\n"
     width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
     assert width > 1200 and height > 500
     with pytest.raises(InputError, match="index 3 out of range.*1 samples"):
         save_pair_view(path, 3, tmp_path / "x.png")
-    assert main(["view", str(path), "--index", "5", "-o", str(tmp_path / "x.png")]) == 2
+    assert main(["view", str(path), "--index", "-5", "-o", str(tmp_path / "x.png")]) == 2
     assert capsys.readouterr().err.startswith("error:")
-    assert main(["view", str(path), "-o", str(tmp_path / "y.png")]) == 0
-    assert (tmp_path / "y.png").exists()
+    assert not (tmp_path / "x.png").exists()

@@ -99,8 +99,10 @@ def plot_pair(pair: Pair, spacing_mm, *, title: str | None = None) -> Figure:
     en_face = [0, nx * dx, ny * dy, 0]
     px, py, pz = (x0 + 0.5) * dx, (y0 + 0.5) * dy, (z0 + 0.5) * dz
     depths = [surface_depth_map(v) * dz for v in (ref, dfm)]
+    mips = [max_intensity_projection(v) for v in (ref, dfm)]
     arrow_len = 0.3 * nz * dz
-    for row, (name, vol, depth) in enumerate(zip(("reference", "deformed"), (ref, dfm), depths)):
+    for row, (name, vol, depth, mip) in enumerate(zip(("reference", "deformed"), (ref, dfm),
+                                                      depths, mips)):
         ax = axes[row, 0]
         ax.imshow(vol[:, y0, :], cmap="gray", vmin=0, vmax=1, extent=xz_extent, aspect="auto",
                   interpolation="nearest")
@@ -117,8 +119,9 @@ def plot_pair(pair: Pair, spacing_mm, *, title: str | None = None) -> Figure:
             _arrow(axes[1, 0], (px, pz), (force[0], force[2]), arrow_len)
             _arrow(axes[1, 1], (py, pz), (force[1], force[2]), arrow_len)
         ax = axes[row, 2]
-        ax.imshow(max_intensity_projection(vol), cmap="gray", vmin=0, vmax=1, extent=en_face,
-                  interpolation="nearest")
+        image = ax.imshow(mip, cmap="gray", vmin=0, vmax=1, extent=en_face,
+                          interpolation="nearest")
+        fig.colorbar(image, ax=ax, label="intensity", shrink=0.8)
         ax.plot(px, py, "+", color="tab:orange", ms=10)
         ax.set(xlabel="x (mm)", ylabel="y (mm)")
         ax.set_title("max. intensity projection", fontsize=10)
@@ -132,7 +135,8 @@ def plot_pair(pair: Pair, spacing_mm, *, title: str | None = None) -> Figure:
 
     ax = axes[0, 4]
     change_um = (depths[1] - depths[0]) * 1e3
-    limit = float(np.max(np.abs(change_um))) or 1.0
+    # the 98th percentile keeps the indentation visible next to argmax jumps in the shadow
+    limit = max(float(np.percentile(np.abs(change_um), 98)), dz * 1e3)
     image = ax.imshow(change_um, cmap="RdBu_r", vmin=-limit, vmax=limit, extent=en_face,
                       interpolation="nearest")
     fig.colorbar(image, ax=ax, label="µm (> 0: pressed in)", shrink=0.8)
