@@ -54,6 +54,10 @@ def _add_simulate(sub):
     p.add_argument("--displacement", action="store_true",
                    help="also store the ground-truth displacement fields (float16)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    p.add_argument("--workers", type=_positive_int, default=None,
+                   help="rendering processes (default: up to 2); the data do not depend on it")
+    p.add_argument("--raw", action="store_true",
+                   help="render on the raw 512 x 128 x 128 grid and block-average (slow)")
     p.add_argument("-o", "--output", required=True, help="dataset file to write (.h5)")
     p.set_defaults(func=_cmd_simulate)
 
@@ -63,7 +67,8 @@ def _cmd_simulate(args):
 
     path = simulate_dataset(args.output, preset=args.preset, n_pairs=args.pairs,
                             shape=args.shape, seed=args.seed,
-                            store_displacement=args.displacement, resume=args.resume)
+                            store_displacement=args.displacement, resume=args.resume,
+                            workers=args.workers, raw=args.raw)
     print(f"wrote {path}")
 
 

@@ -166,7 +166,7 @@ def traction_displacement(pressure, shear_x, shear_y, spacing_yx_mm, depths_mm, 
     area = dy * dx
 
     def ft(f):
-        return scipy.fft.rfft2(f, s=(my, mx), workers=1) * area
+        return (scipy.fft.rfft2(f, s=(my, mx), workers=1) * area).astype(np.complex64)
 
     pt, qxt, qyt = ft(p), ft(qx), ft(qy)
     ky = (2.0 * np.pi * np.fft.fftfreq(my, d=dy))[:, None]
@@ -174,17 +174,22 @@ def traction_displacement(pressure, shear_x, shear_y, spacing_yx_mm, depths_mm, 
     k2 = ky * ky + kx * kx
     k2[0, 0] = 1.0
     k = np.sqrt(k2)
-    kz = k[None] * depths[:, None, None]
-    ekz = np.exp(-kz)
-    ckz = ekz / (2.0 * G * k)                                     # e^{−kz}/(2Gk)
-    a = (1.0 - 2.0 * nu)
+    f32 = np.float32
+    ky, kx, k, k2 = (v.astype(f32) for v in (ky, kx, k, k2))
+    kz = k[None] * depths.astype(f32)[:, None, None]
+    ckz = np.exp(-kz) / (f32(2.0 * G) * k)                         # e^{−kz}/(2Gk)
+    a = f32(1.0 - 2.0 * nu)
+    i_kx_k, i_ky_k = 1j * (kx / k).astype(f32), 1j * (ky / k).astype(f32)
 
-    uzt = ckz * (pt * (2.0 * (1.0 - nu) + kz) - 1j * (kx * qxt + ky * qyt) * (a + kz) / k)
-    common = (2.0 * nu + kz) / k2
-    uxt = ckz * (1j * kx * pt * (a - kz) / k + qxt * (2.0 - kx * kx * common)
-                 - qyt * kx * ky * common)
-    uyt = ckz * (1j * ky * pt * (a - kz) / k + qyt * (2.0 - ky * ky * common)
-                 - qxt * kx * ky * common)
+    # pressure terms and shear terms, each line one of the formulas above
+    shear_z = i_kx_k * qxt + i_ky_k * qyt
+    uzt = ckz * (pt * (f32(2.0 * (1.0 - nu)) + kz) - shear_z * (a + kz))
+    common = (f32(2.0 * nu) + kz) / k2
+    lateral_p = pt * (a - kz)
+    uxt = ckz * (i_kx_k * lateral_p + qxt * (f32(2.0) - kx * kx * common)
+                 - qyt * (kx * ky) * common)
+    uyt = ckz * (i_ky_k * lateral_p + qyt * (f32(2.0) - ky * ky * common)
+                 - qxt * (kx * ky) * common)
     layered = np.isfinite(thickness_mm)
     if layered:
         lam = layer_factor(k * float(thickness_mm))

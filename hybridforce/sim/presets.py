@@ -87,7 +87,7 @@ class Preset:
     theta_y_deg: tuple = (0.0, 10.0)
     theta_z_deg: tuple = (-10.0, 10.0)
     depth_mm: tuple = (0.5, 1.5)
-    lateral_jitter_mm: float = 0.3
+    lateral_jitter_mm: float = 0.35
     surface_depth_mm: tuple = (0.85, 1.1)
     touch_jitter_mm: float = 0.3
     fov_centre_yx_mm: tuple = (5.0, 5.0)
@@ -122,7 +122,7 @@ def _tissue_materials(rng, n_subjects=17):
                   Layer(epidermis, 0.0, float(rng.uniform(3.0, 6.0))),
                   Layer(deep, float(rng.uniform(-5.0, -2.0)), float(rng.uniform(2.0, 4.0))))
         subjects.append(Material(
-            youngs_modulus_pa=float(np.exp(rng.normal(np.log(150e3), 0.25))),
+            youngs_modulus_pa=float(np.exp(rng.normal(np.log(120e3), 0.25))),
             poisson_ratio=float(rng.uniform(0.46, 0.49)),
             thickness_mm=float(rng.uniform(5.0, 10.0)),
             friction=float(rng.uniform(0.1, 0.3)),
