@@ -8,6 +8,7 @@ from hybridforce.cli import main
 from hybridforce.data import DatasetWriter, Pair
 from hybridforce.errors import InputError
 from hybridforce.report.pair_view import contact_point, plot_pair, save_pair_view
+from hybridforce.sim import simulate_pair
 
 SHAPE = (24, 20, 16)
 SPACING = (2.66 / 24, 10 / 20, 10 / 16)
@@ -36,6 +37,15 @@ def test_contact_point_is_where_the_surface_moves():
     assert contact_point(_pair(displacement=u)) == (9, 3, 4)
     same = Pair(reference=_volume(0), deformed=_volume(0), force=np.zeros(3))
     assert contact_point(same) == (12, 10, 8)                    # nothing moves: the centre
+
+
+def test_contact_point_from_the_images_agrees_with_the_simulated_displacement():
+    for seed in range(3):
+        pair = simulate_pair("phantom", shape=(24, 24, 24), seed=seed)
+        truth = np.array(contact_point(pair))                     # largest |u|
+        pair.displacement = None
+        from_images = np.array(contact_point(pair))               # largest depth change
+        assert np.all(np.abs(from_images[1:] - truth[1:]) <= 3), (seed, truth, from_images)
 
 
 def test_plot_pair_draws_slices_projections_and_depth_maps():
