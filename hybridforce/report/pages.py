@@ -332,7 +332,7 @@ def _top_features(names, scores, largest: bool):
     return order[:MAX_FEATURES]
 
 
-def _coefficient_panel(ax, names, coef):
+def _coefficient_panel(ax, names, coef, *, standardized: bool):
     coef = np.asarray(coef, dtype=float).reshape(3, -1)
     keep = _top_features(names, np.abs(coef).max(axis=0), largest=True)[::-1]
     positions = np.arange(len(keep))
@@ -343,10 +343,11 @@ def _coefficient_panel(ax, names, coef):
     ax.set_yticks(positions)
     ax.set_yticklabels([shorten(names[i], 30) for i in keep], fontsize=7)
     ax.axvline(0, color="0.3", linewidth=0.8)
-    ax.set_xlabel("coefficient (N per feature unit)")
+    ax.set_xlabel("coefficient (N per standard deviation of the feature)" if standardized
+                  else "coefficient (N per unit of the feature)")
     shown = f"top {len(keep)} of {coef.shape[1]}" if len(keep) < coef.shape[1] else "all"
-    ax.set_title(f"linear coefficients ({shown} features)", fontsize=10)
-    ax.legend(fontsize=7, frameon=False)
+    ax.set_title(f"linear coefficients ({shown} features)", fontsize=10, loc="left")
+    ax.legend(fontsize=7, frameon=False, ncols=3, loc="lower right", bbox_to_anchor=(1.0, 1.0))
 
 
 def _length_scale_panel(ax, names, length_scales):
@@ -364,11 +365,13 @@ def _length_scale_panel(ax, names, length_scales):
     ax.set_xscale("log")
     ax.set_yticks(positions)
     ax.set_yticklabels([shorten(names[i], 30) for i in keep], fontsize=7)
-    ax.set_xlabel("GP length-scale (feature units, log; shorter = more relevant)")
+    ax.set_xlabel("GP length-scale (standard deviations of the feature, log; "
+                  "shorter = more relevant)")
     shown = f"shortest {len(keep)} of {scales.shape[1]}" if len(keep) < scales.shape[1] else "all"
-    ax.set_title(f"GP length-scales ({shown} features)", fontsize=10)
+    ax.set_title(f"GP length-scales ({shown} features)", fontsize=10, loc="left")
     if len(scales) > 1:
-        ax.legend(fontsize=7, frameon=False)
+        ax.legend(fontsize=7, frameon=False, ncols=len(scales), loc="lower right",
+                  bbox_to_anchor=(1.0, 1.0))
 
 
 def _inversion_panel(ax, run: PipelineRun) -> bool:
@@ -423,10 +426,14 @@ def interpretability_pages(study: StudyResults) -> list[Figure]:
         run = runs[0]
         info = run.entry.get("interpretability") or {}
         names = [str(n) for n in info.get("feature_names") or []]
-        coef, scales = info.get("linear_coef"), info.get("gp_length_scales")
+        # standardised coefficients rank features of different units; raw ones do not
+        standardized = info.get("linear_coef_standardized") is not None
+        coef = info.get("linear_coef_standardized" if standardized else "linear_coef")
+        scales = info.get("gp_length_scales")
         panels: list[Callable] = []
         if names and coef is not None and np.size(coef) == 3 * len(names):
-            panels.append(partial(_coefficient_panel, names=names, coef=coef))
+            panels.append(partial(_coefficient_panel, names=names, coef=coef,
+                                  standardized=standardized))
         if names and scales is not None and _fits(scales, len(names)):
             panels.append(partial(_length_scale_panel, names=names, length_scales=scales))
         if run.predictions is not None and "y_inversion" in run.predictions:

@@ -16,6 +16,12 @@ version 1) are those written by :func:`hybridforce.study.run_study`:
     physics estimate before the regression.
 ``example_pair.npz`` (optional)
     See :class:`ExamplePair`.
+
+The interpretability page reads, per pipeline entry, ``interpretability["feature_names"]``
+with ``"linear_coef_standardized"`` (3 × k, N per standard deviation of each feature; it
+ranks features of different units) or else ``"linear_coef"`` (3 × k, N per feature unit),
+``"gp_length_scales"`` (1 × k or 3 × k, in standard deviations of each feature) and
+``"inversion"`` (a summary of scalar parameters, printed).
 """
 
 from __future__ import annotations
