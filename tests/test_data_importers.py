@@ -119,6 +119,14 @@ def test_malformed_csv_names_file_and_line(tmp_path, text, message):
         read_forces_csv(tmp_path / "bad.csv")
 
 
+def test_a_volume_of_another_shape_fails_and_leaves_no_file(folder, tmp_path):
+    d, csv, _, _ = folder
+    np.save(d / "v2.npy", np.zeros((3, 3, 3), np.uint8))
+    with pytest.raises(InputError, match=r"v2\.npy: volume shape \(3, 3, 3\) differs"):
+        import_dataset("folder", d, tmp_path / "x.h5", forces_csv=csv, spacing_mm=SPACING)
+    assert list(tmp_path.glob("x.h5*")) == []
+
+
 def test_folder_import_without_spacing_or_csv_says_what_to_pass(folder, tmp_path):
     d, csv, _, _ = folder
     with pytest.raises(InputError, match="--spacing"):

@@ -187,13 +187,18 @@ def _write_dataset(output, *, kind: str, references: list, reference_names: list
                            n_references=len(references), n_samples=len(samples),
                            config=config, source=f"import:{kind}", volume_dtype=volume_dtype,
                            store_names=True, extra_fields=extra_fields)
-    with writer:
-        for j, (source, name) in enumerate(zip(references, reference_names)):
-            writer.write_reference(j, checked(source, name), name=name)
-        for i, s in enumerate(progress(samples, total=len(samples), desc=f"import {kind}")):
-            writer.write_sample(i, reference_index=s.reference, deformed=checked(s.source, s.name),
-                                force=s.force, subject=s.subject, sequence=s.sequence,
-                                time_s=s.time_s, extra=s.extra, name=s.name)
+    try:
+        with writer:
+            for j, (source, name) in enumerate(zip(references, reference_names)):
+                writer.write_reference(j, checked(source, name), name=name)
+            for i, s in enumerate(progress(samples, total=len(samples), desc=f"import {kind}")):
+                writer.write_sample(i, reference_index=s.reference,
+                                    deformed=checked(s.source, s.name), force=s.force,
+                                    subject=s.subject, sequence=s.sequence, time_s=s.time_s,
+                                    extra=s.extra, name=s.name)
+    except BaseException:
+        writer.partial.unlink(missing_ok=True)     # an import is not resumable: leave nothing
+        raise
     logger.info("imported %d samples (%d references) into %s", len(samples), len(references),
                 output)
     return Path(output)
