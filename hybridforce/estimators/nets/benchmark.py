@@ -88,14 +88,26 @@ def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
         Batch-1 predictions timed per case (default: 10 on CPU, 100 on CUDA); the number of
         timed training steps is a fifth of it, at least 2 (default: 3 on CPU, 20 on CUDA).
     device : str, optional
-        ``"cpu"``, ``"cuda"`` or None / ``"auto"`` (CUDA when available).
+        ``"cpu"`` or ``"cuda"``; None or ``"auto"`` runs on the CPU and, when present, on
+        CUDA too.
 
     Returns
     -------
     list of dict
         Records as described in the module docstring.
     """
-    device = runtime.resolve_device(device)
+    if device is None or device == "auto":
+        devices = [torch.device("cpu")] + ([torch.device("cuda")]
+                                           if torch.cuda.is_available() else [])
+    else:
+        devices = [runtime.resolve_device(device)]
+    records = []
+    for dev in devices:
+        records += _run_on(dev, [int(s) for s in sizes], repeats)
+    return records
+
+
+def _run_on(device: torch.device, sizes: list[int], repeats: int | None) -> list[dict]:
     n_latency, n_steps, batch_size = _DEFAULTS[device.type]
     if repeats is not None:
         n_latency, n_steps = int(repeats), max(2, int(repeats) // 5)
@@ -103,9 +115,9 @@ def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
         runtime.tune_cpu_allocator()
     extra = {"device": device.type, "device_name": _device_name(device)}
     records = []
-    cases = [(name, int(size)) for size in sizes for name in ARCHITECTURES]
+    cases = [(name, size) for size in sizes for name in ARCHITECTURES]
     with runtime.deterministic(device):
-        for name, size in progress(cases, total=len(cases), desc="bench cnn"):
+        for name, size in progress(cases, total=len(cases), desc=f"bench cnn ({device.type})"):
             torch.manual_seed(0)
             est = CNNForceEstimator(name, device=str(device))
             est._build((size, size, size), device)
