@@ -218,14 +218,14 @@ def mae_distribution_page(study: StudyResults) -> list[Figure]:
     ax_box.legend(loc="upper left", frameon=False)
     ax_box.grid(axis="y", alpha=0.3)
     mean, spread = np.array(times).T
-    ax_time.bar(positions, mean, yerr=spread if np.any(spread > 0) else None, color="0.5",
-                width=0.5)
     finite = mean[np.isfinite(mean) & (mean > 0)]
-    if finite.size and finite.max() / finite.min() > 50:
+    log_scale = bool(finite.size) and finite.max() / finite.min() > 50
+    # spread over repeats as error bars, except on a log axis where they would cross zero
+    show_spread = np.any(spread > 0) and not log_scale
+    ax_time.bar(positions, mean, yerr=spread if show_spread else None, color="0.5", width=0.5)
+    if log_scale:
         ax_time.set_yscale("log")
-        ax_time.set_ylabel("training time (s, log)")
-    else:
-        ax_time.set_ylabel("training time (s)")
+    ax_time.set_ylabel("training time (s, log)" if log_scale else "training time (s)")
     ax_time.grid(axis="y", alpha=0.3)
     ax_time.set_xticks(positions)
     ax_time.set_xticklabels([shorten(n, 28) for n in names], rotation=30, ha="right")
@@ -539,7 +539,7 @@ def streaming_pages(study: StudyResults) -> list[Figure]:
         sequences = sequences[:MAX_SEQUENCES]
         fig = new_page(study, f"Streaming: {name}")
         axes = fig.subplots(len(sequences), 3, squeeze=False, sharex="row")
-        fig.subplots_adjust(left=0.07, right=0.98, top=0.84, bottom=0.08, wspace=0.25,
+        fig.subplots_adjust(left=0.07, right=0.98, top=0.8, bottom=0.08, wspace=0.25,
                             hspace=0.5)
         for row, sequence in enumerate(sequences):
             mask = arrays["sequence"] == sequence
@@ -565,8 +565,8 @@ def streaming_pages(study: StudyResults) -> list[Figure]:
                 ax.set_xlabel("time (s)")
                 ax.grid(alpha=0.3)
         handles, labels = axes[0, 0].get_legend_handles_labels()
-        fig.legend(handles, labels, loc="upper right", ncols=4, frameon=False,
-                   bbox_to_anchor=(0.98, 0.93))
+        fig.legend(handles, labels, loc="upper left", ncols=4, frameon=False,
+                   bbox_to_anchor=(0.025, 0.9))
         raw_mae, smooth_mae = run.metric("test", "mae_mN"), run.metric("test_smoothed",
                                                                        "mae_mN")
         summary = (f"test MAE raw {format_number(raw_mae, 2)} mN, smoothed "
@@ -576,7 +576,7 @@ def streaming_pages(study: StudyResults) -> list[Figure]:
             if key.startswith("coverage_") and is_number(value):
                 band = key.removeprefix("coverage_").replace("sigma", "σ")
                 summary += f"; true component inside the ±{band} band: {100 * value:.0f} %"
-        fig.text(0.03, 0.905, summary, fontsize=10)
+        fig.text(0.03, 0.915, summary, fontsize=10, va="top")
         figures.append(fig)
     return figures
 
