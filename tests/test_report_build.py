@@ -263,3 +263,9 @@ def test_other_schema_is_a_clear_error(tmp_path, change, message):
         {"schema": "hybridforce.results", "schema_version": 1, "pipelines": [], **change}))
     with pytest.raises(InputError, match=message):
         build_report(tmp_path)
+
+
+def test_results_that_are_not_json_are_a_clear_error(tmp_path):
+    (tmp_path / "results.json").write_text("{\"schema\": \"hybridforce.results\",")
+    with pytest.raises(InputError, match="results.json is not valid JSON"):
+        build_report(tmp_path)
