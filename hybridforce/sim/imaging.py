@@ -13,7 +13,8 @@ bulk, an opaque tool (bright where the beam meets it, shadow below, edge voxels 
 the blocked fraction of the beam) and an additive noise floor with the voxel's own speckle
 statistics, independent per acquisition. The display is 10·log10(I) (= 20·log10|A|) in a
 fixed dB window scaled to [0, 1]. Levels are engineering estimates [E] in the ranges of
-the design notes: bulk 42 dB above the noise floor, window 55 dB.
+the design notes: bulk 38 dB above the noise floor, surface sheet 16 dB above the bulk
+(its peak stays inside the window, so that argmax along Z lands on it), window 60 dB.
 """
 
 from __future__ import annotations
@@ -54,13 +55,13 @@ class Optics:
         Strain at which speckle is fully replaced by an independent field [E].
     """
 
-    bulk_snr_db: float = 42.0
-    surface_db: float = 20.0
-    tool_db: float = 22.0
+    bulk_snr_db: float = 38.0
+    surface_db: float = 16.0
+    tool_db: float = 20.0
     rolloff_z6db_mm: float = 2.0
     axial_resolution_mm: float = 0.0075
     display_floor_db: float = -3.0
-    display_range_db: float = 55.0
+    display_range_db: float = 60.0
     decorrelation_strain: float = 0.4
 
     def to_db(self, volume: np.ndarray) -> np.ndarray:

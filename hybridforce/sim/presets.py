@@ -109,7 +109,7 @@ def _phantom_materials(rng):
     return [Material(youngs_modulus_pa=80e3, poisson_ratio=0.49, thickness_mm=4.0,
                      friction=0.8, refractive_index=1.41, layers=(Layer(0.0, 0.0, 1.5),),
                      texture_db=4.0, texture_length_mm=(0.06, 0.2), inclusions_per_mm3=0.5,
-                     inclusion_radius_mm=0.05, inclusion_db=8.0, relaxation_fraction=0.05,
+                     inclusion_radius_mm=0.05, inclusion_db=6.0, relaxation_fraction=0.05,
                      relaxation_time_s=1.0)]
 
 

@@ -20,7 +20,7 @@ from hybridforce.sim.material import make_region
 from hybridforce.sim.protocols import ReferencePlan, SamplePlan
 from hybridforce.sim.tool import cast_rays
 
-__all__ = ["RenderedSample", "render_reference_group"]
+__all__ = ["RenderedSample", "render_reference_group", "tool_rays"]
 
 
 @dataclass
@@ -32,7 +32,8 @@ class RenderedSample:
     displacement: np.ndarray | None    # (3, Z, Y, X) float32 voxels, or None
 
 
-def _tool_rays(preset, grid, sample: SamplePlan):
+def tool_rays(preset, grid, sample: SamplePlan):
+    """First-hit depth (mm, inf: none) and beam coverage of the tool per A-scan of ``grid``."""
     y_mm, x_mm = grid.lateral_mm()
     subrays = int(np.clip(round(grid.spacing_mm[1] / grid.raw_pitch_mm[1]), 1, 3))
     return cast_rays(preset.tool, sample.tip_centre_mm, sample.axis, y_mm, x_mm,
@@ -78,7 +79,7 @@ def render_reference_group(preset, reference: ReferencePlan, samples: list[Sampl
             strain = deformation.strain
         else:
             coords, strain = None, None
-        depth, coverage = _tool_rays(preset, grid, s)
+        depth, coverage = tool_rays(preset, grid, s)
         volume = render_volume(region, optics, acquisition_seed=s.acquisition_seed,
                                material_coords=coords, strain=strain, tool_depth_mm=depth,
                                tool_coverage=coverage)
