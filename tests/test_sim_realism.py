@@ -36,9 +36,9 @@ def test_working_grid_speckle_is_averaged():
     material = Material(layers=(Layer(0.0, 0.0, 0.0),), **HOMOGENEOUS)
     optics = Optics(rolloff_z6db_mm=np.inf)
     region = make_region(material, grid, np.random.default_rng(0), surface_mm=0.3)
-    intensity = 10.0 ** (optics.to_db(render_volume(region, optics, acquisition_seed=1))[20:]
-                         / 10.0)
-    assert intensity.std() / intensity.mean() == pytest.approx(1 / np.sqrt(k), rel=0.1)
+    db = optics.to_db(render_volume(region, optics, acquisition_seed=1))[20:]
+    # the block average of K log-compressed raw samples: std 5.57 / √K dB
+    assert db.std() == pytest.approx(5.57 / np.sqrt(k), rel=0.1)
 
 
 def test_attenuation_slope_matches_mu_t():

@@ -11,10 +11,12 @@ region's seed, so the reference and every deformed volume of one region share th
 scatterers; strain blends it towards an independent field ("boiling").
 
 On a working grid coarser than the scanner's raw grid a voxel averages K independent
-speckle realisations (:attr:`~hybridforce.sim.geometry.Grid.speckle_cells_per_voxel`):
-the averaged intensity is modelled statistically as Gamma(K, 1/K), drawn from the hashed
-normal variate by the Wilson–Hilferty transform. At raw resolution (K = 1) it is exactly
-exponential: fully developed speckle with Rayleigh amplitude, 10·log10(I) std 5.57 dB.
+speckle realisations (:attr:`~hybridforce.sim.geometry.Grid.speckle_cells_per_voxel`),
+modelled statistically: the voxel stands for the block average of K raw log-compressed
+samples (the paper's downsampling), a normal dB value with mean −2.51 dB and standard
+deviation 5.57/√K dB drawn from the hashed normal variate. At raw resolution (K = 1) it is
+exactly exponential: fully developed speckle with Rayleigh amplitude, 10·log10(I) std
+5.57 dB.
 """
 
 from __future__ import annotations
@@ -211,14 +213,22 @@ def hash_normal(cells: tuple[np.ndarray, np.ndarray, np.ndarray], seed: int) -> 
     return np.sqrt(np.float32(-2.0) * np.log(u1)) * np.cos(np.float32(2 * np.pi) * u2)
 
 
-def speckle_intensity(normal: np.ndarray, cells_per_voxel: int) -> np.ndarray:
-    """Speckle intensity (mean 1) of a voxel averaging K cells, from a normal variate.
+#: Mean and standard deviation of 10·log10 of a unit exponential variate (dB):
+#: −10 γ / ln 10 and 10 π / (√6 ln 10).
+LOG_SPECKLE_MEAN_DB = -10.0 * 0.5772156649015329 / np.log(10.0)
+LOG_SPECKLE_STD_DB = 10.0 * np.pi / (np.sqrt(6.0) * np.log(10.0))
 
-    K = 1: exponential (fully developed speckle), exactly, through the normal CDF.
-    K > 1: Gamma(K, 1/K) by the Wilson–Hilferty cube transform.
+
+def speckle_intensity(normal: np.ndarray, cells_per_voxel: int) -> np.ndarray:
+    """Speckle intensity factor of a voxel that averages K cells, from a normal variate.
+
+    K = 1: exponential with mean 1 (fully developed speckle), exactly, through the normal
+    CDF. K > 1: the voxel stands for the block average of K raw log-compressed samples,
+    as when raw volumes are downsampled: its dB value is normal with the mean of
+    10·log10 of an exponential (−2.51 dB) and a standard deviation of 5.57/√K dB.
     """
     k = int(cells_per_voxel)
     if k <= 1:
         return (-log_ndtr(-normal.astype(np.float64))).astype(np.float32)
-    c = np.float32(1.0 / (9.0 * k))
-    return np.maximum(np.float32(1.0) - c + normal * np.sqrt(c), np.float32(0.0)) ** 3
+    db = np.float32(LOG_SPECKLE_MEAN_DB) + normal * np.float32(LOG_SPECKLE_STD_DB / np.sqrt(k))
+    return np.power(np.float32(10.0), db / np.float32(10.0))
