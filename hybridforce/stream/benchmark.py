@@ -1,0 +1,204 @@
+"""``hybridforce bench stream``: per-frame latency of live estimation, with its breakdown.
+
+For each grid size the benchmark simulates a short ``sequence`` data set, fits the
+streaming pipelines on some of its sequences and replays another one through
+:class:`~hybridforce.stream.StreamEngine` as fast as possible (so latency is the engine's
+own cost, no queueing):
+
+``flow_gp_kalman``
+    :class:`~hybridforce.features.FlowFeatures` (flow parameters :data:`STREAM_FLOW_PARAMS`)
+    → :class:`~hybridforce.estimators.GaussianProcessForceEstimator` → the live
+    :class:`~hybridforce.estimators.KalmanForceSmoother`, tuned with
+    :func:`~hybridforce.stream.calibration.calibrate_smoother` on two held-out sequences.
+    Records ``latency_ms_p50``, ``latency_ms_p95``, the breakdown ``flow_ms_p50``,
+    ``descriptors_ms_p50`` (the flow stage minus the flow alone, timed again on the same
+    frames), ``estimator_ms_p50``, ``filter_ms_p50``, and the accuracy on the replayed
+    sequence: ``mae_raw_mN``, ``mae_smoothed_mN``, ``smoothing_ratio``, ``coverage_2sigma``.
+``siamcnn``
+    :class:`~hybridforce.estimators.nets.CNNForceEstimator` at the paper's layout, trained
+    for one epoch only (its latency does not depend on its weights): ``latency_ms_p50``,
+    ``latency_ms_p95``, ``estimator_ms_p50``, ``filter_ms_p50``.
+
+Every record carries ``load_avg`` (the machine's 1-minute load average at the end of the
+run): latencies measured on a shared machine are only comparable at similar load.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hybridforce.benchmarks import record
+from hybridforce.stream.engine import StreamEngine
+from hybridforce.stream.model import PipelineModel
+from hybridforce.stream.sources import DatasetSource
+
+__all__ = ["run", "STREAM_FLOW_PARAMS", "simulate_sequences", "split_sequences",
+           "fit_flow_gp_kalman"]
+
+logger = logging.getLogger(__name__)
+
+#: Flow parameters of the streaming pipeline: one Gauss–Newton step per pyramid level.
+STREAM_FLOW_PARAMS = {"iterations": 1}
+_N_PAIRS = {16: 200, 32: 240, 64: 160}
+
+
+def simulate_sequences(path, size: int, n_pairs: int | None = None, seed: int = 0):
+    """Simulate (or reuse) a ``sequence`` data set of cubic grid ``size``; returns it open."""
+    from hybridforce.data import load_dataset
+    from hybridforce.sim import simulate_dataset
+
+    path = Path(path)
+    if not path.exists():
+        simulate_dataset(path, preset="sequence", n_pairs=n_pairs or _N_PAIRS.get(size, 160),
+                         shape=(size, size, size), seed=seed)
+    return load_dataset(path)
+
+
+def split_sequences(ds, n_calibration: int = 2):
+    """Train / calibration sample indices and the sequence to stream.
+
+    The last ``n_calibration + 1`` sequences are held out: the longest of them is streamed,
+    the others tune the smoother; all earlier sequences train the estimator.
+    """
+    ids = sorted(int(s) for s in np.unique(ds.sequences[ds.sequences >= 0]))
+    if len(ids) < n_calibration + 2:
+        from hybridforce.errors import InputError
+
+        raise InputError(f"{ds.path}: {len(ids)} sequences; streaming needs at least "
+                         f"{n_calibration + 2} (train, calibrate, stream)")
+    held = ids[-(n_calibration + 1):]
+    lengths = {s: int((ds.sequences == s).sum()) for s in held}
+    stream = max(held, key=lambda s: (lengths[s], -s))
+    calibration = [s for s in held if s != stream]
+    train = np.flatnonzero(np.isin(ds.sequences, ids[:-(n_calibration + 1)]))
+    calib = np.flatnonzero(np.isin(ds.sequences, calibration))
+    return train, calib, stream
+
+
+def fit_flow_gp_kalman(ds, train, calib, *, flow_params=None, random_state: int = 0):
+    """Fit flow features + GP on ``train`` samples and calibrate the smoother on ``calib``.
+
+    Returns
+    -------
+    pipeline : ForcePipeline
+        With ``smoother`` the tuned :class:`KalmanForceSmoother`.
+    calibration : SmootherCalibration
+    """
+    from hybridforce.estimators import GaussianProcessForceEstimator
+    from hybridforce.features import FEATURES
+    from hybridforce.stream.calibration import calibrate_smoother
+    from hybridforce.study import ForcePipeline
+
+    flow = FEATURES["flow"](spacing_mm=ds.spacing_mm,
+                            flow_params=dict(STREAM_FLOW_PARAMS if flow_params is None
+                                             else flow_params))
+    pipeline = ForcePipeline([flow], GaussianProcessForceEstimator(random_state=random_state),
+                             name="flow_gp_kalman")
+    pipeline.fit(ds.pairs(train), ds.forces[train])
+    mean, std = pipeline.predict(ds.pairs(calib), return_std=True)
+    calibration = calibrate_smoother(mean, std, ds.forces[calib], ds.times_s[calib],
+                                     ds.sequences[calib])
+    pipeline.smoother = calibration.smoother
+    return pipeline, calibration
+
+
+def _stream(engine: StreamEngine, ds, sequence: int, repeats: int) -> dict:
+    summary = None
+    for _ in range(repeats):
+        summary = engine.run(DatasetSource(ds.path, sequence))
+    return summary
+
+
+def _load_avg() -> float | None:
+    try:
+        return float(os.getloadavg()[0])
+    except OSError:  # pragma: no cover - not on every platform
+        return None
+
+
+def _flow_alone_ms(ds, sequence, flow_params, n: int = 20) -> float:
+    from hybridforce.features import optical_flow_3d
+
+    idx = np.flatnonzero(ds.sequences == sequence)[:n]
+    ref = ds.reference(ds.reference_index[idx[0]])
+    times = []
+    for i in idx:
+        deformed = ds.deformed(i)
+        t0 = time.perf_counter()
+        optical_flow_3d(ref, deformed, return_confidence=True, **flow_params)
+        times.append((time.perf_counter() - t0) * 1e3)
+    return float(np.median(times))
+
+
+def _latency_records(name, size, summary, **extra) -> list[dict]:
+    out = [record(name, size, "latency_ms_p50", summary["latency_ms_p50"], "ms", **extra),
+           record(name, size, "latency_ms_p95", summary["latency_ms_p95"], "ms", **extra)]
+    for stage, ms in summary["timings_ms_p50"].items():
+        if ms is not None and stage != "pipeline":
+            out.append(record(name, size, f"{stage}_ms_p50", ms, "ms", **extra))
+    return out
+
+
+def _flow_gp_kalman(ds, size, repeats) -> list[dict]:
+    train, calib, sequence = split_sequences(ds)
+    pipeline, calibration = fit_flow_gp_kalman(ds, train, calib)
+    engine = StreamEngine(PipelineModel(pipeline, shape=ds.shape), pipeline.smoother,
+                          model_error_std_N=calibration.model_error_std_N)
+    summary = _stream(engine, ds, sequence, repeats)
+    extra = {"frames": summary["estimates"], "n_train": int(len(train)),
+             "flow_params": dict(STREAM_FLOW_PARAMS)}
+    records = _latency_records("flow_gp_kalman", size, summary, **extra)
+    stage_ms = summary["timings_ms_p50"].pop("flow", None)
+    flow_ms = _flow_alone_ms(ds, sequence, STREAM_FLOW_PARAMS)
+    records = [r for r in records if r["metric"] != "flow_ms_p50"]
+    records.append(record("flow_gp_kalman", size, "flow_ms_p50", flow_ms, "ms", **extra))
+    if stage_ms is not None:
+        records.append(record("flow_gp_kalman", size, "descriptors_ms_p50",
+                              max(stage_ms - flow_ms, 0.0), "ms", **extra))
+    for metric, unit in (("mae_raw_mN", "mN"), ("mae_smoothed_mN", "mN"),
+                         ("smoothing_ratio", "1"), ("coverage_2sigma", "1")):
+        if summary.get(metric) is not None:
+            records.append(record("flow_gp_kalman", size, metric, summary[metric], unit,
+                                  **extra))
+    return records
+
+
+def _siamcnn(ds, size, repeats, device) -> list[dict]:
+    from hybridforce.estimators.nets import CNNForceEstimator
+    from hybridforce.study import ForcePipeline
+
+    train, _, sequence = split_sequences(ds)
+    cnn = CNNForceEstimator("siamcnn", max_epochs=1, batch_size=2,
+                            device=device or "cpu", random_state=0)
+    cnn.fit(ds.pairs(train[:4]), ds.forces[train[:4]])
+    engine = StreamEngine(PipelineModel(ForcePipeline([], cnn, name="siamcnn"),
+                                        shape=ds.shape, check_first=False), None)
+    summary = _stream(engine, ds, sequence, repeats)
+    return _latency_records("siamcnn", size, summary, frames=summary["estimates"],
+                            device=str(device or "cpu"), width=cnn.width)
+
+
+def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
+    """Benchmark records for each grid edge in ``sizes`` (see the module docstring).
+
+    ``repeats`` is the number of passes over the replayed sequence (default 1).
+    """
+    repeats = int(repeats or 1)
+    records = []
+    with tempfile.TemporaryDirectory(prefix="hybridforce-stream-bench-") as tmp:
+        for size in sizes:
+            ds = simulate_sequences(Path(tmp) / f"sequence_{size}.h5", int(size))
+            size_records = _flow_gp_kalman(ds, size, repeats)
+            size_records += _siamcnn(ds, size, repeats, device)
+            load = _load_avg()
+            for r in size_records:
+                r["load_avg"] = load
+            records += size_records
+            ds.close()
+    return records
