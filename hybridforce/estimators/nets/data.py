@@ -12,7 +12,19 @@ import torch
 from hybridforce.errors import InputError
 from hybridforce.estimators.nets.architectures import prepare_input
 
-__all__ = ["check_pairs", "check_forces", "PairDataset", "iter_batches"]
+__all__ = ["as_pairs", "check_pairs", "check_forces", "PairDataset", "iter_batches"]
+
+
+def as_pairs(X):
+    """``X`` itself when it is an ndarray or a lazy pair array, else ``X`` as float32 ndarray.
+
+    Lazy arrays (:class:`hybridforce.data.PairArray` and alike) need ``shape``,
+    ``__len__`` and integer / index-array ``__getitem__``; they are read batch by batch.
+    """
+    if isinstance(X, np.ndarray) or all(hasattr(X, a) for a in ("shape", "__len__",
+                                                                  "__getitem__")):
+        return X
+    return np.asarray(X, dtype=np.float32)
 
 
 def check_pairs(X, *, volume_shape=None, what: str = "X") -> tuple[int, ...]:
@@ -34,8 +46,7 @@ def check_pairs(X, *, volume_shape=None, what: str = "X") -> tuple[int, ...]:
     InputError
         ``X`` is not 5-dimensional with 2 channels, is empty, or has another grid.
     """
-    shape = tuple(int(s) for s in np.shape(X)) if not hasattr(X, "shape") else \
-        tuple(int(s) for s in X.shape)
+    shape = tuple(int(s) for s in (X.shape if hasattr(X, "shape") else np.shape(X)))
     expected = "(n, 2, Z, Y, X)" if volume_shape is None else \
         f"(n, 2, {', '.join(map(str, volume_shape))})"
     if len(shape) != 5 or shape[1] != 2 or shape[0] < 1 or min(shape) < 1:

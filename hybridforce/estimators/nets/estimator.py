@@ -29,6 +29,7 @@ from hybridforce.estimators.nets import runtime
 from hybridforce.estimators.nets.architectures import ARCHITECTURES, network_input_shape
 from hybridforce.estimators.nets.data import (
     PairDataset,
+    as_pairs,
     check_forces,
     check_pairs,
     iter_batches,
@@ -228,11 +229,13 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         self
         """
         self._check_params()
+        X = as_pairs(X)
         shape = check_pairs(X)
         y = check_forces(y, shape[0])
         if (X_val is None) != (y_val is None):
             raise InputError("fit: give both X_val and y_val, or neither")
         if X_val is not None:
+            X_val = as_pairs(X_val)
             val_shape = check_pairs(X_val, volume_shape=shape[2:], what="X_val")
             y_val = check_forces(y_val, val_shape[0], what="y_val")
         device = runtime.resolve_device(self.device)
@@ -371,6 +374,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
             (Fx, Fy, Fz) in newtons.
         """
         check_is_fitted(self, "network_")
+        X = as_pairs(X)
         check_pairs(X, volume_shape=self.volume_shape_)
         device = torch.device(self.device_)
         if device.type == "cpu":
