@@ -25,12 +25,14 @@ class Tool:
     radius_mm : float
         Radius of the hemispherical tip and of the shaft (0.5–2 mm).
     shaft_length_mm : float
-        Length of the cylindrical shaft drawn above the tip's centre; the holder above it
-        is slender and not drawn [E].
+        Length of the cylindrical shaft above the tip's centre, closed by a flat face: the
+        tip piece sits on a slender holder (not drawn) that reaches it from the side, so
+        that the beam meets the tip piece's face inside the imaging window and argmax
+        returns the tool there, as in the paper's images [E].
     """
 
     radius_mm: float = 1.0
-    shaft_length_mm: float = 1.5
+    shaft_length_mm: float = 0.3
 
 
 def tool_axis(theta_x_deg: float, theta_y_deg: float, theta_z_deg: float) -> np.ndarray:
@@ -44,11 +46,17 @@ def tool_axis(theta_x_deg: float, theta_y_deg: float, theta_z_deg: float) -> np.
     return v / np.linalg.norm(v)
 
 
-def _sphere_hit(ox, oy, centre, radius):
-    """Depth where vertical rays at (ox, oy) first enter a sphere (inf if they miss)."""
+def _hemisphere_hit(ox, oy, centre, radius, axis):
+    """Depth where vertical rays at (ox, oy) first meet the tip's hemisphere (the half of
+    the sphere ahead of its centre along ``axis``; inf if they miss it)."""
     dx, dy = ox - centre[0], oy - centre[1]
     h = radius * radius - dx * dx - dy * dy
-    return np.where(h >= 0, centre[2] - np.sqrt(np.clip(h, 0, None)), np.inf)
+    root = np.sqrt(np.clip(h, 0, None))
+    best = np.full(np.shape(ox), np.inf)
+    for z in (centre[2] - root, centre[2] + root):      # entry first, then exit
+        ahead = dx * axis[0] + dy * axis[1] + (z - centre[2]) * axis[2] >= 0
+        best = np.where((h >= 0) & ahead & ~np.isfinite(best), z, best)
+    return best
 
 
 def _cylinder_hit(ox, oy, base, top, radius):
@@ -113,7 +121,7 @@ def cast_rays(tool: Tool, tip_centre_mm, axis, y_mm, x_mm, *, subrays: int = 1):
     ys = (np.asarray(y_mm)[:, None] + off * dy).reshape(-1)
     xs = (np.asarray(x_mm)[:, None] + off * dx).reshape(-1)
     oy, ox = np.meshgrid(ys, xs, indexing="ij")
-    hit = np.minimum(_sphere_hit(ox, oy, centre, tool.radius_mm),
+    hit = np.minimum(_hemisphere_hit(ox, oy, centre, tool.radius_mm, axis),
                      _cylinder_hit(ox, oy, centre, top, tool.radius_mm))
     ny, nx = len(y_mm), len(x_mm)
     hit = hit.reshape(ny, s, nx, s)
