@@ -10,7 +10,7 @@ description: >-
 dataset:
   simulate:
     preset: phantom
-    n_pairs: 240
+    n_pairs: 400
     shape: [32, 32, 32]
     seed: 0
 
@@ -39,11 +39,11 @@ pipelines:
   - name: siamcnn
     description: SIAMCNN (two weight-shared 3D paths), width 6, training-time budget
     cnn: {architecture: siamcnn, width: 6, batch_size: 8, learning_rate: 1.0e-3,
-          max_epochs: 40, max_train_time_s: 150}
+          max_epochs: 60, max_train_time_s: 240}
   - name: diffcnn_minus
     description: DIFFCNN- (one 3D path on deformed - reference), width 6, time budget
     cnn: {architecture: diffcnn_minus, width: 6, batch_size: 8, learning_rate: 1.0e-3,
-          max_epochs: 40, max_train_time_s: 100}
+          max_epochs: 60, max_train_time_s: 200}
 
 metrics:
   latency_pairs: 5

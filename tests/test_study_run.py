@@ -17,10 +17,13 @@ from hybridforce.study.schema import SimulateSpec
 SIM = {"preset": "phantom", "n_pairs": 36, "shape": [16, 16, 16], "seed": 3}
 TINY_CNN = {"width": 4, "max_epochs": 2, "batch_size": 8, "learning_rate": 1e-3,
             "mixed_precision": False}
+# a two-level flow pyramid suits the 16^3 grid of the tests
+FLOW = {"flow": {"flow_params": {"levels": 2}}}
+INVERSION = {"inversion": {"flow_params": {"levels": 2}}}
 PIPELINES = [
-    {"name": "flow_ridge", "features": ["flow"], "estimator": {"ridge": {"alpha": 1.0}}},
-    {"name": "flow_gp", "features": ["flow"], "estimator": "gaussian_process"},
-    {"name": "flow_inversion", "features": ["flow", "inversion"], "estimator": "ridge"},
+    {"name": "flow_ridge", "features": [FLOW], "estimator": {"ridge": {"alpha": 1.0}}},
+    {"name": "flow_gp", "features": [FLOW], "estimator": "gaussian_process"},
+    {"name": "flow_inversion", "features": [FLOW, INVERSION], "estimator": "ridge"},
     {"name": "surface_gp", "features": ["surface"], "estimator": "gaussian_process"},
     {"name": "siamcnn", "cnn": {"architecture": "siamcnn", **TINY_CNN}},
     {"name": "diffcnn_minus", "cnn": {"architecture": "diffcnn_minus", **TINY_CNN}},
@@ -92,12 +95,19 @@ def test_predictions_match_the_recorded_metrics_and_the_data(finished):
             index, split, y_true, y_pred = z["index"], z["split"], z["y_true"], z["y_pred"]
             if p["estimator"] == "gaussian_process":
                 assert z["y_std"].shape == y_pred.shape and np.all(z["y_std"] > 0)
+            assert ("y_inversion" in z.files) == ("inversion" in p["features"])
         np.testing.assert_array_equal(y_true, ds.forces[index])
         assert set(np.unique(split)) == {0, 1, 2}
         test = split == 2
         recomputed = force_metrics(y_true[test], y_pred[test])
         assert recomputed["mae_mN"] == pytest.approx(p["metrics"]["test"]["mae_mN"])
         assert recomputed["acc"] == pytest.approx(p["metrics"]["test"]["acc"])
+    info = {p["name"]: p["interpretability"] for p in doc["pipelines"]}
+    assert len(info["flow_ridge"]["feature_names"]) == np.shape(info["flow_ridge"]
+                                                                ["linear_coef"])[1]
+    assert np.shape(info["flow_gp"]["gp_length_scales"]) == np.shape(info["flow_ridge"]
+                                                                     ["linear_coef"])
+    assert len(info["flow_inversion"]["inversion"]["calibration_slope"]) == 3
 
 
 def test_ridge_on_the_cached_features_matches_a_direct_fit(finished):
@@ -213,19 +223,21 @@ def test_dask_cluster_gives_the_same_metrics_as_local(tmp_path, cache_dir):
                      out=tmp_path / "dask")
     a = json.loads((local / "results.json").read_text())
     b = json.loads((dask / "results.json").read_text())
+    # cells are seeded and single-threaded; open3d's ICP can still differ in the last bit
+    # between processes (1e-16 in a feature), which a GP carries into the 6th digit
     assert b["environment"]["executor"]["kind"] == "dask"
     for pa, pb in zip(a["pipelines"], b["pipelines"]):
         assert pa["name"] == pb["name"] and pb["status"] == "done"
         for part in ("train", "val", "test"):
             for key in ("mae_mN", "acc", "r2"):
                 assert pb["metrics"][part][key] == pytest.approx(pa["metrics"][part][key],
-                                                                 rel=1e-6, abs=1e-9)
+                                                                 rel=1e-5, abs=1e-9)
 
 
 def test_streaming_study_smooths_each_sequence(tmp_path, cache_dir):
     # two press-hold-release sequences: one to fit on, one to test
     sim = {"preset": "sequence", "n_pairs": 60, "shape": [16, 16, 16], "seed": 0}
-    pipelines = [{"name": "flow_gp_kalman", "features": ["flow"],
+    pipelines = [{"name": "flow_gp_kalman", "features": [FLOW],
                   "estimator": "gaussian_process", "smoother": "kalman"}]
     path = _study(tmp_path, cache_dir, pipelines=pipelines, name="stream",
                   dataset={"simulate": sim, "cache_dir": str(cache_dir)},

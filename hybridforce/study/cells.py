@@ -177,14 +177,18 @@ def _pipeline_cell(spec: dict) -> dict:
     X_all = ds.pairs()
 
     feature_time = 0.0
+    inversion = None
     if pipe.kind == "hybrid":
-        blocks, widths = [], []
+        blocks, widths, names = [], [], []
         for files in spec["feature_files"]:
-            F_stage, _, t = load_features(files, n)
+            F_stage, stage_names, t = load_features(files, n)
             blocks.append(F_stage)
             widths.append(F_stage.shape[1])
+            names.extend(stage_names)
             feature_time += t
         F = np.concatenate(blocks, axis=1)
+        if all(c in names for c in _INVERSION_COLUMNS):
+            inversion = F[:, [names.index(c) for c in _INVERSION_COLUMNS]]
         t0 = time.perf_counter()
         pipe.fit_features(F[idx["train"]], y[idx["train"]],
                           F[idx["val"]] if has_val else None,
@@ -222,6 +226,8 @@ def _pipeline_cell(spec: dict) -> dict:
     arrays = {"index": used, "split": split[used], "y_true": y[used], "y_pred": y_pred[used]}
     if y_std is not None:
         arrays["y_std"] = y_std[used]
+    if inversion is not None:
+        arrays["y_inversion"] = inversion[used]
     if spec["streaming"]:
         arrays["time_s"] = ds.times_s[used]
         arrays["sequence"] = ds.sequences[used]
@@ -267,4 +273,35 @@ def _pipeline_cell(spec: dict) -> dict:
         "metrics": metrics,
         "interpretability": pipe.interpretability(),
     })
+    if inversion is not None:
+        entry["interpretability"]["inversion"] = _inversion_summary(
+            inversion[idx["train"]], y[idx["train"]], pspec)
     return entry
+
+
+#: Columns of the Boussinesq–Cerruti load (N at the nominal modulus) among the features.
+_INVERSION_COLUMNS = ("inv_fx_N", "inv_fy_N", "inv_fz_N")
+
+
+def _inversion_summary(y_inv, y_true, pspec) -> dict:
+    """How the raw physics estimate relates to the true force on the training set.
+
+    ``calibration_slope`` is the least-squares factor from the inversion's force (at the
+    nominal modulus) to the true force, per component: about E_true / E_nominal for Fz.
+    """
+    slopes, r = [], []
+    for k in range(3):
+        a, b = y_inv[:, k], y_true[:, k]
+        ok = np.isfinite(a) & np.isfinite(b)
+        denom = float(a[ok] @ a[ok])
+        slopes.append(float(a[ok] @ b[ok]) / denom if denom > 0 else None)
+        r.append(float(np.corrcoef(a[ok], b[ok])[0, 1]) if ok.sum() > 2 and a[ok].std() > 0
+                 and b[ok].std() > 0 else None)
+    from hybridforce.study import registry
+
+    params = next((s.params for s in pspec.features or [] if s.name == "inversion"), None)
+    modulus = None
+    if params is not None:
+        modulus = getattr(registry.build_component("feature", "inversion", params),
+                          "modulus_pa", None)
+    return {"calibration_slope": slopes, "r_per_component": r, "nominal_modulus_pa": modulus}

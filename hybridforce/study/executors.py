@@ -50,9 +50,43 @@ def limit_threads(threads: int):
             torch.set_num_threads(before)
 
 
-def _run_cell(fn: Callable[[dict], dict], spec: dict, threads: int) -> dict:
-    with limit_threads(threads):
-        return fn(spec)
+class _Collector(logging.Handler):
+    """Keeps the formatted log records of a cell run in a worker process."""
+
+    def __init__(self):
+        super().__init__(logging.INFO)
+        self.lines: list[tuple[int, str]] = []
+        self.setFormatter(logging.Formatter("%(name)s: %(message)s"))
+
+    def emit(self, record):
+        self.lines.append((record.levelno, self.format(record)))
+
+
+def _run_cell(fn: Callable[[dict], dict], spec: dict, threads: int,
+              capture: bool = False) -> dict:
+    """Run one cell with limited threads; in a worker, return its log lines too."""
+    if not capture:
+        with limit_threads(threads):
+            return fn(spec)
+    root = logging.getLogger("hybridforce")
+    collector = _Collector()
+    root.addHandler(collector)
+    level = root.level
+    root.setLevel(logging.INFO)
+    try:
+        with limit_threads(threads):
+            result = fn(spec)
+    finally:
+        root.removeHandler(collector)
+        root.setLevel(level)
+    return {**result, "_log": collector.lines}
+
+
+def _replay(result: dict) -> dict:
+    """Re-emit a worker's log lines here (into study.log) and drop them from the result."""
+    for level, line in result.pop("_log", []):
+        logger.log(level, "[worker] %s", line)
+    return result
 
 
 class Executor:
@@ -102,11 +136,11 @@ class LocalExecutor(Executor):
                 yield i, _run_cell(fn, spec, self.threads_per_worker)
             return
         pool = self._get_pool()
-        futures = {pool.submit(_run_cell, fn, spec, self.threads_per_worker): i
+        futures = {pool.submit(_run_cell, fn, spec, self.threads_per_worker, True): i
                    for i, spec in enumerate(specs)}
         try:
             for fut in progress(as_completed(futures), total=len(futures), desc=desc):
-                yield futures[fut], fut.result()
+                yield futures[fut], _replay(fut.result())
         except BaseException:
             for fut in futures:
                 fut.cancel()
@@ -162,13 +196,13 @@ class DaskExecutor(Executor):
 
         client = self._get_client()
         stamp = time.time_ns()
-        futures = [client.submit(_run_cell, fn, spec, self.threads_per_worker, pure=False,
-                                 key=f"{desc or 'cell'}-{i}-{stamp}")
+        futures = [client.submit(_run_cell, fn, spec, self.threads_per_worker, True,
+                                 pure=False, key=f"{desc or 'cell'}-{i}-{stamp}")
                    for i, spec in enumerate(specs)]
         index = {f.key: i for i, f in enumerate(futures)}
         try:
             for fut in progress(dask_completed(futures), total=len(futures), desc=desc):
-                yield index[fut.key], fut.result()
+                yield index[fut.key], _replay(fut.result())
         except BaseException:
             client.cancel(futures)
             raise
