@@ -32,8 +32,17 @@ def config_hash(obj, length: int = 12) -> str:
 
 
 def dataset_cache_path(sim: SimulateSpec, cache_dir: str | Path) -> Path:
-    """Where the data set simulated from ``sim`` is cached: ``<cache_dir>/<preset>-<hash>.h5``."""
-    return Path(cache_dir) / f"{sim.preset}-{config_hash(sim.model_dump(mode='json'))}.h5"
+    """Where the data set simulated from ``sim`` is cached: ``<cache_dir>/<preset>-<hash>.h5``.
+
+    The hash covers the ``simulate`` block and the simulator's version (the package version,
+    and ``hybridforce.sim.SIMULATOR_VERSION`` when the simulator defines one).
+    """
+    import hybridforce
+    import hybridforce.sim
+
+    key = {"simulate": sim.model_dump(mode="json"), "hybridforce": hybridforce.__version__,
+           "simulator": getattr(hybridforce.sim, "SIMULATOR_VERSION", None)}
+    return Path(cache_dir) / f"{sim.preset}-{config_hash(key)}.h5"
 
 
 def prepare_dataset(spec: DatasetSpec) -> Path:
