@@ -107,10 +107,11 @@ def deform_region(region: MaterialRegion, contact: Contact, centre_yx_mm, *, too
     strain = np.sqrt(sum(g * g for g in grads)).astype(np.float32)
 
     # apparent displacement in voxels: OPL change of each point, lateral shift
-    iz, iy, ix = np.indices(grid.shape, dtype=np.float32)
+    iy = np.arange(ny, dtype=np.float32)[None, :, None]
+    ix = np.arange(nx, dtype=np.float32)[None, None, :]
     uy_v = u[1] / np.float32(dy)
     ux_v = u[2] / np.float32(dx)
-    h_at = sample_surface(h, np.stack([iy + uy_v, ix + ux_v]))
+    h_at = sample_surface(h, np.stack([iy + uy_v, ix + ux_v]))   # surface above each point
     uz_v = (np.float32(n) * u[0] - np.float32(n - 1.0) * h_at) / np.float32(dz)
     in_air = (depth < 0)[:, None, None]
     uz_v = np.where(in_air, h_at / np.float32(dz), uz_v)

@@ -6,6 +6,7 @@ import numpy as np
 
 from hybridforce.data.container import Pair
 from hybridforce.errors import InputError
+from hybridforce.sim.geometry import Grid
 from hybridforce.sim.presets import Preset, get_preset
 from hybridforce.sim.protocols import draw_pose, pair_sample, reference_plan
 from hybridforce.sim.render import render_reference_group
@@ -80,8 +81,6 @@ def simulate_pair(preset="phantom", *, shape=(64, 64, 64), seed: int = 0, pose=N
     sample = pair_sample(preset, ref, pose, rng)
     sample.force = preset.sensor.measure(sample.force_clean[None], rng,
                                          calibration=calibration)[0]
-    from hybridforce.sim.geometry import Grid
-
     grid = Grid(tuple(shape))
     reference, rendered = render_reference_group(preset, ref, [sample], shape=grid.shape,
                                                  raw=raw, with_displacement=True)
