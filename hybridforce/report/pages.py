@@ -14,6 +14,7 @@ from functools import partial
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.patches import Patch
 from matplotlib.ticker import MaxNLocator
 
 from hybridforce.features.surfaces import surface_depth_map
@@ -347,7 +348,6 @@ def _coefficient_panel(ax, names, coef, *, standardized: bool):
                   else "coefficient (N per unit of the feature)")
     shown = f"top {len(keep)} of {coef.shape[1]}" if len(keep) < coef.shape[1] else "all"
     ax.set_title(f"linear coefficients ({shown} features)", fontsize=10, loc="left")
-    ax.legend(fontsize=7, frameon=False, ncols=3, loc="lower right", bbox_to_anchor=(1.0, 1.0))
 
 
 def _length_scale_panel(ax, names, length_scales):
@@ -357,11 +357,10 @@ def _length_scale_panel(ax, names, length_scales):
     keep = _top_features(names, scales.min(axis=0), largest=False)[::-1]
     positions = np.arange(len(keep))
     height = 0.8 / len(scales)
-    labels = COMPONENTS if len(scales) == 3 else [f"kernel {i}" for i in range(len(scales))]
-    for j, row in enumerate(scales):
+    for j, row in enumerate(scales):  # one kernel per force component, or one shared
         color = COMPONENT_COLORS[j] if len(scales) == 3 else "0.4"
         ax.barh(positions - (j - (len(scales) - 1) / 2) * height, row[keep], height=height,
-                color=color, label=labels[j])
+                color=color)
     ax.set_xscale("log")
     ax.set_yticks(positions)
     ax.set_yticklabels([shorten(names[i], 30) for i in keep], fontsize=7)
@@ -369,29 +368,26 @@ def _length_scale_panel(ax, names, length_scales):
                   "shorter = more relevant)")
     shown = f"shortest {len(keep)} of {scales.shape[1]}" if len(keep) < scales.shape[1] else "all"
     ax.set_title(f"GP length-scales ({shown} features)", fontsize=10, loc="left")
-    if len(scales) > 1:
-        ax.legend(fontsize=7, frameon=False, ncols=len(scales), loc="lower right",
-                  bbox_to_anchor=(1.0, 1.0))
 
 
-def _inversion_panel(ax, run: PipelineRun) -> bool:
+def _inversion_panel(ax, run: PipelineRun) -> None:
     arrays = run.predictions
-    if arrays is None or "y_inversion" not in arrays:
-        return False
-    mask = arrays["split"] == SPLIT_CODES["test"]
-    mask = mask if mask.any() else np.ones(len(mask), bool)
+    split = "test" if (arrays["split"] == SPLIT_CODES["test"]).any() else "all"
+    mask = np.isfinite(arrays["y_inversion"]).all(axis=1)
+    if split == "test":
+        mask &= arrays["split"] == SPLIT_CODES["test"]
     true, estimate = to_mN(arrays["y_true"][mask]), to_mN(arrays["y_inversion"][mask])
     lo, hi = min(true.min(), estimate.min()), max(true.max(), estimate.max())
     ax.plot([lo, hi], [lo, hi], color="0.6", linewidth=1)
     for k, component in enumerate(COMPONENTS):
-        r2 = format_number(r2_score(true[:, k], estimate[:, k]), 3)
+        r = np.corrcoef(true[:, k], estimate[:, k])[0, 1] if len(true) > 1 else np.nan
+        r2 = r2_score(true[:, k], estimate[:, k])
         ax.scatter(true[:, k], estimate[:, k], s=6, color=COMPONENT_COLORS[k],
-                   label=f"{component} (R² = {r2})")
+                   label=f"{component}: r = {format_number(r, 3)}, R² = {format_number(r2, 3)}")
     ax.set_xlabel("true force (mN)")
     ax.set_ylabel("Boussinesq–Cerruti estimate (mN)")
-    ax.set_title("physics inversion vs true force", fontsize=10)
-    ax.legend(fontsize=7, frameon=False)
-    return True
+    ax.set_title(f"physics inversion vs true force ({split} samples)", fontsize=10, loc="left")
+    ax.legend(fontsize=7, frameon=False, loc="upper left")
 
 
 def _fits(values, n_features: int) -> bool:
@@ -431,11 +427,14 @@ def interpretability_pages(study: StudyResults) -> list[Figure]:
         coef = info.get("linear_coef_standardized" if standardized else "linear_coef")
         scales = info.get("gp_length_scales")
         panels: list[Callable] = []
+        component_bars = False  # whether some bars are coloured by force component
         if names and coef is not None and np.size(coef) == 3 * len(names):
             panels.append(partial(_coefficient_panel, names=names, coef=coef,
                                   standardized=standardized))
+            component_bars = True
         if names and scales is not None and _fits(scales, len(names)):
             panels.append(partial(_length_scale_panel, names=names, length_scales=scales))
+            component_bars |= np.size(scales) == 3 * len(names)
         if run.predictions is not None and "y_inversion" in run.predictions:
             panels.append(partial(_inversion_panel, run=run))
         inversion = info.get("inversion")
@@ -447,6 +446,12 @@ def interpretability_pages(study: StudyResults) -> list[Figure]:
         for i, panel in enumerate(panels):
             # room on the left of each panel for the feature names
             panel(fig.add_axes((0.03 + i * width + 0.12, 0.2, width - 0.16, 0.64)))
+        if component_bars:
+            handles = [Patch(color=color, label=component)
+                       for color, component in zip(COMPONENT_COLORS, COMPONENTS, strict=True)]
+            fig.legend(handles=handles, loc="upper right", ncols=3, frameon=False, fontsize=8,
+                       bbox_to_anchor=(0.97, 0.93), title="bars per force component",
+                       title_fontsize=8)
         if inversion:
             text = "Boussinesq–Cerruti inversion: " + "; ".join(_summary_items(inversion))
             fig.text(0.06, 0.11, "\n".join(textwrap.wrap(text, 150)[:4]), fontsize=9,
