@@ -49,18 +49,16 @@ def _render_task(args):
 
 
 def _worker_init():
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    try:
-        import torch
+    """One interpolation thread per worker: the workers themselves fill the cores."""
+    import torch
 
-        torch.set_num_threads(1)
-    except ImportError:  # pragma: no cover
-        pass
+    torch.set_num_threads(1)
 
 
 def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: int = 0,
                      store_displacement: bool = False, resume: bool = False,
-                     workers: int | None = None, raw: bool = False) -> Path:
+                     workers: int | None = None, raw: bool = False,
+                     volume_dtype: str = "float16") -> Path:
     """Simulate a data set and write it to ``path`` (HDF5, see :mod:`hybridforce.data`).
 
     Parameters
@@ -83,6 +81,9 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
         Rendering processes (default: up to 2, the CPUs available).
     raw : bool
         Render on the raw scanner grid and block-average (slow).
+    volume_dtype : {"float16", "uint8"}
+        Storage of the volumes (float16 keeps the sub-1/255 detail that flow uses;
+        the default phantom set of 6,600 pairs at 64³ takes about 3.6 GB).
 
     Returns
     -------
@@ -106,7 +107,8 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
     writer = DatasetWriter(path, shape=grid.shape, spacing_mm=grid.spacing_mm,
                            n_references=len(plan.references), n_samples=n, config=config,
                            source=f"simulator:{preset.name}",
-                           store_displacement=store_displacement, resume=resume)
+                           store_displacement=store_displacement, resume=resume,
+                           volume_dtype=volume_dtype)
     with writer:
         done = writer.written
         ref_done = writer.references_written
