@@ -135,3 +135,41 @@ def test_live_source_drops_the_oldest_frames_when_behind():
     assert results["dropped"] > 0
     assert results["valid"] + results["dropped"] == 40
     assert results["references"] == 1
+
+
+class _MeanFeatures:
+    """A feature stage: the mean intensity difference of each pair."""
+
+    def transform(self, X):
+        X = np.asarray(X)
+        return (X[:, 1] - X[:, 0]).reshape(len(X), -1).mean(axis=1, keepdims=True)
+
+
+class _LinearPipeline:
+    """ForcePipeline's face: features, predict_features, predict (optionally inconsistent)."""
+
+    def __init__(self, offset=0.0):
+        self.features = [_MeanFeatures()]
+        self.offset = offset
+
+    def predict_features(self, F, return_std=False):
+        mean = np.hstack([0 * F, 0 * F, 2.0 * F])
+        return (mean, np.full_like(mean, 0.01)) if return_std else mean
+
+    def predict(self, X, return_std=False):
+        mean, std = self.predict_features(self.features[0].transform(X), return_std=True)
+        mean = mean + self.offset
+        return (mean, std) if return_std else mean
+
+
+@pytest.mark.parametrize("offset, staged", [(0.0, True), (1e-3, False)])
+def test_pipeline_model_checks_its_staged_path(offset, staged):
+    from hybridforce.stream import PipelineModel
+
+    model = PipelineModel(_LinearPipeline(offset))
+    reference = np.zeros(SHAPE, np.float32)
+    force, std = model.estimate(reference, np.full(SHAPE, 0.25, np.float32))
+    assert force[2] == pytest.approx(0.5 + (0 if staged else offset))
+    np.testing.assert_allclose(std, 0.01)
+    assert ("mean" in model.last_timings_ms) is staged
+    assert ("pipeline" in model.last_timings_ms) is not staged

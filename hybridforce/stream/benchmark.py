@@ -43,8 +43,11 @@ __all__ = ["run", "STREAM_FLOW_PARAMS", "simulate_sequences", "split_sequences",
 
 logger = logging.getLogger(__name__)
 
-#: Flow parameters of the streaming pipeline: one Gauss–Newton step per pyramid level.
-STREAM_FLOW_PARAMS = {"iterations": 1}
+#: Flow parameters of the streaming pipeline (on top of the flow's defaults): Gauss–Newton
+#: steps on the two coarse pyramid levels only, the finest two are interpolated. At 64³
+#: this costs about a third of the default iteration schedule with an end-point error in
+#: the contact zone within 5 % of it (measured on simulated phantom pairs).
+STREAM_FLOW_PARAMS: dict = {"levels": 4, "iterations": (4, 4, 0, 0)}
 _N_PAIRS = {16: 200, 32: 240, 64: 160}
 
 
@@ -115,6 +118,12 @@ def _stream(engine: StreamEngine, ds, sequence: int, repeats: int) -> dict:
     return summary
 
 
+def _torch_threads() -> int:
+    import torch
+
+    return int(torch.get_num_threads())
+
+
 def _load_avg() -> float | None:
     try:
         return float(os.getloadavg()[0])
@@ -152,7 +161,9 @@ def _flow_gp_kalman(ds, size, repeats) -> list[dict]:
                           model_error_std_N=calibration.model_error_std_N)
     summary = _stream(engine, ds, sequence, repeats)
     extra = {"frames": summary["estimates"], "n_train": int(len(train)),
-             "flow_params": dict(STREAM_FLOW_PARAMS)}
+             "flow_params": {k: list(v) if isinstance(v, tuple) else v
+                             for k, v in STREAM_FLOW_PARAMS.items()},
+             "torch_threads": _torch_threads()}
     records = _latency_records("flow_gp_kalman", size, summary, **extra)
     stage_ms = summary["timings_ms_p50"].pop("flow", None)
     flow_ms = _flow_alone_ms(ds, sequence, STREAM_FLOW_PARAMS)

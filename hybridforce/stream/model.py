@@ -12,9 +12,10 @@
 * records the time of every stage in :attr:`PipelineModel.last_timings_ms` (keys: the
   stage's short name such as ``flow``, ``surface``, ``inversion``, then ``estimator``).
 
-The first estimate after each reference is checked against ``pipeline.predict`` on the
-same pair; if the two disagree the model falls back to ``pipeline.predict`` for good (and
-says so), so a stage's fast path can never silently change the numbers.
+When a reference is set, the staged prediction of the pair (reference, reference) is
+checked against ``pipeline.predict`` on the same pair (this also warms the stages up, off
+the per-frame path); if the two disagree the model falls back to ``pipeline.predict`` for
+good (and says so), so a stage's fast path can never silently change the numbers.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ logger = logging.getLogger(__name__)
 
 def stage_name(transformer) -> str:
     """Short name of a feature stage for timings: ``FlowFeatures`` -> ``flow``."""
-    name = type(transformer).__name__
+    name = type(transformer).__name__.lstrip("_")
     name = re.sub(r"Features?$", "", name) or name
     return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
 
@@ -48,7 +49,7 @@ class PipelineModel:
     shape : tuple of int, optional
         The grid the pipeline was trained on (Z, Y, X); default: the first reference's.
     check_first : bool
-        Compare the first estimate after every reference with ``pipeline.predict``.
+        Check the staged prediction against ``pipeline.predict`` on every new reference.
     """
 
     def __init__(self, pipeline, *, shape=None, check_first: bool = True):
@@ -60,7 +61,6 @@ class PipelineModel:
         self._reference: np.ndarray | None = None
         self._prepared: list[bool] = []
         self._fast = True
-        self._unchecked = False
         self._names = [stage_name(t) for t in getattr(pipeline, "features", [])]
 
     def prepare_reference(self, reference: np.ndarray) -> None:
@@ -76,26 +76,25 @@ class PipelineModel:
             if ok:
                 t.prepare_reference(self._buffer[0, 0])
             self._prepared.append(ok)
-        self._unchecked = self.check_first
+        if self.check_first and self._fast:
+            self._check_staged()
+
+    def _check_staged(self) -> None:
+        """Staged vs whole-pipeline prediction on (reference, reference)."""
+        self._buffer[0, 1] = self._buffer[0, 0]
+        force, _ = self._predict_staged()
+        expected, _ = self._predict_whole()
+        if not np.allclose(force, expected, rtol=1e-5, atol=1e-7):
+            logger.warning("staged per-frame prediction differs from pipeline.predict (%s vs "
+                           "%s); using pipeline.predict from now on", force, expected)
+            self._fast = False
 
     def estimate(self, reference: np.ndarray, deformed: np.ndarray):
         """Force (3,) and its std (3,) or None, in newtons, for one deformed volume."""
         if reference is not self._reference:
             self.prepare_reference(reference)
         self._buffer[0, 1] = deformed
-        if not self._fast:
-            return self._predict_whole()
-        force, std = self._predict_staged()
-        if self._unchecked:
-            self._unchecked = False
-            ref_force, ref_std = self._predict_whole()
-            if not np.allclose(force, ref_force, rtol=1e-5, atol=1e-7):
-                logger.warning("staged per-frame prediction differs from pipeline.predict "
-                               "(%s vs %s); using pipeline.predict from now on", force,
-                               ref_force)
-                self._fast = False
-                return ref_force, ref_std
-        return force, std
+        return self._predict_staged() if self._fast else self._predict_whole()
 
     def _predict_whole(self):
         t0 = time.perf_counter()

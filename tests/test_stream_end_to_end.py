@@ -1,0 +1,98 @@
+"""End to end: a simulated sequence streamed through a fitted flow + GP + Kalman pipeline."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from hybridforce.cli import main
+from hybridforce.data import load_dataset
+from hybridforce.stream import run_stream
+from hybridforce.stream.benchmark import fit_flow_gp_kalman, simulate_sequences, split_sequences
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    """A small study folder as ``hybridforce study run`` leaves it, with one pipeline."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny volumes: one thread is faster and kinder to a busy CI
+    root = tmp_path_factory.mktemp("stream_study")
+    ds = simulate_sequences(root / "sequence.h5", 16, n_pairs=120, seed=1)
+    train, calib, sequence = split_sequences(ds)
+    pipeline, _ = fit_flow_gp_kalman(ds, train, calib,
+                                     flow_params={"levels": 2, "iterations": 2})
+    pipeline.save(root / "study" / "models" / "flow_gp_kalman")
+    mean, std = pipeline.predict(ds.pairs(calib), return_std=True)
+    (root / "study" / "predictions").mkdir()
+    np.savez(root / "study" / "predictions" / "flow_gp_kalman.npz", index=calib,
+             split=np.ones(len(calib), int), y_true=ds.forces[calib], y_pred=mean, y_std=std,
+             time_s=ds.times_s[calib], sequence=ds.sequences[calib])
+    results = {
+        "schema": "hybridforce.results", "schema_version": 1,
+        "dataset": {"shape": list(ds.shape), "spacing_mm": list(ds.spacing_mm)},
+        "pipelines": [{"name": "flow_gp_kalman", "kind": "hybrid", "status": "done",
+                       "model": "models/flow_gp_kalman",
+                       "predictions": "predictions/flow_gp_kalman.npz",
+                       "metrics": {"test": {"mae_mN": 10.0}}}],
+    }
+    (root / "study" / "results.json").write_text(json.dumps(results))
+    yield root / "study", ds.path, sequence
+    torch.set_num_threads(threads)
+
+
+def test_cli_streams_a_simulated_sequence_to_csv(study, tmp_path, capsys):
+    study_dir, data, sequence = study
+    out = tmp_path / "estimates.csv"
+    code = main(["stream", "--model", str(study_dir), "--source", f"dataset:{data}:{sequence}",
+                 "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    summary = json.loads(err.strip().splitlines()[-1])["summary"]
+    n = int((load_dataset(data).sequences == sequence).sum())
+    rows = list(csv.DictReader(open(out)))
+    assert len(rows) == summary["estimates"] == summary["valid"] == n
+    assert summary["references"] == 1 and summary["invalid"] == summary["dropped"] == 0
+    assert summary["n_truth"] == n and "calibration" in summary
+    assert all(np.isfinite(float(r["force_N_z"])) for r in rows)
+    assert summary["latency_ms_p50"] > 0
+    # the smoother can only average the estimator's errors, not create new ones
+    assert summary["mae_smoothed_mN"] <= 1.2 * summary["mae_raw_mN"]
+    assert 0.5 <= summary["coverage_2sigma"] <= 1.0
+    assert "MAE raw" in err and "latency ms" in err
+
+
+def test_stream_from_a_folder_with_bad_frames(study, tmp_path):
+    """Frames written to a watched folder while it runs, with NaN and out-of-order ones."""
+    import threading
+    import time
+
+    study_dir, data, sequence = study
+    ds = load_dataset(data)
+    idx = np.flatnonzero(ds.sequences == sequence)[:6]
+    folder = tmp_path / "incoming"
+    folder.mkdir()
+    result = {}
+    thread = threading.Thread(target=lambda: result.update(run_stream(
+        study_dir, source=f"folder:{folder}", out=str(tmp_path / "out.jsonl"),
+        idle_timeout_s=3.0, queue_size=50)), daemon=True)
+    thread.start()
+    np.savez(folder / "f000.npz", volume=ds.reference(ds.reference_index[idx[0]]), t=0.0,
+             reference=True)
+    for k, i in enumerate(idx):
+        volume = ds.deformed(i)
+        t = float(ds.times_s[i])
+        if k == 2:
+            volume[0, 0, 0] = np.nan
+        if k == 4:
+            t = 0.0  # out of order
+        np.savez(folder / f".f{k + 1:03d}.npz", volume=volume, t=t, force_N=ds.forces[i])
+        (folder / f".f{k + 1:03d}.npz").rename(folder / f"f{k + 1:03d}.npz")
+        time.sleep(0.05)
+    thread.join(60)
+    assert not thread.is_alive()
+    lines = [json.loads(line) for line in open(tmp_path / "out.jsonl")]
+    assert [e["valid"] for e in lines] == [True, True, False, True, False, True]
+    assert result["invalid"] == 2 and result["references"] == 1
