@@ -8,8 +8,10 @@ Public API::
 
 Modules, one idea each: ``geometry`` (grids), ``material`` (the Lagrangian tissue
 model), ``tool``, ``contact`` (Sneddon / Dimitriadis / Mindlin–Coulomb), ``elasticity``
-(Boussinesq–Cerruti), ``deformation`` (apparent displacement), ``imaging`` (image
-formation), ``sensor``, ``protocols``, ``presets``, ``render``, ``pair``, ``dataset``.
+(Boussinesq–Cerruti), ``deformation`` (apparent displacement), ``interpolate``
+(trilinear sampling), ``imaging`` (image formation), ``sensor``, ``protocols``,
+``presets``, ``render`` (a reference and its samples), ``pair``, ``dataset``,
+``benchmark``.
 """
 
 from hybridforce.sim.dataset import plan_dataset, simulate_dataset
