@@ -53,6 +53,7 @@ def test_best_of_each_column_is_marked(study):
     assert (0, header.index("aCC")) in table.best  # highest aCC: gp
     assert (1, header.index("Train time (s)")) in table.best  # fastest: ridge
     assert (1, header.index("Test MAE (mN)")) not in table.best
+    assert not any(column == header.index("Train MAE (mN)") for _, column in table.best)
     assert all(row < 2 for row, _ in table.best)  # never the failed row
     errors = errors_table(study)
     assert (0, errors.header.index("MAE Fx (mN)")) in errors.best

@@ -148,6 +148,12 @@ def results_page(study: StudyResults) -> list[Figure]:
     if repeated:
         notes.append("Pipelines with several runs: every value is mean ± std over the runs "
                      "(the per-run values follow on the next page).")
+    feature_times = [run.entry["feature_time_s_per_pair"] for run in study.done_runs
+                     if is_number(run.entry.get("feature_time_s_per_pair"))]
+    if feature_times:
+        notes.append("Train time of hybrid pipelines: the estimator's fit; their feature "
+                     f"extraction (mean {np.mean(feature_times):.3f} s per pair) is not in it, "
+                     "but is in their latency.")
     notes += [f"Failed: {name}: {error}" for name, error in failures(study)][:4]
     y = bottom - 0.02
     for note in notes:

@@ -95,13 +95,14 @@ def ranked_pipelines(study: StudyResults) -> list[tuple[str, list[PipelineRun]]]
     return [(name, runs) for _, name, runs in ranked]
 
 
-# (header, split, metric key, decimals, lower is better) of the results table's numeric columns
+# (header, split, metric key, decimals, lower is better) of the results table's numeric columns;
+# None: not ranked (the lowest training error is no merit)
 _RESULT_COLUMNS = (
     ("Test MAE (mN)", "test", "mae_mN", 2, True),
     ("aCC", "test", "acc", 3, False),
     ("rMAE", "test", "rmae", 3, True),
     ("R²", "test", "r2", 3, False),
-    ("Train MAE (mN)", "train", "mae_mN", 2, True),
+    ("Train MAE (mN)", "train", "mae_mN", 2, None),
     ("Train time (s)", None, "train_time_s", 2, True),
     ("Latency median / p95 (ms)", None, "latency_ms_median", 2, True),
 )
@@ -150,8 +151,9 @@ def results_table(study: StudyResults) -> Table:
         for offset, (_, split, key, digits, lower_is_better) in enumerate(_RESULT_COLUMNS):
             text, value = _result_cell(runs, split, key, digits)
             row.append(text)
-            ranking.setdefault(first_numeric + offset, []).append(value)
-            lower[first_numeric + offset] = lower_is_better
+            if lower_is_better is not None:
+                ranking.setdefault(first_numeric + offset, []).append(value)
+                lower[first_numeric + offset] = lower_is_better
         table.rows.append(row)
     _mark_best(table, ranking, lower)
     done = {name for name, _ in ranked_pipelines(study)}
