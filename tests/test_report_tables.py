@@ -23,7 +23,9 @@ def _entry(name, repeat, mae, std, acc, time_s, status="done"):
                                  "r2": acc - 0.1, "mae_per_component_mN": [mae, mae, mae],
                                  "r_per_component": [acc, acc, acc],
                                  "magnitude_error_mN": mae, "angle_error_deg": 10.0,
-                                 "rmse_mN": mae * 1.2}} if status == "done" else {}}
+                                 "rmse_mN": mae * 1.2},
+                        "train": {"mae_mN": mae / 2, "mae_std_mN": std / 2}}
+            if status == "done" else {}}
 
 
 @pytest.fixture
