@@ -58,7 +58,7 @@ SURFACE_FEATURE_NAMES = (
     "surf_depression_volume_mm3",
     "surf_depressed_area_mm2",
     "surf_tool_area_mm2",
-    "surf_tool_height_mm",
+    "surf_rim_depression_mm",
     "surf_depression_offset_y_mm",
     "surf_depression_offset_x_mm",
     "surf_depression_moment_y_mm4",
@@ -209,18 +209,17 @@ class SurfaceAnalysis:
     """
 
     def __init__(self, reference, deformed, spacing_mm, *, kernel="tukey",
-                 shadow_threshold_vox=2.0, exclusion_radius_mm=1.5):
+                 moved_threshold_vox=2.0, exclusion_radius_mm=1.5):
         from scipy.ndimage import binary_dilation
 
         spacing = check_spacing(spacing_mm)
         self.spacing_mm = spacing
         self.reference_depth = surface_depth_map(reference)
         self.deformed_depth = surface_depth_map(deformed)
-        self.shadow = tool_shadow_mask(self.reference_depth, self.deformed_depth,
-                                       threshold_vox=shadow_threshold_vox)
+        self.shadow = tool_shadow_mask(reference, deformed)
         change = self.deformed_depth - self.reference_depth
-        change -= np.median(change)
-        moved = self.shadow | (np.abs(change) > shadow_threshold_vox)
+        change -= np.median(change[~self.shadow]) if (~self.shadow).any() else 0.0
+        moved = self.shadow | (np.abs(change) > moved_threshold_vox)
         ry = max(int(round(exclusion_radius_mm / spacing[1])), 0)
         rx = max(int(round(exclusion_radius_mm / spacing[2])), 0)
         yy, xx = np.mgrid[-ry:ry + 1, -rx:rx + 1]
@@ -277,14 +276,24 @@ def surface_descriptors(analysis: SurfaceAnalysis) -> np.ndarray:
     moment_y = float((depression * oy).sum() * area)
     moment_x = float((depression * ox).sum() * area)
     tilt_y, tilt_x = _local_tilt(ind, valid, oy, ox)
-    tool_height = float(np.median(-ind[analysis.shadow])) if analysis.shadow.any() else 0.0
+    rim_depression = _rim_mean(ind, analysis.shadow)
     reg = analysis.registration
     rot = reg.rotation_deg
     return np.asarray([
         max_dep, volume, float(pressed.sum() * area), float(analysis.shadow.sum() * area),
-        tool_height, offset_y, offset_x, moment_y, moment_x, tilt_y, tilt_x,
+        rim_depression, offset_y, offset_x, moment_y, moment_x, tilt_y, tilt_x,
         float(reg.translation_mm[2]), float(rot[0]), float(rot[1]), reg.fitness,
     ], dtype=np.float64)
+
+
+def _rim_mean(ind, shadow, width=2):
+    """Mean indentation in a ring ``width`` pixels wide around the shadow (0 without one)."""
+    from scipy.ndimage import binary_dilation
+
+    if not shadow.any():
+        return 0.0
+    rim = binary_dilation(shadow, iterations=width) & ~shadow
+    return float(ind[rim].mean()) if rim.any() else 0.0
 
 
 def _local_tilt(ind, valid, oy, ox, radius_mm=2.0):

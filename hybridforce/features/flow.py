@@ -3,19 +3,27 @@
 The default method is a coarse-to-fine, iterative Lucas–Kanade flow with warping, written in
 torch so that the same code runs on a CPU or a GPU:
 
-1. both volumes are pre-smoothed (Gaussian, ``presmooth_sigma``) and reduced to a pyramid
-   by 2 × 2 × 2 averaging;
+1. both volumes are pre-smoothed (Gaussian, ``presmooth_sigma``) and reduced to a pyramid by
+   averaging pairs of voxels **along Z only** (``pyramid_axes="z"``): an indenting tool moves
+   tissue by up to 10–25 axial voxels (41.6 µm each at 64³) but rarely by more than one or
+   two lateral ones (156 µm), and the steep lateral fall-off of the axial displacement next
+   to the tool is lost by lateral averaging;
 2. on each level, from coarse to fine, the deformed volume is warped by the current field
-   (trilinear ``grid_sample``) and the Gauss–Newton update ``T du = G * (∇R (R − D∘(p+u)))``
-   is solved voxel-wise, where ``T = G * (∇R ∇Rᵀ) + λI`` is the Gaussian-windowed structure
-   tensor of the reference (fixed per level, so it is inverted once);
+   (trilinear ``grid_sample``) and the Gauss–Newton update ``T du = G * (w ∇R (R − D∘(p+u)))``
+   is solved voxel-wise, where ``T = G * (w ∇R ∇Rᵀ) + λI`` is the windowed structure tensor
+   of the reference (anisotropic Gaussian window ``G``, fixed per level, so it is inverted
+   once) and ``w`` a robust (Lorentzian) weight of the residual times the confidence;
 3. after each update the field is regularised by normalised convolution with a confidence
-   map: the smallest eigenvalue of the structure tensor (is there texture to follow?) times
-   the signal level of both volumes (air and the tool's shadow carry none). Voxels without
-   confidence take the field of their confident neighbours.
+   map: a texture term (smallest eigenvalue of the structure tensor, relative to its mean)
+   times the signal level of both volumes (air and the tool's shadow carry none). At the end
+   of a level, voxels without confidence take the field of their confident neighbours.
 
 Separable Gaussian filters are applied as three small matrix products (one per axis), which
-is several times faster than ``conv3d`` on a CPU.
+is several times faster than ``conv3d`` on a CPU; the window sums run in bfloat16 where that
+is faster (CPUs with AMX), with float32 accumulation. On a CPU the flow runs on one torch
+thread by default (``threads``): on a busy machine two threads are often many times slower.
+
+The defaults were chosen by measurement on simulator pairs (``hybridforce bench flow``).
 
 Convention (ARCHITECTURE.md): the result ``u`` of shape ``(3, Z, Y, X)``, components
 ``(uz, uy, ux)`` in voxels, satisfies ``reference(p) ≈ deformed(p + u(p))``. The scikit-image
@@ -26,6 +34,7 @@ flow warps the moving image onto the reference, components in array-axis order.
 from __future__ import annotations
 
 import logging
+from contextlib import contextmanager
 from functools import lru_cache
 
 import numpy as np
@@ -41,19 +50,24 @@ logger = logging.getLogger(__name__)
 FLOW_METHODS = ("hybridforce", "skimage_ilk", "skimage_tvl1")
 
 _DEFAULTS = {
-    "levels": 3,
-    "iterations": (4, 3, 2),
-    "window_sigma": 4.0,
-    "smoothing_sigma": 1.0,
+    "levels": None,
+    "iterations": (6, 6, 4, 1),
+    "window_sigma": (3.0, 1.5, 1.5),
+    "smoothing_sigma": (0.0, 1.0, 1.0),
     "fill_sigma": 4.0,
     "presmooth_sigma": 0.8,
     "regularization": 0.02,
-    "signal_floor": 0.05,
+    "signal_floor": 0.12,
     "texture_floor": 0.1,
-    "max_step": 1.0,
+    "max_step": 2.0,
     "robust_scale": 0.05,
+    "pyramid_axes": "z",
+    "axial_levels": 0,
+    "fast_sums": True,
+    "threads": 1,
 }
 _MIN_COARSE = 4
+_MAX_AUTO_LEVELS = 4
 
 
 def optical_flow_3d(reference, deformed, *, method: str = "hybridforce",
@@ -72,15 +86,21 @@ def optical_flow_3d(reference, deformed, *, method: str = "hybridforce",
     device : str or torch.device, optional
         Where to compute (``"cpu"`` default, ``"cuda"``); ``"hybridforce"`` only.
     **params
-        For ``"hybridforce"``: ``levels`` (3; pyramid levels, coarsest edge ≥ 4 voxels),
-        ``iterations`` (3; Gauss–Newton steps per level, an int or one per level from
-        coarse to fine), ``window_sigma`` (1.5 voxels; Lucas–Kanade Gaussian window),
-        ``smoothing_sigma`` (1.0; regularisation of the field), ``fill_sigma`` (4.0; reach
-        of the fill of unconfident voxels), ``presmooth_sigma`` (0.8), ``regularization``
-        (0.02; Tikhonov weight relative to the mean structure-tensor trace),
-        ``signal_floor`` (0.05; intensity below which a voxel carries no signal),
-        ``texture_floor`` (0.1; structure-tensor eigenvalue, relative to its mean, at which
-        texture counts as half-confident), ``max_step`` (1.0 voxel per update).
+        For ``"hybridforce"``: ``levels`` (default: as many as keep the coarsest grid at
+        ≥ 8 voxels along the halved axes, at most 4), ``iterations`` (Gauss–Newton steps per
+        level from coarse to fine, default ``(6, 6, 4, 1)``, the last ones for fewer
+        levels), ``window_sigma`` (``(3, 1.5, 1.5)`` voxels (z, y, x); Lucas–Kanade window),
+        ``smoothing_sigma`` (``(0, 1, 1)``; regularisation of the field after each step),
+        ``fill_sigma`` (4; reach of the fill of unconfident voxels), ``presmooth_sigma``
+        (0.8), ``regularization`` (0.02; Tikhonov weight relative to the mean tensor trace),
+        ``signal_floor`` (0.12; intensity under which a voxel carries no signal),
+        ``texture_floor`` (0.1; tensor eigenvalue, relative to its mean, at which texture
+        counts as half-confident), ``robust_scale`` (0.05; residual scale of the Lorentzian
+        weight, 0 = least squares), ``max_step`` (2 voxels per update), ``pyramid_axes``
+        (``"z"`` or ``"zyx"``), ``axial_levels`` (0; finest levels that solve for uz only),
+        ``fast_sums`` (True; bfloat16 window sums where faster), ``threads`` (1; torch
+        intra-op threads on a CPU during the call, None = torch's setting: one thread is
+        robust on a shared machine, where many small parallel regions stall).
         For the scikit-image backends: keyword arguments of
         :func:`skimage.registration.optical_flow_ilk` / ``optical_flow_tvl1``.
 
@@ -99,15 +119,18 @@ def optical_flow_3d(reference, deformed, *, method: str = "hybridforce",
     """
     method = look_up_option(method, FLOW_METHODS, what="flow method")
     if method == "hybridforce":
-        options = _resolve_params(params)
-        min_size = _MIN_COARSE * 2 ** (options["levels"] - 1)
         ref, dfm = check_pair(reference, deformed)
-        if min(ref.shape) < min_size:
+        options = _resolve_params(params, ref.shape)
+        need = _MIN_COARSE * 2 ** (options["levels"] - 1)
+        min_shape = (need, need, need) if options["pyramid_axes"] == "zyx" else (
+            need, _MIN_COARSE, _MIN_COARSE)
+        if any(n < m for n, m in zip(ref.shape, min_shape)):
             raise InputError(
                 f"volume shape {ref.shape} is too small for a {options['levels']}-level "
-                f"pyramid: need at least {min_size} voxels along every axis (or pass a "
-                f"smaller levels=...)")
-        flow, confidence = _lucas_kanade_pyramid(ref, dfm, options, device)
+                f"pyramid: need at least {min_shape} voxels (Z, Y, X) (or pass a smaller "
+                f"levels=...)")
+        with _torch_threads(options["threads"], device):
+            flow, confidence = _lucas_kanade_pyramid(ref, dfm, options, device)
     else:
         ref, dfm = check_pair(reference, deformed, min_size=2)
         flow = _skimage_flow(method, ref, dfm, params)
@@ -139,21 +162,50 @@ def flow_confidence(reference, deformed=None, **params) -> np.ndarray:
     """
     import torch
 
-    options = _resolve_params(params)
     ref, dfm = check_pair(reference, reference if deformed is None else deformed)
+    options = _resolve_params(params, ref.shape)
     r = _presmooth(torch.from_numpy(ref), options["presmooth_sigma"])
     d = _presmooth(torch.from_numpy(dfm), options["presmooth_sigma"])
     level = _LevelTensor(r, options)
-    conf = level.texture_confidence * _signal_confidence(r, d, options, level.window)
+    mats = _gaussian_matrices(r.shape, options["smoothing_sigma"], r)
+    conf = level.texture_confidence * _signal_weight(torch.minimum(r, d), options, mats)
     return conf.numpy().astype(np.float32)
 
 
+@contextmanager
+def _torch_threads(threads, device):
+    """Run with ``threads`` torch intra-op threads on a CPU, restoring the setting after."""
+    import torch
+
+    on_cpu = device is None or torch.device(device).type == "cpu"
+    old = torch.get_num_threads()
+    if threads is None or not on_cpu or threads == old:
+        yield
+        return
+    torch.set_num_threads(int(threads))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 # --- parameters -------------------------------------------------------------------------------
-def _resolve_params(params: dict) -> dict:
+def _auto_levels(shape, pyramid_axes: str) -> int:
+    """Levels that keep the coarsest grid at ≥ 8 voxels along the halved axes (at most 4)."""
+    if shape is None:
+        return _MAX_AUTO_LEVELS
+    halved = shape[:1] if pyramid_axes == "z" else shape
+    levels = int(np.floor(np.log2(max(min(halved), 1) / 8.0))) + 1
+    return int(np.clip(levels, 1, _MAX_AUTO_LEVELS))
+
+
+def _resolve_params(params: dict, shape=None) -> dict:
     options = dict(_DEFAULTS)
     for key, value in params.items():
         look_up_option(key, _DEFAULTS, what="optical_flow_3d parameter")
         options[key] = value
+    if options["levels"] is None:
+        options["levels"] = _auto_levels(shape, str(options["pyramid_axes"]))
     levels = options["levels"]
     if not isinstance(levels, (int, np.integer)) or levels < 1:
         raise InputError(f"levels must be a positive integer, got {levels!r}")
@@ -168,14 +220,32 @@ def _resolve_params(params: dict) -> dict:
         raise InputError(f"iterations must be a non-negative int or one per level "
                          f"({levels}), got {options['iterations']!r}")
     options["iterations"] = iterations
-    for key in ("window_sigma", "smoothing_sigma", "fill_sigma", "presmooth_sigma",
-                "regularization", "signal_floor", "texture_floor", "max_step", "robust_scale"):
+    for key in ("window_sigma", "smoothing_sigma", "fill_sigma"):
+        value = np.broadcast_to(np.asarray(options[key], dtype=np.float64), (3,))
+        if not np.isfinite(value).all() or (value < 0).any():
+            raise InputError(f"{key} must be a non-negative number or three of them "
+                             f"(z, y, x), got {options[key]!r}")
+        options[key] = tuple(float(v) for v in value)
+    if min(options["window_sigma"]) <= 0:
+        raise InputError(f"window_sigma must be positive, got {params.get('window_sigma')!r}")
+    options["fast_sums"] = bool(options["fast_sums"])
+    threads = options["threads"]
+    if threads is not None and (not isinstance(threads, (int, np.integer)) or threads < 1):
+        raise InputError(f"threads must be a positive integer or None, got {threads!r}")
+    options["axial_levels"] = int(options["axial_levels"])
+    if not 0 <= options["axial_levels"] <= levels:
+        raise InputError(f"axial_levels must lie in [0, levels={levels}], got "
+                         f"{options['axial_levels']!r}")
+    axes = str(options["pyramid_axes"])
+    if axes not in ("zyx", "z"):
+        raise InputError(f"pyramid_axes must be 'zyx' (halve every axis per level) or 'z' "
+                         f"(only the axial one), got {axes!r}")
+    for key in ("presmooth_sigma", "regularization", "signal_floor", "texture_floor",
+                "max_step", "robust_scale"):
         value = float(options[key])
         if not np.isfinite(value) or value < 0:
             raise InputError(f"{key} must be a non-negative number, got {options[key]!r}")
         options[key] = value
-    if options["window_sigma"] <= 0:
-        raise InputError(f"window_sigma must be positive, got {options['window_sigma']!r}")
     return options
 
 
@@ -192,20 +262,67 @@ def _gaussian_matrix_np(n: int, sigma: float) -> np.ndarray:
     return (k / k.sum(axis=1, keepdims=True)).astype(np.float32)
 
 
-def _gaussian_matrices(shape, sigma: float, like):
+def _gaussian_matrices(shape, sigma, like):
+    """Per-axis smoothing matrices; ``sigma`` a number or one per axis (z, y, x)."""
     import torch
 
-    return [torch.from_numpy(_gaussian_matrix_np(int(n), float(sigma))).to(like.device)
-            for n in shape]
+    sigmas = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (3,))
+    return [torch.from_numpy(_gaussian_matrix_np(int(n), float(s))).to(like.device)
+            if s > 0 else None for n, s in zip(shape, sigmas)]
+
+
+@lru_cache(maxsize=4)
+def _bfloat16_is_faster(device_type: str) -> bool:
+    """Whether bfloat16 matrix products beat float32 here (AMX / tensor cores) by 1.5×."""
+    import time
+
+    import torch
+
+    if device_type != "cpu":
+        return False
+    x = torch.rand(3, 64, 64, 64)
+    k = torch.rand(64, 64)
+    timings = []
+    for dtype in (torch.float32, torch.bfloat16):
+        xd, kd = x.to(dtype), k.to(dtype)
+        xd @ kd
+        start = time.perf_counter()
+        for _ in range(5):
+            xd @ kd
+        timings.append(time.perf_counter() - start)
+    faster = timings[1] * 1.5 < timings[0]
+    logger.debug("bfloat16 window sums: %s (float32 %.2f ms, bfloat16 %.2f ms)", faster,
+                 timings[0] * 200, timings[1] * 200)
+    return faster
+
+
+def _window_mats(shape, sigma, like, fast: bool):
+    """Window matrices, in bfloat16 when ``fast`` and that is faster on this device."""
+    import torch
+
+    mats = _gaussian_matrices(shape, sigma, like)
+    if fast and _bfloat16_is_faster(like.device.type):
+        mats = [None if m is None else m.to(torch.bfloat16) for m in mats]
+    return mats
 
 
 def _smooth(x, mats):
-    """Separable smoothing of ``x`` (C, Z, Y, X) with per-axis matrices (Kz, Ky, Kx)."""
+    """Separable smoothing of ``x`` (C, Z, Y, X) with per-axis matrices (Kz, Ky, Kx).
+
+    An axis whose matrix is None is left alone. With bfloat16 matrices the products run in
+    bfloat16 (float32 accumulation) and the result is float32.
+    """
     kz, ky, kx = mats
+    low = next((m.dtype for m in mats if m is not None), x.dtype)
+    if low != x.dtype:
+        return _smooth(x.to(low), mats).to(x.dtype)
     c, nz, ny, nx = x.shape
-    x = x @ kx.T
-    x = ky @ x
-    x = (kz @ x.reshape(c, nz, ny * nx)).reshape(c, nz, ny, nx)
+    if kx is not None:
+        x = x @ kx.T
+    if ky is not None:
+        x = ky @ x
+    if kz is not None:
+        x = (kz @ x.reshape(c, nz, ny * nx)).reshape(c, nz, ny, nx)
     return x
 
 
@@ -217,13 +334,28 @@ def _presmooth(volume, sigma: float):
 
 # --- one pyramid level ------------------------------------------------------------------------
 class _LevelTensor:
-    """Gradients, inverse windowed structure tensor and texture confidence of one level."""
+    """Gradients, inverse windowed structure tensor and texture confidence of one level.
 
-    def __init__(self, reference, options, weight=None):
+    With ``axial=True`` only the axial component is solved for (a 1D Lucas–Kanade along
+    Z): the tensor reduces to ``G * (w gz²) + λ``.
+    """
+
+    def __init__(self, reference, options, weight=None, axial=False):
         import torch
 
         self.shape = tuple(reference.shape)
-        self.window = _gaussian_matrices(self.shape, options["window_sigma"], reference)
+        self.axial = axial
+        self.window = _window_mats(self.shape, options["window_sigma"], reference,
+                                   options["fast_sums"])
+        if axial:
+            gz = torch.gradient(reference, dim=0)[0]
+            self.gradient = gz[None]
+            t = _smooth((gz * gz * (1.0 if weight is None else weight))[None], self.window)[0]
+            lam = options["regularization"] * float(t.mean()) + 1e-12
+            self.inverse = 1.0 / (t + lam)
+            scale = options["texture_floor"] * float(t.mean())
+            self.texture_confidence = (t / (t + scale) if scale > 0 else torch.ones_like(t))
+            return
         gz, gy, gx = torch.gradient(reference)
         self.gradient = torch.stack([gz, gy, gx])
         products = torch.stack([gz * gz, gy * gy, gx * gx, gz * gy, gz * gx, gy * gx])
@@ -252,10 +384,15 @@ class _LevelTensor:
                                    else torch.ones_like(lam_min))
 
     def solve(self, rhs):
-        i00, i11, i22, i01, i02, i12 = self.inverse
-        bz, by, bx = rhs
+        """Update (3, Z, Y, X) from the windowed right-hand side (3 or 1, Z, Y, X)."""
         import torch
 
+        if self.axial:
+            update = torch.zeros((3, *self.shape), dtype=rhs.dtype, device=rhs.device)
+            update[0] = self.inverse * rhs[0]
+            return update
+        i00, i11, i22, i01, i02, i12 = self.inverse
+        bz, by, bx = rhs
         return torch.stack([i00 * bz + i01 * by + i02 * bx,
                             i01 * bz + i11 * by + i12 * bx,
                             i02 * bz + i12 * by + i22 * bx])
@@ -268,14 +405,8 @@ def _signal_weight(volume, options, mats):
     floor = options["signal_floor"]
     if floor <= 0:
         return torch.ones_like(volume)
-    level = _smooth(volume[None], mats)[0]
+    level = volume if mats is None else _smooth(volume[None], mats)[0]
     return ((level - floor) / floor).clamp(0.0, 1.0)
-
-
-def _signal_confidence(reference, warped, options, mats):
-    import torch
-
-    return _signal_weight(torch.minimum(reference, warped), options, mats)
 
 
 def _base_grid(shape, device):
@@ -329,52 +460,78 @@ def _lucas_kanade_pyramid(reference: np.ndarray, deformed: np.ndarray, options, 
         d = _presmooth(torch.from_numpy(deformed).to(device), options["presmooth_sigma"])
         pyramid = [(r, d)]
         for _ in range(options["levels"] - 1):
-            r, d = (F.avg_pool3d(v[None, None], 2)[0, 0] for v in pyramid[-1])
+            kernel = 2 if options["pyramid_axes"] == "zyx" else (2, 1, 1)
+            r, d = (F.avg_pool3d(v[None, None], kernel)[0, 0] for v in pyramid[-1])
             pyramid.append((r, d))
         pyramid.reverse()  # coarse to fine
 
         flow = None
+        confidence = None
         for level, ((r, d), n_iter) in enumerate(zip(pyramid, options["iterations"])):
             shape = tuple(r.shape)
             if flow is None:
                 flow = torch.zeros((3, *shape), dtype=torch.float32, device=device)
             else:
-                ratio = torch.tensor([n / o for n, o in zip(shape, flow.shape[1:])],
-                                     device=device, dtype=torch.float32)
-                flow = F.interpolate(flow[None], size=shape, mode="trilinear",
-                                     align_corners=False)[0] * ratio[:, None, None, None]
-            window = _gaussian_matrices(shape, options["window_sigma"], r)
-            reference_weight = _signal_weight(r, options, window)
-            tensor = _LevelTensor(r, options, reference_weight)
-            grid = _base_grid(shape, device)
-            scale = torch.tensor([2.0 / max(n - 1, 1) for n in shape], device=device)
-            upper = [float(n - 1) for n in shape]
-            smooth_mats = _gaussian_matrices(shape, options["smoothing_sigma"], r)
-            fill_mats = _gaussian_matrices(shape, options["fill_sigma"], r)
-            confidence = None
-            for _ in range(n_iter):
-                warped = _warp(d, flow, grid, scale)
-                confidence = tensor.texture_confidence * torch.minimum(
-                    reference_weight, _signal_weight(warped, options, window))
-                residual = r - warped
-                weight = confidence * _inside(flow, upper)
-                if options["robust_scale"] > 0:
-                    weight = weight / (1.0 + (residual / options["robust_scale"]) ** 2)
-                rhs = _smooth(tensor.gradient * (weight * residual), tensor.window)
-                update = tensor.solve(rhs)
-                if options["max_step"] > 0:
-                    update = update.clamp(-options["max_step"], options["max_step"])
-                flow = _normalised_convolution(flow + update, confidence, smooth_mats)
-            if confidence is None:
-                warped = _warp(d, flow, grid, scale)
-                confidence = tensor.texture_confidence * torch.minimum(
-                    reference_weight, _signal_weight(warped, options, window))
-            flow = _fill(flow, confidence, fill_mats)
+                flow, confidence = _upsample(flow, confidence, shape)
+                if n_iter == 0:  # this level only refines the grid
+                    continue
+            axial = level >= len(pyramid) - options["axial_levels"]
+            flow, confidence = _refine_level(r, d, flow, n_iter, options, axial=axial)
             logger.debug("flow level %d %s: |u|max %.3f", level, shape,
                          float(flow.abs().max()))
         flow = torch.nan_to_num(flow, nan=0.0, posinf=0.0, neginf=0.0)
         return (flow.cpu().numpy().astype(np.float32, copy=False),
                 confidence.cpu().numpy().astype(np.float32, copy=False))
+
+
+def _upsample(flow, confidence, shape):
+    """Flow (scaled to the new voxel size) and confidence on the next finer grid."""
+    import torch
+    import torch.nn.functional as F
+
+    ratio = torch.tensor([n / o for n, o in zip(shape, flow.shape[1:])], device=flow.device,
+                         dtype=torch.float32)
+    flow = F.interpolate(flow[None], size=shape, mode="trilinear",
+                         align_corners=False)[0] * ratio[:, None, None, None]
+    if confidence is not None:
+        confidence = F.interpolate(confidence[None, None], size=shape, mode="trilinear",
+                                   align_corners=False)[0, 0]
+    return flow, confidence
+
+
+def _refine_level(r, d, flow, n_iter, options, axial=False):
+    """Gauss–Newton iterations of one pyramid level, then the fill of unconfident voxels."""
+    import torch
+
+    shape = tuple(r.shape)
+    device = r.device
+    smooth_mats = _gaussian_matrices(shape, options["smoothing_sigma"], r)
+    reference_weight = _signal_weight(r, options, smooth_mats)
+    tensor = _LevelTensor(r, options, reference_weight, axial=axial)
+    grid = _base_grid(shape, device)
+    scale = torch.tensor([2.0 / max(n - 1, 1) for n in shape], device=device)
+    upper = [float(n - 1) for n in shape]
+    confidence = None
+    for _ in range(n_iter):
+        warped = _warp(d, flow, grid, scale)
+        confidence = tensor.texture_confidence * torch.minimum(
+            reference_weight, _signal_weight(warped, options, None))
+        residual = r - warped
+        weight = confidence * _inside(flow, upper)
+        if options["robust_scale"] > 0:
+            weight = weight / (1.0 + (residual / options["robust_scale"]) ** 2)
+        rhs = _smooth(tensor.gradient * (weight * residual), tensor.window)
+        update = tensor.solve(rhs)
+        if options["max_step"] > 0:
+            update = update.clamp(-options["max_step"], options["max_step"])
+        flow = _normalised_convolution(flow + update, confidence, smooth_mats)
+    if confidence is None:
+        warped = _warp(d, flow, grid, scale)
+        confidence = tensor.texture_confidence * torch.minimum(
+            reference_weight, _signal_weight(warped, options, None))
+    # the fill only matters where confidence is low, so its sums may be bfloat16
+    fill_mats = _window_mats(shape, options["fill_sigma"], r, options["fast_sums"])
+    return _fill(flow, confidence, fill_mats), confidence
 
 
 def _fill(flow, confidence, fill_mats):

@@ -160,29 +160,40 @@ def surface_point_cloud(depth_map, spacing_mm, *, mask=None):
     return cloud
 
 
-def tool_shadow_mask(reference_depth, deformed_depth, *, threshold_vox: float = 2.0):
-    """Pixels where the deformed surface lies well above the reference one: the tool.
+def tool_shadow_mask(reference, deformed, *, signal_ratio: float = 0.5,
+                     margin_vox: float = 2.0) -> np.ndarray:
+    """A-scans of the deformed volume that the opaque tool hides from the beam.
 
-    The tool is opaque and enters from above, so the brightest voxel of a shadowed A-scan is
-    the tool's surface, shallower than the tissue surface of the reference.
+    Below the tool there is no tissue signal, only the noise floor, so the mean intensity
+    of an A-scan below the reference surface drops far under the reference's.
 
     Parameters
     ----------
-    reference_depth, deformed_depth : ndarray of shape (Y, X)
-        Depth maps in voxels.
-    threshold_vox : float
-        How much shallower (voxels) the deformed surface must be.
+    reference, deformed : ndarray of shape (Z, Y, X)
+        Log-compressed intensities.
+    signal_ratio : float
+        An A-scan is shadowed when its mean deformed intensity below the reference surface
+        (plus ``margin_vox``) is below ``signal_ratio`` times the reference's.
+    margin_vox : float
 
     Returns
     -------
     ndarray of bool, shape (Y, X)
     """
-    ref = _check_depth_map(reference_depth, "reference depth map")
-    dfm = _check_depth_map(deformed_depth, "deformed depth map")
+    ref = check_volume(reference, name="reference")
+    dfm = check_volume(deformed, name="deformed")
     if ref.shape != dfm.shape:
-        raise InputError(f"depth maps differ in shape: {ref.shape} and {dfm.shape}")
-    shift = float(np.median(dfm - ref))
-    return (ref - (dfm - shift)) > threshold_vox
+        raise InputError(f"reference and deformed volumes must have the same shape, got "
+                         f"{ref.shape} and {dfm.shape}")
+    surface = surface_depth_map(ref)
+    z = np.arange(ref.shape[0], dtype=np.float32)[:, None, None]
+    below = z > surface[None] + margin_vox
+    count = below.sum(axis=0)
+    has_tissue = count > 0
+    count = np.maximum(count, 1)
+    ref_level = (ref * below).sum(axis=0) / count
+    dfm_level = (dfm * below).sum(axis=0) / count
+    return has_tissue & (dfm_level < signal_ratio * ref_level)
 
 
 _KERNELS = ("tukey", "huber", "cauchy", "none")

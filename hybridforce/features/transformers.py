@@ -70,7 +70,7 @@ class _PairFeatures(TransformerMixin, BaseEstimator):
     # parameters a subclass may not declare fall back to these
     _param_defaults = {
         "flow_method": "hybridforce", "flow_params": None, "device": None, "kernel": "tukey",
-        "shadow_threshold_vox": 2.0, "exclusion_radius_mm": 1.5, "load": "point",
+        "moved_threshold_vox": 2.0, "exclusion_radius_mm": 1.5, "load": "point",
         "contact_radius_mm": 0.5, "modulus_pa": 1.0e5, "poisson": 0.45,
     }
 
@@ -151,7 +151,7 @@ class _PairFeatures(TransformerMixin, BaseEstimator):
         if "surface" in families or "inversion" in families:
             analysis = analyse_surfaces(
                 reference, deformed, spacing_mm, kernel=self._param("kernel"),
-                shadow_threshold_vox=self._param("shadow_threshold_vox"),
+                moved_threshold_vox=self._param("moved_threshold_vox"),
                 exclusion_radius_mm=self._param("exclusion_radius_mm"))
         if "surface" in families:
             parts["surface"] = surface_descriptors(analysis)
@@ -213,20 +213,21 @@ class SurfaceFeatures(_PairFeatures):
     spacing_mm : (dz, dy, dx), optional
     kernel : {"tukey", "huber", "cauchy", "none"}
         Robust loss of the point-to-plane ICP.
-    shadow_threshold_vox : float
-        How much shallower than the reference surface the tool must appear (voxels).
+    moved_threshold_vox : float
+        Surface pixels that move more than this (voxels, beyond the median motion) are left
+        out of the registration, with the tool's shadow ...
     exclusion_radius_mm : float
-        Margin around the tool and the indentation left out of the registration.
+        ... and a margin of this radius around both.
     cache_dir : str, optional
     """
 
     _families = ("surface",)
 
-    def __init__(self, *, spacing_mm=None, kernel="tukey", shadow_threshold_vox=2.0,
+    def __init__(self, *, spacing_mm=None, kernel="tukey", moved_threshold_vox=2.0,
                  exclusion_radius_mm=1.5, cache_dir=None):
         self.spacing_mm = spacing_mm
         self.kernel = kernel
-        self.shadow_threshold_vox = shadow_threshold_vox
+        self.moved_threshold_vox = moved_threshold_vox
         self.exclusion_radius_mm = exclusion_radius_mm
         self.cache_dir = cache_dir
 
@@ -278,7 +279,7 @@ class HybridFeatures(_PairFeatures):
 
     def __init__(self, *, families=("flow", "surface", "inversion"), spacing_mm=None,
                  flow_method="hybridforce", flow_params=None, kernel="tukey",
-                 shadow_threshold_vox=2.0, exclusion_radius_mm=1.5, load="point",
+                 moved_threshold_vox=2.0, exclusion_radius_mm=1.5, load="point",
                  contact_radius_mm=0.5, modulus_pa=1.0e5, poisson=0.45, device=None,
                  cache_dir=None):
         self.families = families
@@ -286,7 +287,7 @@ class HybridFeatures(_PairFeatures):
         self.flow_method = flow_method
         self.flow_params = flow_params
         self.kernel = kernel
-        self.shadow_threshold_vox = shadow_threshold_vox
+        self.moved_threshold_vox = moved_threshold_vox
         self.exclusion_radius_mm = exclusion_radius_mm
         self.load = load
         self.contact_radius_mm = contact_radius_mm
