@@ -139,7 +139,8 @@ def results_table(study: StudyResults) -> Table:
 
     The test MAE of a single run is printed as mean ± std of its per-sample MAE (the paper's
     convention); for a pipeline run several times, every column is mean ± std over repeats.
-    Failed pipelines follow with the error in place of the numbers.
+    ``Runs`` counts the finished runs. Pipelines with no finished run follow, marked
+    ``failed`` (their errors: :func:`failures`).
     """
     header = ["Pipeline", "Kind", "Runs"] + [column[0] for column in _RESULT_COLUMNS]
     table = Table(header=header, rows=[])
