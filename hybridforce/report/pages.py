@@ -107,7 +107,7 @@ def title_page(study: StudyResults) -> list[Figure]:
         ("train / val / test samples",
          f"{split.get('n_train', '–')} / {split.get('n_val', '–')} / {split.get('n_test', '–')}"),
     ]
-    if split.get("test_subjects"):
+    if split.get("kind") == "subject" and split.get("test_subjects"):
         split_items.append(("test subjects", ", ".join(map(str, split["test_subjects"]))))
     write_key_values(fig, 0.05, y_left, "Split", split_items)
 
