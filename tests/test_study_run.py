@@ -13,6 +13,7 @@ from hybridforce.study import cells, load_pipeline, run_study, runner
 from hybridforce.study.data import dataset_cache_path
 from hybridforce.study.metrics import force_metrics
 from hybridforce.study.schema import SimulateSpec
+from hybridforce.study.validation import load_study_config
 
 SIM = {"preset": "phantom", "n_pairs": 36, "shape": [16, 16, 16], "seed": 3}
 TINY_CNN = {"width": 4, "max_epochs": 2, "batch_size": 8, "learning_rate": 1e-3,
@@ -83,6 +84,9 @@ def test_results_list_every_pipeline_with_the_paper_metrics(finished):
         assert p["latency_ms_median"] > 0 and p["latency_ms_p95"] >= p["latency_ms_median"]
     for name in ("config.yaml", "environment.json", "study.log"):
         assert (out / name).is_file()
+    resolved = load_study_config(out / "config.yaml")
+    assert [p.name for p in resolved.pipelines] == [p["name"] for p in PIPELINES]
+    assert resolved.executor.kind == "local" and resolved.metrics.latency_pairs == 2
     assert "flow_ridge: test MAE" in (out / "study.log").read_text()
 
 
@@ -175,6 +179,20 @@ def test_resume_recomputes_nothing_that_finished(finished, monkeypatch):
     after = json.loads((out / "results.json").read_text())
     assert [p["metrics"] for p in after["pipelines"]] == [p["metrics"]
                                                           for p in before["pipelines"]]
+
+
+def test_repeats_fit_each_pipeline_once_per_seed(tmp_path, cache_dir):
+    path = _study(tmp_path, cache_dir, pipelines=[PIPELINES[3]], name="repeats")
+    doc = yaml.safe_load(path.read_text())
+    doc["seeds"] = [4, 7]
+    path.write_text(yaml.safe_dump(doc))
+    out = run_study(path, out=tmp_path / "out")
+    runs = json.loads((out / "results.json").read_text())["pipelines"]
+    assert [(p["name"], p["run"], p["repeat"], p["seed"]) for p in runs] == [
+        ("surface_gp", "surface_gp", 0, 4), ("surface_gp", "surface_gp.r1", 1, 7)]
+    for p in runs:
+        assert (out / p["predictions"]).is_file() and (out / p["model"]).is_dir()
+    assert load_pipeline(out, "surface_gp.r1").name == "surface_gp"
 
 
 def test_existing_output_needs_resume(finished):

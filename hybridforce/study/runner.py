@@ -186,12 +186,16 @@ def _write_results(out, cfg, file, started, finished, status, dataset, split_inf
     return path
 
 
-def _resolved_config(cfg: StudyConfig, ds_path: Path, executor) -> dict:
+def _resolved_config(cfg: StudyConfig, file: Path, ds_path: Path, executor) -> str:
+    """The configuration as run, every default filled in; a valid study file itself."""
     doc = cfg.model_dump(mode="json")
-    doc["dataset"]["resolved_path"] = str(ds_path)
-    doc["executor"].update({k: v for k, v in executor.describe().items()
-                            if k in ("kind", "scheduler")})
-    return doc
+    described = executor.describe()
+    doc["executor"]["kind"] = described["kind"]
+    if described.get("scheduler"):
+        doc["executor"]["scheduler"] = described["scheduler"]
+    header = (f"# Resolved configuration of {file} ({_now()})\n"
+              f"# data set file: {ds_path}\n")
+    return header + yaml.safe_dump(doc, sort_keys=False)
 
 
 def run_study(file: str | os.PathLike, out: str | os.PathLike | None = None, resume: bool = False,
@@ -242,9 +246,8 @@ def run_study(file: str | os.PathLike, out: str | os.PathLike | None = None, res
         atomic_write_json(out / "environment.json", env)
         with make_executor(cfg.executor, kind=executor, scheduler=scheduler) as pool:
             env["executor"] = pool.describe()
-            text = yaml.safe_dump(_resolved_config(cfg, ds_path, pool), sort_keys=False)
             tmp = out / ".config.yaml.tmp"
-            tmp.write_text(text)
+            tmp.write_text(_resolved_config(cfg, file, ds_path, pool))
             os.replace(tmp, out / "config.yaml")
 
             _, feature_jobs, files = _feature_jobs(cfg, ds, ds_path, out,
