@@ -124,3 +124,21 @@ def test_unknown_method_and_parameter_suggest_names():
         optical_flow_3d(ref, ref, method="skimage_ilkk")
     with pytest.raises(InputError, match="did you mean 'window_sigma'"):
         optical_flow_3d(ref, ref, window_sigm=2.0)
+
+
+def test_sign_convention_against_the_simulator_ground_truth():
+    from hybridforce.features.benchmark import endpoint_errors, evaluation_masks
+    from hybridforce.sim import simulate_pair
+
+    pair = simulate_pair("phantom", shape=(32, 32, 32), seed=3)
+    truth = pair.displacement
+    tissue, contact = evaluation_masks(pair.reference, pair.deformed, truth)
+    flow = optical_flow_3d(pair.reference, pair.deformed)
+    ours = endpoint_errors(flow, truth, tissue, contact)
+    zero = endpoint_errors(np.zeros_like(flow), truth, tissue, contact)
+    flipped = endpoint_errors(-flow, truth, tissue, contact)
+    assert ours[0] < 0.8 * zero[0] < 0.8 * flipped[0]
+    assert ours[1] < zero[1] < flipped[1]
+    cosine = (flow * truth)[:, contact].sum() / np.sqrt(
+        (flow ** 2)[:, contact].sum() * (truth ** 2)[:, contact].sum())
+    assert cosine > 0.5

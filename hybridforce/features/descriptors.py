@@ -181,7 +181,12 @@ def _depth_below_surface(shape, surface_depth) -> np.ndarray:
 def _strain_statistics(u, spacing, region) -> list[float]:
     if not region.any():
         return [0.0] * 7
-    grads = [np.gradient(u[c], *spacing) for c in range(3)]  # grads[c][a] = du_c / dx_a
+    # crop to the region's bounding box (plus one voxel) before differentiating
+    box = tuple(slice(max(int(i.min()) - 1, 0), int(i.max()) + 2) for i in np.nonzero(region))
+    u = u[(slice(None), *box)]
+    region = region[box]
+    grads = [np.gradient(u[c], *spacing) if min(u.shape[1:]) > 1 else
+             [np.zeros(u.shape[1:])] * 3 for c in range(3)]  # grads[c][a] = du_c / dx_a
     divergence = (grads[0][0] + grads[1][1] + grads[2][2])[region]
     e_zy = 0.5 * (grads[0][1] + grads[1][0])[region]
     e_zx = 0.5 * (grads[0][2] + grads[2][0])[region]

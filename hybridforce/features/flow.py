@@ -98,9 +98,10 @@ def optical_flow_3d(reference, deformed, *, method: str = "hybridforce",
         counts as half-confident), ``robust_scale`` (0.05; residual scale of the Lorentzian
         weight, 0 = least squares), ``max_step`` (2 voxels per update), ``pyramid_axes``
         (``"z"`` or ``"zyx"``), ``axial_levels`` (0; finest levels that solve for uz only),
-        ``fast_sums`` (True; bfloat16 window sums where faster), ``threads`` (1; torch
-        intra-op threads on a CPU during the call, None = torch's setting: one thread is
-        robust on a shared machine, where many small parallel regions stall).
+        ``fast_sums`` (True; bfloat16 window and regularisation sums where faster),
+        ``threads`` (1; torch intra-op threads on a CPU during the call, None = torch's
+        setting: one thread is robust on a shared machine, where many small parallel
+        regions stall).
         For the scikit-image backends: keyword arguments of
         :func:`skimage.registration.optical_flow_ilk` / ``optical_flow_tvl1``.
 
@@ -410,11 +411,15 @@ def _signal_weight(volume, options, mats):
 
 
 def _base_grid(shape, device):
-    """Voxel coordinates (Z, Y, X, 3) ordered (z, y, x)."""
+    """Normalised sampling grid of ``grid_sample`` (1, Z, Y, X, 3) ordered (x, y, z), and the
+    scale (z, y, x) from voxels to normalised units."""
     import torch
 
-    axes = [torch.arange(n, dtype=torch.float32, device=device) for n in shape]
-    return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1)
+    scale = [2.0 / max(n - 1, 1) for n in shape]
+    axes = [torch.arange(n, dtype=torch.float32, device=device) * s - 1.0
+            for n, s in zip(shape, scale)]
+    zz, yy, xx = torch.meshgrid(*axes, indexing="ij")
+    return torch.stack([xx, yy, zz], dim=-1)[None], scale
 
 
 def _warp(volume, flow, grid, scale):
@@ -422,9 +427,8 @@ def _warp(volume, flow, grid, scale):
     import torch
     import torch.nn.functional as F
 
-    coords = (grid + flow.permute(1, 2, 3, 0)) * scale - 1.0  # normalised, (z, y, x)
-    coords = torch.flip(coords, dims=(-1,))  # grid_sample wants (x, y, z)
-    return F.grid_sample(volume[None, None], coords[None], mode="bilinear",
+    offset = torch.stack([flow[2] * scale[2], flow[1] * scale[1], flow[0] * scale[0]], dim=-1)
+    return F.grid_sample(volume[None, None], grid + offset, mode="bilinear",
                          padding_mode="border", align_corners=True)[0, 0]
 
 
@@ -505,11 +509,10 @@ def _refine_level(r, d, flow, n_iter, options, axial=False):
 
     shape = tuple(r.shape)
     device = r.device
-    smooth_mats = _gaussian_matrices(shape, options["smoothing_sigma"], r)
+    smooth_mats = _window_mats(shape, options["smoothing_sigma"], r, options["fast_sums"])
     reference_weight = _signal_weight(r, options, smooth_mats)
     tensor = _LevelTensor(r, options, reference_weight, axial=axial)
-    grid = _base_grid(shape, device)
-    scale = torch.tensor([2.0 / max(n - 1, 1) for n in shape], device=device)
+    grid, scale = _base_grid(shape, device)
     upper = [float(n - 1) for n in shape]
     confidence = None
     for _ in range(n_iter):

@@ -112,7 +112,7 @@ def _hertz_quadrature(radius: float, n_rings: int):
 def boussinesq_inversion(flow, spacing_mm, *, center=None, surface_depth=None, weights=None,
                          modulus_pa: float = 1.0e5, poisson: float = 0.45,
                          contact_radius_mm: float = 0.0, min_distance_mm: float = 0.3,
-                         max_points: int = 6000, refine_center: bool = True,
+                         max_points: int = 4000, refine_center: bool = True,
                          seed: int = 0) -> LoadEstimate:
     """Least-squares point (or Hertz disk) load whose half-space field explains ``flow``.
 
