@@ -96,3 +96,14 @@ def test_stream_from_a_folder_with_bad_frames(study, tmp_path):
     lines = [json.loads(line) for line in open(tmp_path / "out.jsonl")]
     assert [e["valid"] for e in lines] == [True, True, False, True, False, True]
     assert result["invalid"] == 2 and result["references"] == 1
+
+
+def test_cli_user_errors_are_one_line(tmp_path, capsys):
+    assert main(["stream", "--model", str(tmp_path), "--source", "folder:."]) == 2
+    assert "no results.json" in capsys.readouterr().err
+
+
+def test_cli_bad_source_spec(study, capsys):
+    study_dir, _, _ = study
+    assert main(["stream", "--model", str(study_dir), "--source", "udp:1.2.3.4:5"]) == 2
+    assert "unknown source kind 'udp'" in capsys.readouterr().err

@@ -10,14 +10,17 @@ own cost, no queueing):
     → :class:`~hybridforce.estimators.GaussianProcessForceEstimator` → the live
     :class:`~hybridforce.estimators.KalmanForceSmoother`, tuned with
     :func:`~hybridforce.stream.calibration.calibrate_smoother` on two held-out sequences.
-    Records ``latency_ms_p50``, ``latency_ms_p95``, the breakdown ``flow_ms_p50``,
-    ``descriptors_ms_p50`` (the flow stage minus the flow alone, timed again on the same
-    frames), ``estimator_ms_p50``, ``filter_ms_p50``, and the accuracy on the replayed
+    Records ``latency_ms_p50``, ``latency_ms_p95``, the breakdown ``features_ms_p50`` (the
+    whole feature stage in the engine), ``flow_ms_p50`` and ``descriptors_ms_p50`` (the
+    flow alone and the rest of the stage, timed again back to back on the same frames),
+    ``estimator_ms_p50``, ``filter_ms_p50``, ``cpu_ms_p50`` (CPU time of all threads per
+    frame: a cost that load hardly changes, about the wall time with one idle thread),
+    and the accuracy on the replayed
     sequence: ``mae_raw_mN``, ``mae_smoothed_mN``, ``smoothing_ratio``, ``coverage_2sigma``.
 ``siamcnn``
     :class:`~hybridforce.estimators.nets.CNNForceEstimator` at the paper's layout, trained
     for one epoch only (its latency does not depend on its weights): ``latency_ms_p50``,
-    ``latency_ms_p95``, ``estimator_ms_p50``, ``filter_ms_p50``.
+    ``latency_ms_p95``, ``estimator_ms_p50``, ``filter_ms_p50``, ``cpu_ms_p50``.
 
 Every record carries ``load_avg`` (the machine's 1-minute load average at the end of the
 run): latencies measured on a shared machine are only comparable at similar load.
@@ -131,18 +134,29 @@ def _load_avg() -> float | None:
         return None
 
 
-def _flow_alone_ms(ds, sequence, flow_params, n: int = 20) -> float:
+def _flow_breakdown(ds, sequence, transformer, n: int = 20) -> tuple[float, float]:
+    """Median ms of the flow alone and of the rest of the flow stage, frame by frame.
+
+    The two are timed back to back on each frame, so that a change of machine load
+    affects both alike; descriptors = whole stage − flow.
+    """
     from hybridforce.features import optical_flow_3d
 
     idx = np.flatnonzero(ds.sequences == sequence)[:n]
-    ref = ds.reference(ds.reference_index[idx[0]])
-    times = []
+    pair = np.empty((2, *ds.shape), dtype=np.float32)
+    pair[0] = ds.reference(ds.reference_index[idx[0]])
+    params = transformer.flow_params or {}
+    flow_ms, rest_ms = [], []
     for i in idx:
-        deformed = ds.deformed(i)
+        pair[1] = ds.deformed(i)
         t0 = time.perf_counter()
-        optical_flow_3d(ref, deformed, return_confidence=True, **flow_params)
-        times.append((time.perf_counter() - t0) * 1e3)
-    return float(np.median(times))
+        optical_flow_3d(pair[0], pair[1], return_confidence=True, **params)
+        t1 = time.perf_counter()
+        transformer.pair_features(pair, ds.spacing_mm)
+        t2 = time.perf_counter()
+        flow_ms.append((t1 - t0) * 1e3)
+        rest_ms.append(max((t2 - t1) - (t1 - t0), 0.0) * 1e3)
+    return float(np.median(flow_ms)), float(np.median(rest_ms))
 
 
 def _latency_records(name, size, summary, **extra) -> list[dict]:
@@ -164,14 +178,14 @@ def _flow_gp_kalman(ds, size, repeats) -> list[dict]:
              "flow_params": {k: list(v) if isinstance(v, tuple) else v
                              for k, v in STREAM_FLOW_PARAMS.items()},
              "torch_threads": _torch_threads()}
+    stage = summary["timings_ms_p50"].pop("flow", None)
+    if stage is not None:
+        summary["timings_ms_p50"]["features"] = stage
     records = _latency_records("flow_gp_kalman", size, summary, **extra)
-    stage_ms = summary["timings_ms_p50"].pop("flow", None)
-    flow_ms = _flow_alone_ms(ds, sequence, STREAM_FLOW_PARAMS)
-    records = [r for r in records if r["metric"] != "flow_ms_p50"]
+    flow_ms, descriptors_ms = _flow_breakdown(ds, sequence, pipeline.features[0])
     records.append(record("flow_gp_kalman", size, "flow_ms_p50", flow_ms, "ms", **extra))
-    if stage_ms is not None:
-        records.append(record("flow_gp_kalman", size, "descriptors_ms_p50",
-                              max(stage_ms - flow_ms, 0.0), "ms", **extra))
+    records.append(record("flow_gp_kalman", size, "descriptors_ms_p50", descriptors_ms, "ms",
+                          **extra))
     for metric, unit in (("mae_raw_mN", "mN"), ("mae_smoothed_mN", "mN"),
                          ("smoothing_ratio", "1"), ("coverage_2sigma", "1")):
         if summary.get(metric) is not None:

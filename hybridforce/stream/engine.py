@@ -207,6 +207,7 @@ class StreamEngine:
     def process(self, frame: Frame) -> dict | None:
         """Handle one frame; returns its estimate, or None when it became the reference."""
         self._frames += 1
+        cpu0 = time.process_time()
         volume = np.asarray(frame.volume)
         if volume.dtype != np.float32:
             volume = volume.astype(np.float32)
@@ -261,8 +262,9 @@ class StreamEngine:
         }
         if frame.force_N is not None:
             estimate["true_force_N"] = _as_list(frame.force_N)
-        timings = getattr(self.model, "last_timings_ms", None)
-        self.summary.add(estimate, timings={**(timings or {}), "filter": filter_ms})
+        timings = {**(getattr(self.model, "last_timings_ms", None) or {}), "filter": filter_ms,
+                   "cpu": (time.process_time() - cpu0) * 1e3}
+        self.summary.add(estimate, timings=timings)
         if reason is not None:
             logger.info("frame %d invalid: %s", frame.index, reason)
         elif self.rebaseline_after is not None:

@@ -4,7 +4,8 @@
 turns them into one JSON-ready dict (:meth:`StreamSummary.as_dict`)::
 
     frames, estimates, valid, invalid, dropped, rejected, references, wall_s, rate_hz,
-    latency_ms_p50 / _p95 / _max, timings_ms_p50 {stage: ms},
+    latency_ms_p50 / _p95 / _max, timings_ms_p50 {stage: ms} (the model's stages,
+    ``filter``, and ``cpu``: the process's CPU time per frame, all its threads),
     mae_raw_mN, mae_smoothed_mN, smoothing_ratio, coverage_2sigma, coverage_2sigma_raw,
     n_truth
 
