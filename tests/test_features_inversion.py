@@ -82,3 +82,10 @@ def test_bad_flow_is_reported():
     bad[0, 1, 1, 1] = np.nan
     with pytest.raises(InputError, match="NaN"):
         boussinesq_inversion(bad, SPACING)
+
+
+def test_no_usable_voxel_gives_a_zero_load_not_an_error():
+    flow = half_space_flow(np.array([0.0, 0.0, 0.1]))
+    est = boussinesq_inversion(flow, SPACING, surface_depth=SURFACE_MAP, min_distance_mm=100.0)
+    assert est.n_points == 0 and est.r2 == 0.0
+    np.testing.assert_array_equal(est.force, np.zeros(3))

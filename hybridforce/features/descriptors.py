@@ -336,10 +336,10 @@ def inversion_descriptors(flow, spacing_mm, *, surface_depth=None, confidence=No
     if tool_center is not None:
         cy, cx = tool_center
         z0 = 0.0
-        if surface_depth is not None:
+        if surface_depth is not None:  # the surface around the tool, not under it
             iy = int(np.clip(round(cy), 0, surface_depth.shape[0] - 1))
             ix = int(np.clip(round(cx), 0, surface_depth.shape[1] - 1))
-            z0 = float(surface_depth[iy, ix])
+            z0 = float(np.median(surface_depth[max(iy - 8, 0):iy + 9, max(ix - 8, 0):ix + 9]))
         center = (z0, float(cy), float(cx))
     weights = None if confidence is None else np.clip(confidence, 0.0, 1.0)
     est = boussinesq_inversion(flow, spacing_mm, center=center, surface_depth=surface_depth,

@@ -144,6 +144,7 @@ def boussinesq_inversion(flow, spacing_mm, *, center=None, surface_depth=None, w
     Returns
     -------
     LoadEstimate
+        A zero load with ``n_points=0`` (and a logged warning) when no voxel qualifies.
     """
     flow = np.asarray(flow)
     if flow.ndim != 4 or flow.shape[0] != 3:
@@ -191,13 +192,15 @@ def boussinesq_inversion(flow, spacing_mm, *, center=None, surface_depth=None, w
         best = _fit_load(pos, measured, sample_w, best.center_mm / spacing, spacing,
                          modulus_pa, poisson, contact_radius_mm, min_distance_mm)
     if best is None:
-        raise InputError("no voxel lies far enough from the load point to fit a load "
-                         "(check min_distance_mm and the surface)")
+        logger.warning("no voxel lies below and at least %g mm from the load point %s; "
+                       "returning a zero load", min_distance_mm, center.tolist())
+        return LoadEstimate(force=np.zeros(3), translation_mm=np.zeros(3),
+                            center_mm=center * spacing, r2=0.0, n_points=0)
     return best
 
 
 def _default_center(flow, surface_depth):
-    from scipy.ndimage import uniform_filter
+    from scipy.ndimage import median_filter, uniform_filter
 
     uz = flow[0]
     nz = uz.shape[0]
@@ -209,8 +212,8 @@ def _default_center(flow, surface_depth):
         top = np.take_along_axis(uz, zi[None], axis=0)[0]
     top = uniform_filter(top, 3, mode="nearest")
     iy, ix = np.unravel_index(int(np.argmax(top)), top.shape)
-    if surface_depth is not None:
-        z0 = float(surface_depth[iy, ix])
+    if surface_depth is not None:  # robust to a stray bright voxel in that A-scan
+        z0 = float(median_filter(surface_depth, size=5, mode="nearest")[iy, ix])
     return (z0, float(iy), float(ix))
 
 
