@@ -125,6 +125,26 @@ def test_tcp_source_rejects_bad_clients_and_keeps_serving():
         source.close()
 
 
+def test_tcp_source_drops_a_sender_stalled_mid_frame_but_not_an_idle_one():
+    source = TcpSource("127.0.0.1", 0, connection_timeout_s=0.3).start()
+    try:
+        got, thread = _collect(source, 1)
+        idle = socket.create_connection(source.address)       # connected, sends nothing
+        stalled = socket.create_connection(source.address)
+        stalled.sendall(encode_frame(_volume(), 0.0)[:50])     # half a header, then silence
+        assert _wait_for(lambda: source.connections == 2)
+        time.sleep(0.6)
+        stalled.settimeout(2)
+        assert stalled.recv(100) == b""                         # closed by the server
+        idle.sendall(encode_frame(_volume(4), 1.0))             # the idle one still works
+        thread.join(10)
+        assert len(got) == 1 and got[0].t == 1.0
+        idle.close()
+        stalled.close()
+    finally:
+        source.close()
+
+
 def test_open_source_specs(tmp_path):
     with pytest.raises(InputError, match="did you mean 'folder'"):
         open_source("foldr:/tmp")

@@ -261,7 +261,8 @@ class TcpSource:
     idle_timeout_s : float, optional
         Stop when no frame arrived for this long (default: serve until closed).
     connection_timeout_s : float
-        A sender silent this long in the middle of a frame is disconnected.
+        A sender silent this long in the middle of a frame is disconnected (between
+        frames it may stay silent as long as it likes).
     """
 
     live = True
@@ -310,10 +311,22 @@ class TcpSource:
             threading.Thread(target=self._serve, args=(conn, peer), daemon=True,
                              name=f"hybridforce-tcp-{peer[1]}").start()
 
+    def _wait_for_data(self, conn: socket.socket) -> bool:
+        """Block until the sender starts a frame (True) or leaves / we close (False)."""
+        conn.settimeout(0.2)
+        while not self._closed.is_set():
+            try:
+                return bool(conn.recv(1, socket.MSG_PEEK))
+            except TimeoutError:
+                continue
+            except OSError:
+                return False
+        return False
+
     def _serve(self, conn: socket.socket, peer) -> None:
-        conn.settimeout(self.connection_timeout_s)
         with conn:
-            while not self._closed.is_set():
+            while self._wait_for_data(conn):
+                conn.settimeout(self.connection_timeout_s)
                 try:
                     got = read_frame(conn, max_frame_bytes=self.max_frame_bytes)
                 except FrameError as exc:
