@@ -78,6 +78,7 @@ def test_smoothing_beats_raw_and_two_sigma_band_is_honest():
     assert summary["mae_raw_mN"] == pytest.approx(1e3 * noise_std * np.sqrt(2 / np.pi),
                                                   rel=0.1)
     assert summary["coverage_2sigma_raw"] == pytest.approx(0.954, abs=0.03)
+    assert abs(summary["raw_error_lag1_autocorrelation"]) < 0.2   # white noise
 
 
 def test_bad_frames_are_flagged_and_the_run_goes_on():

@@ -187,7 +187,8 @@ def _flow_gp_kalman(ds, size, repeats) -> list[dict]:
     records.append(record("flow_gp_kalman", size, "descriptors_ms_p50", descriptors_ms, "ms",
                           **extra))
     for metric, unit in (("mae_raw_mN", "mN"), ("mae_smoothed_mN", "mN"),
-                         ("smoothing_ratio", "1"), ("coverage_2sigma", "1")):
+                         ("smoothing_ratio", "1"), ("coverage_2sigma", "1"),
+                         ("raw_error_lag1_autocorrelation", "1")):
         if summary.get(metric) is not None:
             records.append(record("flow_gp_kalman", size, metric, summary[metric], unit,
                                   **extra))

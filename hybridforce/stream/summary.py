@@ -7,11 +7,14 @@ turns them into one JSON-ready dict (:meth:`StreamSummary.as_dict`)::
     latency_ms_p50 / _p95 / _max, timings_ms_p50 {stage: ms} (the model's stages,
     ``filter``, and ``cpu``: the process's CPU time per frame, all its threads),
     mae_raw_mN, mae_smoothed_mN, smoothing_ratio, coverage_2sigma, coverage_2sigma_raw,
-    n_truth
+    raw_error_lag1_autocorrelation, n_truth
 
 The accuracy keys are present when the source carries ground truth; they use the valid
 frames that have it (MAE: mean over frames of the mean over Fx, Fy, Fz of |F − F̂|, mN;
-coverage: share of components whose true force lies within ±2σ of the estimate).
+coverage: share of components whose true force lies within ±2σ of the estimate). The
+lag-1 autocorrelation of the raw errors (mean over components, frames in arrival order)
+tells how much a causal smoother can gain: near 0 the errors are white and average out,
+near 1 they are a slowly varying bias that no filter removes.
 """
 
 from __future__ import annotations
@@ -87,6 +90,13 @@ class StreamSummary:
         }
         if np.isfinite(raw_std).all():
             out["coverage_2sigma_raw"] = float((np.abs(raw - truth) <= 2 * raw_std).mean())
+        err = raw - truth
+        if len(err) > 3:
+            e = err - err.mean(axis=0)
+            denom = (e * e).sum(axis=0)
+            r1 = (e[1:] * e[:-1]).sum(axis=0) / np.where(denom > 0, denom, np.nan)
+            if np.isfinite(r1).any():
+                out["raw_error_lag1_autocorrelation"] = float(np.nanmean(r1))
         return out
 
     def as_dict(self) -> dict:
