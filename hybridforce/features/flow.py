@@ -68,6 +68,7 @@ _DEFAULTS = {
 }
 _MIN_COARSE = 4
 _MAX_AUTO_LEVELS = 4
+_MIN_AUTO_COARSE = 8
 
 
 def optical_flow_3d(reference, deformed, *, method: str = "hybridforce",
@@ -192,11 +193,15 @@ def _torch_threads(threads, device):
 
 # --- parameters -------------------------------------------------------------------------------
 def _auto_levels(shape, pyramid_axes: str) -> int:
-    """Levels that keep the coarsest grid at ≥ 8 voxels along the halved axes (at most 4)."""
+    """Levels that keep the coarsest grid at ≥ 8 voxels along the halved axes (at most 4).
+
+    Coarser grids hold the surface and the tissue below it in a voxel or two, where the
+    flow becomes unstable near the borders.
+    """
     if shape is None:
         return _MAX_AUTO_LEVELS
     halved = shape[:1] if pyramid_axes == "z" else shape
-    levels = int(np.floor(np.log2(max(min(halved), 1) / 8.0))) + 1
+    levels = int(np.floor(np.log2(max(min(halved), 1) / _MIN_AUTO_COARSE))) + 1
     return int(np.clip(levels, 1, _MAX_AUTO_LEVELS))
 
 
