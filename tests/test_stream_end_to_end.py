@@ -21,15 +21,15 @@ def study(tmp_path_factory):
     torch.set_num_threads(1)  # tiny volumes: one thread is faster and kinder to a busy CI
     root = tmp_path_factory.mktemp("stream_study")
     ds = simulate_sequences(root / "sequence.h5", 16, n_pairs=120, seed=1)
-    train, calib, sequence = split_sequences(ds)
-    pipeline, _ = fit_flow_gp_kalman(ds, train, calib,
-                                     flow_params={"levels": 2, "iterations": 2})
+    fit, sequence = split_sequences(ds)
+    pipeline, _, (mean, std) = fit_flow_gp_kalman(ds, fit,
+                                                  flow_params={"levels": 2, "iterations": 2})
     pipeline.save(root / "study" / "models" / "flow_gp_kalman")
-    mean, std = pipeline.predict(ds.pairs(calib), return_std=True)
     (root / "study" / "predictions").mkdir()
-    np.savez(root / "study" / "predictions" / "flow_gp_kalman.npz", index=calib,
-             split=np.ones(len(calib), int), y_true=ds.forces[calib], y_pred=mean, y_std=std,
-             time_s=ds.times_s[calib], sequence=ds.sequences[calib])
+    # out-of-fold estimates stand for the study's validation split
+    np.savez(root / "study" / "predictions" / "flow_gp_kalman.npz", index=fit,
+             split=np.ones(len(fit), int), y_true=ds.forces[fit], y_pred=mean, y_std=std,
+             time_s=ds.times_s[fit], sequence=ds.sequences[fit])
     results = {
         "schema": "hybridforce.results", "schema_version": 1,
         "dataset": {"shape": list(ds.shape), "spacing_mm": list(ds.spacing_mm)},

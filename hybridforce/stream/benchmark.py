@@ -66,52 +66,65 @@ def simulate_sequences(path, size: int, n_pairs: int | None = None, seed: int = 
     return load_dataset(path)
 
 
-def split_sequences(ds, n_calibration: int = 2):
-    """Train / calibration sample indices and the sequence to stream.
+def split_sequences(ds):
+    """Sample indices to fit on and the sequence to stream.
 
-    The last ``n_calibration + 1`` sequences are held out: the longest of them is streamed,
-    the others tune the smoother; all earlier sequences train the estimator.
+    The longest of the last three sequences is streamed; every other sequence fits the
+    pipeline (estimator and smoother).
     """
     ids = sorted(int(s) for s in np.unique(ds.sequences[ds.sequences >= 0]))
-    if len(ids) < n_calibration + 2:
+    if len(ids) < 3:
         from hybridforce.errors import InputError
 
-        raise InputError(f"{ds.path}: {len(ids)} sequences; streaming needs at least "
-                         f"{n_calibration + 2} (train, calibrate, stream)")
-    held = ids[-(n_calibration + 1):]
-    lengths = {s: int((ds.sequences == s).sum()) for s in held}
-    stream = max(held, key=lambda s: (lengths[s], -s))
-    calibration = [s for s in held if s != stream]
-    train = np.flatnonzero(np.isin(ds.sequences, ids[:-(n_calibration + 1)]))
-    calib = np.flatnonzero(np.isin(ds.sequences, calibration))
-    return train, calib, stream
+        raise InputError(f"{ds.path}: {len(ids)} sequences; streaming needs at least 3 "
+                         "(two to fit on, one to stream)")
+    lengths = {s: int((ds.sequences == s).sum()) for s in ids[-3:]}
+    stream = max(lengths, key=lambda s: (lengths[s], -s))
+    fit = np.flatnonzero((ds.sequences >= 0) & (ds.sequences != stream))
+    return fit, stream
 
 
-def fit_flow_gp_kalman(ds, train, calib, *, flow_params=None, random_state: int = 0):
-    """Fit flow features + GP on ``train`` samples and calibrate the smoother on ``calib``.
+def fit_flow_gp_kalman(ds, fit, *, flow_params=None, random_state: int = 0):
+    """Fit flow features + GP on samples ``fit`` and calibrate the smoother on them.
+
+    The smoother is calibrated (:func:`~hybridforce.stream.calibration.calibrate_smoother`)
+    on out-of-fold estimates: each sequence is predicted by a GP fitted on the others (the
+    features are computed once), so the calibration sees the errors of unseen sequences.
 
     Returns
     -------
     pipeline : ForcePipeline
-        With ``smoother`` the tuned :class:`KalmanForceSmoother`.
+        Fitted on all of ``fit``; ``smoother`` is the tuned :class:`KalmanForceSmoother`.
     calibration : SmootherCalibration
+    out_of_fold : (mean, std) ndarrays of shape (len(fit), 3)
+        The out-of-fold estimates (N) the calibration used.
     """
+    from sklearn.base import clone
+
     from hybridforce.estimators import GaussianProcessForceEstimator
     from hybridforce.features import FEATURES
     from hybridforce.stream.calibration import calibrate_smoother
     from hybridforce.study import ForcePipeline
 
+    fit = np.asarray(fit)
     flow = FEATURES["flow"](spacing_mm=ds.spacing_mm,
                             flow_params=dict(STREAM_FLOW_PARAMS if flow_params is None
                                              else flow_params))
-    pipeline = ForcePipeline([flow], GaussianProcessForceEstimator(random_state=random_state),
-                             name="flow_gp_kalman")
-    pipeline.fit(ds.pairs(train), ds.forces[train])
-    mean, std = pipeline.predict(ds.pairs(calib), return_std=True)
-    calibration = calibrate_smoother(mean, std, ds.forces[calib], ds.times_s[calib],
-                                     ds.sequences[calib])
+    gp = GaussianProcessForceEstimator(random_state=random_state)
+    pipeline = ForcePipeline([flow], gp, name="flow_gp_kalman")
+    X = ds.pairs(fit)
+    flow.fit(X)
+    F = pipeline.transform(X)
+    y, groups = ds.forces[fit], ds.sequences[fit]
+    mean, std = np.empty_like(y), np.empty_like(y)
+    for g in np.unique(groups):
+        held = groups == g
+        fold = clone(gp).fit(F[~held], y[~held])
+        mean[held], std[held] = fold.predict(F[held], return_std=True)
+    calibration = calibrate_smoother(mean, std, y, ds.times_s[fit], groups)
+    pipeline.fit_features(F, y, widths=[F.shape[1]])
     pipeline.smoother = calibration.smoother
-    return pipeline, calibration
+    return pipeline, calibration, (mean, std)
 
 
 def _stream(engine: StreamEngine, ds, sequence: int, repeats: int) -> dict:
@@ -169,12 +182,12 @@ def _latency_records(name, size, summary, **extra) -> list[dict]:
 
 
 def _flow_gp_kalman(ds, size, repeats) -> list[dict]:
-    train, calib, sequence = split_sequences(ds)
-    pipeline, calibration = fit_flow_gp_kalman(ds, train, calib)
+    fit, sequence = split_sequences(ds)
+    pipeline, calibration, _ = fit_flow_gp_kalman(ds, fit)
     engine = StreamEngine(PipelineModel(pipeline, shape=ds.shape), pipeline.smoother,
                           model_error_std_N=calibration.model_error_std_N)
     summary = _stream(engine, ds, sequence, repeats)
-    extra = {"frames": summary["estimates"], "n_train": int(len(train)),
+    extra = {"frames": summary["estimates"], "n_train": int(len(fit)),
              "flow_params": {k: list(v) if isinstance(v, tuple) else v
                              for k, v in STREAM_FLOW_PARAMS.items()},
              "torch_threads": _torch_threads()}
@@ -199,7 +212,7 @@ def _siamcnn(ds, size, repeats, device) -> list[dict]:
     from hybridforce.estimators.nets import CNNForceEstimator
     from hybridforce.study import ForcePipeline
 
-    train, _, sequence = split_sequences(ds)
+    train, sequence = split_sequences(ds)
     cnn = CNNForceEstimator("siamcnn", max_epochs=1, batch_size=2,
                             device=device or "cpu", random_state=0)
     cnn.fit(ds.pairs(train[:4]), ds.forces[train[:4]])
