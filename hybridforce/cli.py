@@ -199,7 +199,7 @@ def _add_stream(sub):
                    help="dataset:PATH[:SEQUENCE], folder:DIR or tcp:HOST:PORT")
     p.add_argument("--realtime", action="store_true",
                    help="replay a dataset at its recorded rate")
-    p.add_argument("--out", default=None, help="sink: FILE.csv or tcp:HOST:PORT "
+    p.add_argument("--out", default=None, help="sink: FILE.csv, FILE.jsonl or tcp:HOST:PORT "
                    "(default: JSON lines on stdout)")
     p.add_argument("--max-frames", type=_positive_int, default=None,
                    help="stop after this many frames")
