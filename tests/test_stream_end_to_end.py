@@ -8,6 +8,7 @@ import pytest
 
 from hybridforce.cli import main
 from hybridforce.data import load_dataset
+from hybridforce.errors import InputError
 from hybridforce.stream import run_stream
 from hybridforce.stream.benchmark import fit_flow_gp_kalman, simulate_sequences, split_sequences
 
@@ -107,3 +108,23 @@ def test_cli_bad_source_spec(study, capsys):
     study_dir, _, _ = study
     assert main(["stream", "--model", str(study_dir), "--source", "udp:1.2.3.4:5"]) == 2
     assert "unknown source kind 'udp'" in capsys.readouterr().err
+
+
+def test_dataset_source_replays_at_the_recorded_rate(study):
+    import time
+
+    from hybridforce.stream import DatasetSource
+
+    _, data, sequence = study
+    speed = 20.0
+    source = DatasetSource(data, sequence, realtime=True, speed=speed)
+    assert source.live
+    t0 = time.perf_counter()
+    frames = list(source)
+    elapsed = time.perf_counter() - t0
+    times = [f.t for f in frames if not f.reference]
+    assert frames[0].reference and len(times) == len(source)
+    assert elapsed >= (times[-1] - times[0]) / speed
+    assert all(f.force_N is not None for f in frames if not f.reference)
+    with pytest.raises(InputError, match="no sequence 999"):
+        DatasetSource(data, 999)
