@@ -4,10 +4,11 @@ The default method is a coarse-to-fine, iterative Lucas–Kanade flow with warpi
 torch so that the same code runs on a CPU or a GPU:
 
 1. both volumes are pre-smoothed (Gaussian, ``presmooth_sigma``) and reduced to a pyramid by
-   averaging pairs of voxels **along Z only** (``pyramid_axes="z"``): an indenting tool moves
-   tissue by up to 10–25 axial voxels (41.6 µm each at 64³) but rarely by more than one or
-   two lateral ones (156 µm), and the steep lateral fall-off of the axial displacement next
-   to the tool is lost by lateral averaging;
+   averaging pairs of voxels along Z at every step and along Y, X only from step
+   ``lateral_from`` (2) on: an indenting tool moves tissue by up to 10–25 axial voxels
+   (41.6 µm each at 64³) but rarely by more than one or two lateral ones (156 µm), and the
+   steep lateral fall-off of the axial displacement next to the tool is lost by lateral
+   averaging on the fine levels;
 2. on each level, from coarse to fine, the deformed volume is warped by the current field
    (trilinear ``grid_sample``) and the Gauss–Newton update ``T du = G * (w ∇R (R − D∘(p+u)))``
    is solved voxel-wise, where ``T = G * (w ∇R ∇Rᵀ) + λI`` is the windowed structure tensor
@@ -16,7 +17,10 @@ torch so that the same code runs on a CPU or a GPU:
 3. after each update the field is regularised by normalised convolution with a confidence
    map: a texture term (smallest eigenvalue of the structure tensor, relative to its mean)
    times the signal level of both volumes (air and the tool's shadow carry none). At the end
-   of a level, voxels without confidence take the field of their confident neighbours.
+   of a level, voxels without confidence take the field of their confident neighbours;
+4. the finest ``axial_levels`` (1) levels only refine uz (a 1D Lucas–Kanade along Z, the
+   direction of the finest sampling), weighted by the confidence, which keeps sub-voxel
+   axial precision at a fraction of the cost of a full 3D level.
 
 Separable Gaussian filters are applied as three small matrix products (one per axis), which
 is several times faster than ``conv3d`` on a CPU; the window sums run in bfloat16 where that
@@ -62,7 +66,8 @@ _DEFAULTS = {
     "max_step": 2.0,
     "robust_scale": 0.05,
     "pyramid_axes": "z",
-    "axial_levels": 0,
+    "lateral_from": 2,
+    "axial_levels": 1,
     "fast_sums": True,
     "threads": 1,
 }
@@ -98,7 +103,10 @@ def optical_flow_3d(reference, deformed, *, method: str = "hybridforce",
         ``texture_floor`` (0.1; tensor eigenvalue, relative to its mean, at which texture
         counts as half-confident), ``robust_scale`` (0.05; residual scale of the Lorentzian
         weight, 0 = least squares), ``max_step`` (2 voxels per update), ``pyramid_axes``
-        (``"z"`` or ``"zyx"``), ``axial_levels`` (0; finest levels that solve for uz only),
+        (``"z"`` or ``"zyx"``), ``lateral_from`` (2; the pyramid step, counted from the
+        finest grid, from which Y and X are halved too; None = never), ``axial_levels`` (1;
+        finest levels that only refine uz, by confidence-weighted steps on the field of the
+        coarser levels),
         ``fast_sums`` (True; bfloat16 window and regularisation sums where faster),
         ``threads`` (1; torch intra-op threads on a CPU during the call, None = torch's
         setting: one thread is robust on a shared machine, where many small parallel
@@ -123,9 +131,9 @@ def optical_flow_3d(reference, deformed, *, method: str = "hybridforce",
     if method == "hybridforce":
         ref, dfm = check_pair(reference, deformed)
         options = _resolve_params(params, ref.shape)
-        need = _MIN_COARSE * 2 ** (options["levels"] - 1)
-        min_shape = (need, need, need) if options["pyramid_axes"] == "zyx" else (
-            need, _MIN_COARSE, _MIN_COARSE)
+        factors = np.prod(_pyramid_kernels(options), axis=0) if options["levels"] > 1 \
+            else np.ones(3, int)
+        min_shape = tuple(int(_MIN_COARSE * f) for f in factors)
         if any(n < m for n, m in zip(ref.shape, min_shape)):
             raise InputError(
                 f"volume shape {ref.shape} is too small for a {options['levels']}-level "
@@ -192,17 +200,21 @@ def _torch_threads(threads, device):
 
 
 # --- parameters -------------------------------------------------------------------------------
-def _auto_levels(shape, pyramid_axes: str) -> int:
-    """Levels that keep the coarsest grid at ≥ 8 voxels along the halved axes (at most 4).
+def _auto_levels(shape, options) -> int:
+    """Most levels (at most 4) whose coarsest grid keeps ≥ 8 voxels along every halved axis.
 
     Coarser grids hold the surface and the tissue below it in a voxel or two, where the
     flow becomes unstable near the borders.
     """
     if shape is None:
         return _MAX_AUTO_LEVELS
-    halved = shape[:1] if pyramid_axes == "z" else shape
-    levels = int(np.floor(np.log2(max(min(halved), 1) / _MIN_AUTO_COARSE))) + 1
-    return int(np.clip(levels, 1, _MAX_AUTO_LEVELS))
+    for levels in range(_MAX_AUTO_LEVELS, 1, -1):
+        kernels = _pyramid_kernels({**options, "levels": levels})
+        factors = np.prod(kernels, axis=0)
+        coarse = [n / f for n, f in zip(shape, factors)]
+        if all(c >= _MIN_AUTO_COARSE for c, f in zip(coarse, factors) if f > 1):
+            return levels
+    return 1
 
 
 def _resolve_params(params: dict, shape=None) -> dict:
@@ -210,8 +222,17 @@ def _resolve_params(params: dict, shape=None) -> dict:
     for key, value in params.items():
         look_up_option(key, _DEFAULTS, what="optical_flow_3d parameter")
         options[key] = value
+    lateral_from = options["lateral_from"]
+    if lateral_from is not None and (not isinstance(lateral_from, (int, np.integer))
+                                     or lateral_from < 1):
+        raise InputError(f"lateral_from must be a positive pyramid step or None, got "
+                         f"{lateral_from!r}")
+    axes = str(options["pyramid_axes"])
+    if axes not in ("zyx", "z"):
+        raise InputError(f"pyramid_axes must be 'zyx' (halve every axis per level) or 'z' "
+                         f"(only the axial one), got {axes!r}")
     if options["levels"] is None:
-        options["levels"] = _auto_levels(shape, str(options["pyramid_axes"]))
+        options["levels"] = _auto_levels(shape, options)
     levels = options["levels"]
     if not isinstance(levels, (int, np.integer)) or levels < 1:
         raise InputError(f"levels must be a positive integer, got {levels!r}")
@@ -242,10 +263,6 @@ def _resolve_params(params: dict, shape=None) -> dict:
     if not 0 <= options["axial_levels"] <= levels:
         raise InputError(f"axial_levels must lie in [0, levels={levels}], got "
                          f"{options['axial_levels']!r}")
-    axes = str(options["pyramid_axes"])
-    if axes not in ("zyx", "z"):
-        raise InputError(f"pyramid_axes must be 'zyx' (halve every axis per level) or 'z' "
-                         f"(only the axial one), got {axes!r}")
     for key in ("presmooth_sigma", "regularization", "signal_floor", "texture_floor",
                 "max_step", "robust_scale"):
         value = float(options[key])
@@ -468,8 +485,7 @@ def _lucas_kanade_pyramid(reference: np.ndarray, deformed: np.ndarray, options, 
         r = _presmooth(torch.from_numpy(reference).to(device), options["presmooth_sigma"])
         d = _presmooth(torch.from_numpy(deformed).to(device), options["presmooth_sigma"])
         pyramid = [(r, d)]
-        for _ in range(options["levels"] - 1):
-            kernel = 2 if options["pyramid_axes"] == "zyx" else (2, 1, 1)
+        for kernel in _pyramid_kernels(options):
             r, d = (F.avg_pool3d(v[None, None], kernel)[0, 0] for v in pyramid[-1])
             pyramid.append((r, d))
         pyramid.reverse()  # coarse to fine
@@ -493,6 +509,16 @@ def _lucas_kanade_pyramid(reference: np.ndarray, deformed: np.ndarray, options, 
                 confidence.cpu().numpy().astype(np.float32, copy=False))
 
 
+def _pyramid_kernels(options) -> list[tuple[int, int, int]]:
+    """Averaging factors (z, y, x) of each pyramid step, from the finest grid down."""
+    kernels = []
+    for step in range(1, options["levels"]):
+        lateral = options["pyramid_axes"] == "zyx" or (
+            options["lateral_from"] is not None and step >= options["lateral_from"])
+        kernels.append((2, 2, 2) if lateral else (2, 1, 1))
+    return kernels
+
+
 def _upsample(flow, confidence, shape):
     """Flow (scaled to the new voxel size) and confidence on the next finer grid."""
     import torch
@@ -509,13 +535,17 @@ def _upsample(flow, confidence, shape):
 
 
 def _refine_level(r, d, flow, n_iter, options, axial=False):
-    """Gauss–Newton iterations of one pyramid level, then the fill of unconfident voxels."""
+    """Gauss–Newton iterations of one pyramid level, then the fill of unconfident voxels.
+
+    An ``axial`` level only refines uz, by confidence-weighted steps on the field that the
+    coarser levels already regularised and filled (no smoothing, no fill of its own).
+    """
     import torch
 
     shape = tuple(r.shape)
     device = r.device
     smooth_mats = _window_mats(shape, options["smoothing_sigma"], r, options["fast_sums"])
-    reference_weight = _signal_weight(r, options, smooth_mats)
+    reference_weight = _signal_weight(r, options, None if axial else smooth_mats)
     tensor = _LevelTensor(r, options, reference_weight, axial=axial)
     grid, scale = _base_grid(shape, device)
     upper = [float(n - 1) for n in shape]
@@ -529,6 +559,13 @@ def _refine_level(r, d, flow, n_iter, options, axial=False):
         if options["robust_scale"] > 0:
             weight = weight / (1.0 + (residual / options["robust_scale"]) ** 2)
         rhs = _smooth(tensor.gradient * (weight * residual), tensor.window)
+        if axial:
+            step = tensor.inverse * rhs[0]
+            if options["max_step"] > 0:
+                step = step.clamp(-options["max_step"], options["max_step"])
+            flow = flow.clone()
+            flow[0] += confidence * step
+            continue
         update = tensor.solve(rhs)
         if options["max_step"] > 0:
             update = update.clamp(-options["max_step"], options["max_step"])
@@ -537,6 +574,8 @@ def _refine_level(r, d, flow, n_iter, options, axial=False):
         warped = _warp(d, flow, grid, scale)
         confidence = tensor.texture_confidence * torch.minimum(
             reference_weight, _signal_weight(warped, options, None))
+    if axial:
+        return flow, confidence
     # the fill only matters where confidence is low, so its sums may be bfloat16
     fill_mats = _window_mats(shape, options["fill_sigma"], r, options["fast_sums"])
     return _fill(flow, confidence, fill_mats), confidence
