@@ -5,10 +5,10 @@ torch so that the same code runs on a CPU or a GPU:
 
 1. both volumes are pre-smoothed (Gaussian, ``presmooth_sigma``) and reduced to a pyramid by
    averaging pairs of voxels along Z at every step and along Y, X only from step
-   ``lateral_from`` (2) on: an indenting tool moves tissue by up to 10–25 axial voxels
-   (41.6 µm each at 64³) but rarely by more than one or two lateral ones (156 µm), and the
-   steep lateral fall-off of the axial displacement next to the tool is lost by lateral
-   averaging on the fine levels;
+   ``lateral_from`` on (2 on a 64² or finer lateral grid, else never): an indenting tool
+   moves tissue by up to 10–25 axial voxels (41.6 µm each at 64³) but rarely by more than
+   one or two lateral ones (156 µm), and the steep lateral fall-off of the axial
+   displacement next to the tool is lost by lateral averaging on the fine levels;
 2. on each level, from coarse to fine, the deformed volume is warped by the current field
    (trilinear ``grid_sample``) and the Gauss–Newton update ``T du = G * (w ∇R (R − D∘(p+u)))``
    is solved voxel-wise, where ``T = G * (w ∇R ∇Rᵀ) + λI`` is the windowed structure tensor
@@ -66,7 +66,7 @@ _DEFAULTS = {
     "max_step": 2.0,
     "robust_scale": 0.05,
     "pyramid_axes": "z",
-    "lateral_from": 2,
+    "lateral_from": "auto",
     "axial_levels": 1,
     "fast_sums": True,
     "threads": 1,
@@ -74,6 +74,7 @@ _DEFAULTS = {
 _MIN_COARSE = 4
 _MAX_AUTO_LEVELS = 4
 _MIN_AUTO_COARSE = 8
+_MIN_LATERAL_HALVING = 64
 
 
 def optical_flow_3d(reference, deformed, *, method: str = "hybridforce",
@@ -103,8 +104,9 @@ def optical_flow_3d(reference, deformed, *, method: str = "hybridforce",
         ``texture_floor`` (0.1; tensor eigenvalue, relative to its mean, at which texture
         counts as half-confident), ``robust_scale`` (0.05; residual scale of the Lorentzian
         weight, 0 = least squares), ``max_step`` (2 voxels per update), ``pyramid_axes``
-        (``"z"`` or ``"zyx"``), ``lateral_from`` (2; the pyramid step, counted from the
-        finest grid, from which Y and X are halved too; None = never), ``axial_levels`` (1;
+        (``"z"`` or ``"zyx"``), ``lateral_from`` (the pyramid step, counted from the
+        finest grid, from which Y and X are halved too; None = never; default ``"auto"``: 2
+        when Y and X have at least 64 voxels, else None), ``axial_levels`` (1;
         finest levels that only refine uz, by confidence-weighted steps on the field of the
         coarser levels),
         ``fast_sums`` (True; bfloat16 window and regularisation sums where faster),
@@ -223,6 +225,12 @@ def _resolve_params(params: dict, shape=None) -> dict:
         look_up_option(key, _DEFAULTS, what="optical_flow_3d parameter")
         options[key] = value
     lateral_from = options["lateral_from"]
+    if isinstance(lateral_from, str) and lateral_from == "auto":
+        # lateral halving pays on fine lateral grids only: at 32² the fall-off of the axial
+        # displacement beside the tool spans too few columns
+        lateral_from = 2 if shape is not None and min(shape[1:]) >= _MIN_LATERAL_HALVING \
+            else None
+        options["lateral_from"] = lateral_from
     if lateral_from is not None and (not isinstance(lateral_from, (int, np.integer))
                                      or lateral_from < 1):
         raise InputError(f"lateral_from must be a positive pyramid step or None, got "
