@@ -1,7 +1,13 @@
-"""Tissue surfaces from OCT volumes: argmax-depth maps and maximum-intensity projections.
+"""Tissue surfaces from OCT volumes: depth maps, projections, point clouds, registration.
 
-These are the 2D inputs of the paper's SURFCNN variants and the basis of the surface
-descriptors and the open3d surface registration.
+- :func:`surface_depth_map` and :func:`max_intensity_projection` — the 2D inputs of the
+  paper's SURFCNN variants;
+- :func:`surface_points` / :func:`surface_point_cloud` — the surface in millimetres
+  (columns x, y, z; z the depth) with normals, as an open3d point cloud;
+- :func:`tool_shadow_mask` — the A-scans the opaque tool hides;
+- :func:`register_surfaces` — point-to-plane ICP (open3d, robust Tukey / Huber kernel) of
+  the deformed surface onto the reference away from the tool, removing global rigid motion;
+- :func:`indentation_map` — the residual depth difference after that registration.
 """
 
 from __future__ import annotations
