@@ -232,24 +232,26 @@ def test_interrupted_study_resumes_where_it_stopped(tmp_path, cache_dir, monkeyp
     assert [p["status"] for p in doc["pipelines"]] == ["done"] * 3
 
 
-def test_dask_cluster_gives_the_same_metrics_as_local(tmp_path, cache_dir):
+def test_dask_cluster_gives_the_same_metrics_as_a_local_pool(tmp_path, cache_dir):
     pipelines = [PIPELINES[1], PIPELINES[3], PIPELINES[4]]
-    local = run_study(_study(tmp_path, cache_dir, pipelines=pipelines, name="local"),
+    local = run_study(_study(tmp_path, cache_dir, pipelines=pipelines, name="local",
+                             executor={"kind": "local", "workers": 2, "feature_chunk": 12}),
                       out=tmp_path / "local")
     dask = run_study(_study(tmp_path, cache_dir, pipelines=pipelines, name="dask",
                             executor={"kind": "dask", "workers": 2, "feature_chunk": 12}),
                      out=tmp_path / "dask")
     a = json.loads((local / "results.json").read_text())
     b = json.loads((dask / "results.json").read_text())
-    # cells are seeded and single-threaded; open3d's ICP can still differ in the last bit
-    # between processes (1e-16 in a feature), which a GP carries into the 6th digit
+    assert a["environment"]["executor"] == {"kind": "local", "workers": 2,
+                                            "threads_per_worker": 1}
     assert b["environment"]["executor"]["kind"] == "dask"
+    assert b["environment"]["executor"]["workers"] == 2
     for pa, pb in zip(a["pipelines"], b["pipelines"]):
         assert pa["name"] == pb["name"] and pb["status"] == "done"
-        for part in ("train", "val", "test"):
-            for key in ("mae_mN", "acc", "r2"):
-                assert pb["metrics"][part][key] == pytest.approx(pa["metrics"][part][key],
-                                                                 rel=1e-5, abs=1e-9)
+        # cells are seeded and run with one thread everywhere: the same numbers, bit for bit
+        assert pb["metrics"] == pa["metrics"]
+        with np.load(local / pa["predictions"]) as za, np.load(dask / pb["predictions"]) as zb:
+            np.testing.assert_array_equal(za["y_pred"], zb["y_pred"])
 
 
 def test_streaming_study_smooths_each_sequence(tmp_path, cache_dir):

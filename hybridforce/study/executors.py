@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -32,22 +33,30 @@ logger = logging.getLogger(__name__)
 
 @contextmanager
 def limit_threads(threads: int):
-    """Run a block with ``threads`` torch and BLAS/OpenMP threads, then restore them."""
+    """Run a block with ``threads`` torch, open3d and BLAS/OpenMP threads, then restore them."""
     from threadpoolctl import threadpool_limits
 
     try:
         import torch
     except ImportError:  # pragma: no cover - torch is a dependency
         torch = None
+    try:  # open3d parallelises with TBB, which no environment variable limits
+        import open3d
+    except ImportError:  # pragma: no cover - open3d is a dependency
+        open3d = None
     before = torch.get_num_threads() if torch is not None else None
     if torch is not None:
         torch.set_num_threads(int(threads))
+    if open3d is not None:
+        open3d.utility.set_max_threads(int(threads))
     try:
         with threadpool_limits(limits=int(threads)):
             yield
     finally:
         if torch is not None:
             torch.set_num_threads(before)
+        if open3d is not None:
+            open3d.utility.set_max_threads(0)
 
 
 class _Collector(logging.Handler):
@@ -62,12 +71,34 @@ class _Collector(logging.Handler):
         self.lines.append((record.levelno, self.format(record)))
 
 
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+@contextmanager
+def _environment(values: dict[str, str]):
+    """Set environment variables for the duration of a block."""
+    saved = {key: os.environ.get(key) for key in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
 def _run_cell(fn: Callable[[dict], dict], spec: dict, threads: int,
               capture: bool = False) -> dict:
     """Run one cell with limited threads; in a worker, return its log lines too."""
     if not capture:
         with limit_threads(threads):
             return fn(spec)
+    # libraries that load later in this worker (open3d's OpenMP) read these at load time;
+    # threadpool_limits covers the ones already loaded
+    for var in _THREAD_VARIABLES:
+        os.environ[var] = str(int(threads))
     root = logging.getLogger("hybridforce")
     collector = _Collector()
     root.addHandler(collector)
@@ -135,9 +166,12 @@ class LocalExecutor(Executor):
             for i, spec in progress(enumerate(specs), total=len(specs), desc=desc):
                 yield i, _run_cell(fn, spec, self.threads_per_worker)
             return
-        pool = self._get_pool()
-        futures = {pool.submit(_run_cell, fn, spec, self.threads_per_worker, True): i
-                   for i, spec in enumerate(specs)}
+        # workers start on submit and inherit the environment: OpenMP libraries read their
+        # thread count from it once, when the worker first loads them
+        with _environment({var: str(self.threads_per_worker) for var in _THREAD_VARIABLES}):
+            pool = self._get_pool()
+            futures = {pool.submit(_run_cell, fn, spec, self.threads_per_worker, True): i
+                       for i, spec in enumerate(specs)}
         try:
             for fut in progress(as_completed(futures), total=len(futures), desc=desc):
                 yield futures[fut], _replay(fut.result())
@@ -184,8 +218,10 @@ class DaskExecutor(Executor):
             else:
                 logger.info("starting a local dask cluster of %d worker processes",
                             self.workers)
-                self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
-                                             processes=True, dashboard_address=":0")
+                with _environment({var: str(self.threads_per_worker)
+                                   for var in _THREAD_VARIABLES}):
+                    self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
+                                                 processes=True, dashboard_address=":0")
                 self._client = Client(self._cluster)
         return self._client
 

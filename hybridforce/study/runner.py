@@ -306,12 +306,12 @@ def format_results_table(results_path: str | os.PathLike) -> str:
     import json
 
     doc = json.loads(Path(results_path).read_text())
-    header = (f"{'pipeline':<22} {'MAE (mN)':>16} {'aCC':>6} {'rMAE':>6} {'R2':>6} "
+    header = (f"{'pipeline':<30} {'MAE (mN)':>16} {'aCC':>6} {'rMAE':>6} {'R2':>6} "
               f"{'train s':>8} {'lat ms':>8}")
     lines = [header, "-" * len(header)]
     for p in doc["pipelines"]:
         if p.get("status") != "done":
-            lines.append(f"{p['run']:<22} failed: {p.get('error')}")
+            lines.append(f"{p['run']:<30} failed: {p.get('error')}")
             continue
         for key in ("test", "test_smoothed"):
             m = (p.get("metrics") or {}).get(key)
@@ -319,7 +319,7 @@ def format_results_table(results_path: str | os.PathLike) -> str:
                 continue
             label = p["run"] if key == "test" else f"  {p['run']} (smoothed)"
             mae = f"{_fmt(m['mae_mN'])} ± {_fmt(m['mae_std_mN'])}"
-            lines.append(f"{label:<22} {mae:>16} {_fmt(m['acc'], 3):>6} "
+            lines.append(f"{label:<30} {mae:>16} {_fmt(m['acc'], 3):>6} "
                          f"{_fmt(m['rmae'], 3):>6} {_fmt(m['r2'], 3):>6} "
                          f"{_fmt(p['train_time_s'], 1):>8} "
                          f"{_fmt(p.get('latency_ms_median'), 1):>8}")
