@@ -254,6 +254,20 @@ def test_dask_cluster_gives_the_same_metrics_as_a_local_pool(tmp_path, cache_dir
             np.testing.assert_array_equal(za["y_pred"], zb["y_pred"])
 
 
+def test_scheduler_address_from_the_command_line(tmp_path, cache_dir, finished):
+    from dask.distributed import LocalCluster
+
+    path = _study(tmp_path, cache_dir, pipelines=[PIPELINES[0]], name="remote")
+    out = tmp_path / "out"
+    with LocalCluster(n_workers=1, processes=False, dashboard_address=":0") as cluster:
+        assert main(["study", "run", str(path), "--out", str(out), "--scheduler",
+                     cluster.scheduler_address]) == 0
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["environment"]["executor"]["scheduler"] == cluster.scheduler_address
+    reference = json.loads((finished[1] / "results.json").read_text())["pipelines"][0]
+    assert doc["pipelines"][0]["metrics"] == reference["metrics"]
+
+
 def test_streaming_study_smooths_each_sequence(tmp_path, cache_dir):
     # two press-hold-release sequences: one to fit on, one to test
     sim = {"preset": "sequence", "n_pairs": 60, "shape": [16, 16, 16], "seed": 0}
