@@ -276,6 +276,7 @@ def main(argv=None) -> int:
     """Entry point of the ``hybridforce`` console script; returns the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    saved = (logger.handlers[:], logger.level, logger.propagate)
     _configure_logging(args.verbose, args.quiet)
     try:
         args.func(args)
@@ -285,6 +286,11 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
+    finally:
+        # Leave the process's logging as it was (main may be called in-process).
+        logger.handlers[:] = saved[0]
+        logger.setLevel(saved[1])
+        logger.propagate = saved[2]
     return 0
 
 
