@@ -1,6 +1,7 @@
 # Streaming estimation: press-hold-release and sliding sequences, whole sequences held out,
 # each pipeline's estimates Kalman-filtered per sequence in time order (the GP's predictive
-# std is the measurement noise). results.json holds test (raw) and test_smoothed metrics.
+# std is the measurement noise; the filter's noise levels are fitted on the validation
+# sequences). results.json holds test (raw) and test_smoothed metrics with 2-sigma coverage.
 #   hybridforce study run pipelines/streaming.yaml
 name: streaming
 description: >-

@@ -1,5 +1,6 @@
 # The paper's porcine protocol: 17 subjects, whole subjects held out for the test set, so
-# every test score is on tissue that no model has seen.
+# every test score is on tissue that no model has seen. On 2 CPU cores it takes under an
+# hour, most of it the two CNNs' 30-minute training budgets.
 #   hybridforce study run pipelines/tissue_subjects.yaml
 name: tissue_subjects
 description: >-
