@@ -55,15 +55,26 @@ def run_name(pipeline: str, repeat: int) -> str:
     return pipeline if repeat == 0 else f"{pipeline}.r{repeat}"
 
 
-def _attach_log(out: Path) -> logging.Handler:
+def _attach_log(out: Path):
+    """Log into ``out/study.log``; returns a function that detaches it again.
+
+    The file gets what the ``hybridforce`` logger lets through: INFO and up by default
+    (also for library use with no logging configured), warnings only under ``-q``.
+    """
     handler = logging.FileHandler(out / "study.log", encoding="utf-8")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    handler.setLevel(logging.DEBUG)
     root = logging.getLogger("hybridforce")
+    level = root.level
     root.addHandler(handler)
-    if root.level == logging.NOTSET or root.level > logging.INFO:
+    if level == logging.NOTSET:
         root.setLevel(logging.INFO)
-    return handler
+
+    def detach():
+        root.removeHandler(handler)
+        root.setLevel(level)
+        handler.close()
+
+    return detach
 
 
 def _prepare_out(out: Path, resume: bool) -> None:
@@ -227,7 +238,7 @@ def run_study(file: str | os.PathLike, out: str | os.PathLike | None = None, res
     cfg = validate_study_file(file)
     out = Path(out) if out is not None else Path("reports") / cfg.name
     _prepare_out(out, resume)
-    handler = _attach_log(out)
+    detach_log = _attach_log(out)
     started = _now()
     try:
         logger.info("study %s: %d pipelines x %d repeats -> %s", cfg.name, len(cfg.pipelines),
@@ -283,8 +294,7 @@ def run_study(file: str | os.PathLike, out: str | os.PathLike | None = None, res
                                type(exc).__name__, exc)
             _build_report(out)
     finally:
-        logging.getLogger("hybridforce").removeHandler(handler)
-        handler.close()
+        detach_log()
     return out
 
 
