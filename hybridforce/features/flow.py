@@ -24,8 +24,11 @@ torch so that the same code runs on a CPU or a GPU:
 
 Separable Gaussian filters are applied as three small matrix products (one per axis), which
 is several times faster than ``conv3d`` on a CPU; the window sums run in bfloat16 where that
-is faster (CPUs with AMX), with float32 accumulation. On a CPU the flow runs on one torch
-thread by default (``threads``): on a busy machine two threads are often many times slower.
+is faster (CPUs with AMX), with float32 accumulation. On a CPU the flow uses torch's
+intra-op thread setting unless ``threads`` says otherwise: on an idle 2-core machine two
+threads are about 15 % faster at 64³ than one, but on a busy machine, or with several
+workers per machine, oversubscribed threads are many times slower, so parallel callers (the
+study executors) limit each worker to one thread.
 
 The defaults were chosen by measurement on simulator pairs (``hybridforce bench flow``).
 
@@ -55,7 +58,7 @@ FLOW_METHODS = ("hybridforce", "skimage_ilk", "skimage_tvl1")
 
 _DEFAULTS = {
     "levels": None,
-    "iterations": (6, 6, 4, 1),
+    "iterations": (4, 4, 3, 1),
     "window_sigma": (3.0, 1.5, 1.5),
     "smoothing_sigma": (0.0, 1.0, 1.0),
     "fill_sigma": 4.0,
@@ -69,7 +72,7 @@ _DEFAULTS = {
     "lateral_from": "auto",
     "axial_levels": 1,
     "fast_sums": True,
-    "threads": 1,
+    "threads": None,
 }
 _MIN_COARSE = 4
 _MAX_AUTO_LEVELS = 4
@@ -95,7 +98,7 @@ def optical_flow_3d(reference, deformed, *, method: str = "hybridforce",
     **params
         For ``"hybridforce"``: ``levels`` (default: as many as keep the coarsest grid at
         ≥ 8 voxels along the halved axes, at most 4), ``iterations`` (Gauss–Newton steps per
-        level from coarse to fine, default ``(6, 6, 4, 1)``, the last ones for fewer
+        level from coarse to fine, default ``(4, 4, 3, 1)``, the last ones for fewer
         levels), ``window_sigma`` (``(3, 1.5, 1.5)`` voxels (z, y, x); Lucas–Kanade window),
         ``smoothing_sigma`` (``(0, 1, 1)``; regularisation of the field after each step),
         ``fill_sigma`` (4; reach of the fill of unconfident voxels), ``presmooth_sigma``
@@ -110,9 +113,9 @@ def optical_flow_3d(reference, deformed, *, method: str = "hybridforce",
         finest levels that only refine uz, by confidence-weighted steps on the field of the
         coarser levels),
         ``fast_sums`` (True; bfloat16 window and regularisation sums where faster),
-        ``threads`` (1; torch intra-op threads on a CPU during the call, None = torch's
-        setting: one thread is robust on a shared machine, where many small parallel
-        regions stall).
+        ``threads`` (None = torch's current setting; else the torch intra-op threads on a
+        CPU during the call: one thread is robust on a shared machine, where many small
+        parallel regions stall).
         For the scikit-image backends: keyword arguments of
         :func:`skimage.registration.optical_flow_ilk` / ``optical_flow_tvl1``.
 
