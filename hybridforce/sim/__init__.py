@@ -14,9 +14,13 @@ model), ``tool``, ``contact`` (Sneddon / Dimitriadis / Mindlin–Coulomb), ``ela
 ``benchmark``.
 """
 
-from hybridforce.sim.dataset import plan_dataset, simulate_dataset
-from hybridforce.sim.pair import simulate_pair
-from hybridforce.sim.presets import PRESETS, Preset, get_preset
+#: Bumped whenever a change makes the simulator produce different data for the same
+#: configuration; studies key their cached data sets by it.
+SIMULATOR_VERSION = "1"
 
-__all__ = ["simulate_pair", "simulate_dataset", "plan_dataset", "PRESETS", "Preset",
-           "get_preset"]
+from hybridforce.sim.dataset import plan_dataset, simulate_dataset  # noqa: E402
+from hybridforce.sim.pair import simulate_pair  # noqa: E402
+from hybridforce.sim.presets import PRESETS, Preset, get_preset  # noqa: E402
+
+__all__ = ["SIMULATOR_VERSION", "simulate_pair", "simulate_dataset", "plan_dataset",
+           "PRESETS", "Preset", "get_preset"]
