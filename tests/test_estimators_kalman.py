@@ -173,3 +173,111 @@ def test_bad_sequences_are_refused():
     smoother.step(np.zeros(3), t=1.0)
     with pytest.raises(InputError, match="before the previous"):
         smoother.step(np.zeros(3), t=0.5)
+
+
+# --- calibration against ground truth ----------------------------------------------------
+def _sequences_with_autocorrelated_errors(rng, n_sequences=8, n=100, rate_hz=20.0,
+                                          rho=0.98, bias_std=0.015, white_std=0.001):
+    """Press-hold-release sequences whose estimates carry a slow AR(1) bias (N).
+
+    Like a feature estimator's error that follows the deformation: ``rho`` per frame gives
+    a correlation time of ``1 / (1 - rho)`` = 50 frames, half a sequence.
+    """
+    zs, ys, ts, groups = [], [], [], []
+    for s in range(n_sequences):
+        t = np.arange(n) / rate_hz
+        ramp = np.clip(np.minimum(t, t[-1] - t) / 2.0, 0, 1)
+        y = rng.uniform(0.5, 1.5) * np.c_[0.02 * ramp * np.sin(t), -0.01 * ramp, 0.2 * ramp]
+        bias = np.empty((n, 3))
+        bias[0] = rng.normal(0, bias_std, 3)
+        innovations = rng.normal(0, bias_std * np.sqrt(1 - rho**2), (n, 3))
+        for k in range(1, n):
+            bias[k] = rho * bias[k - 1] + innovations[k]
+        zs.append(y + bias + rng.normal(0, white_std, (n, 3)))
+        ys.append(y)
+        ts.append(t)
+        groups.append(np.full(n, s))
+    return [np.concatenate(a) for a in (zs, ys, ts, groups)]
+
+
+def _coverage_2sigma(smoother, z, y, t, groups, R):
+    mean, std = smoother.filter(z, R, t, groups)
+    return float(np.mean(np.abs(mean - y) <= 2 * std))
+
+
+def test_calibrated_band_covers_held_out_truth_where_the_likelihood_fit_does_not():
+    rng = np.random.default_rng(5)
+    z, y, t, g = _sequences_with_autocorrelated_errors(rng)           # validation
+    zt, yt, tt, gt = _sequences_with_autocorrelated_errors(rng)       # held out
+    R = np.full_like(z, 0.005**2)                   # an overconfident estimator's std, 5 mN
+    white = KalmanForceSmoother().fit(z, Rs=R, ts=t, groups=g)
+    calibrated = KalmanForceSmoother().calibrate(z, y, Rs=R, ts=t, groups=g)
+    assert np.all(white.model_error_std_ == 0)
+    assert calibrated.model_error_std_.shape == (3,) and calibrated.model_error_std_.max() > 0
+    before = _coverage_2sigma(white, zt, yt, tt, gt, R)
+    after = _coverage_2sigma(calibrated, zt, yt, tt, gt, R)
+    assert before < 0.4                             # white errors assumed: far too narrow
+    assert 0.85 <= after <= 1.0
+    assert calibrated.calibration_["coverage_2sigma"] == pytest.approx(0.9545, abs=0.02)
+    # tuned against the truth, the filter is no worse than the raw estimates
+    mae = np.abs(calibrated.filter(zt, R, tt, gt)[0] - yt).mean()
+    assert mae <= 1.05 * np.abs(zt - yt).mean()
+
+
+def test_model_error_std_is_added_in_quadrature_everywhere():
+    rng = np.random.default_rng(6)
+    z, y, t, g = _sequences_with_autocorrelated_errors(rng, n_sequences=3, n=60)
+    smoother = KalmanForceSmoother().calibrate(z, y, ts=t, groups=g)
+    sigma = smoother.model_error_std_
+    assert sigma.max() > 0
+    plain = KalmanForceSmoother(process_noise=smoother.process_noise_.tolist(),
+                                measurement_noise_scale=smoother.measurement_noise_scale_.tolist())
+    for run in ("filter", "smooth"):
+        mean, std = getattr(smoother, run)(z, ts=t, groups=g)
+        mean0, std0 = getattr(plain, run)(z, ts=t, groups=g)
+        np.testing.assert_allclose(mean, mean0)
+        np.testing.assert_allclose(std, np.sqrt(std0**2 + sigma**2))
+        cov = getattr(smoother, run)(z, ts=t, groups=g, return_cov=True)[1]
+        np.testing.assert_allclose(np.sqrt(np.diagonal(cov, axis1=1, axis2=2)), std)
+    first = g == 0
+    batch_mean, batch_std = smoother.filter(z[first], ts=t[first])
+    for k in np.flatnonzero(first):
+        mean, std = smoother.step(z[k], t=t[k])
+    np.testing.assert_allclose(mean, batch_mean[-1])
+    np.testing.assert_allclose(std, batch_std[-1])
+    assert np.all(smoother.forecast(0.0)[1] >= sigma)
+    # a likelihood fit forgets the calibration
+    assert np.all(smoother.fit(z, ts=t, groups=g).model_error_std_ == 0)
+    assert not hasattr(smoother, "calibration_")
+
+
+@pytest.mark.parametrize("model", ["constant_velocity", "random_walk"])
+def test_vectorised_grid_filter_matches_the_filterpy_filter(model):
+    from hybridforce.estimators.kalman_calibration import filter_grid
+
+    rng = np.random.default_rng(7)
+    t = _irregular_times(40, rng)
+    z = _true_forces(t)[:, 2] + rng.normal(scale=0.005, size=40)
+    z[[5, 6, 20]] = np.nan
+    var = rng.uniform(0.5, 2.0, size=40) * 0.005**2
+    q, r = np.array([1e-4, 0.05, 3.0]), np.array([0.3, 1.0, 20.0])
+    means, variances = filter_grid(z, var, np.diff(t, prepend=t[0]), q, r,
+                                   initial_force_var=0.25, initial_rate_var=0.04,
+                                   constant_velocity=model == "constant_velocity")
+    for m in range(3):
+        smoother = KalmanForceSmoother(model=model, process_noise=q[m],
+                                       measurement_noise_scale=r[m], initial_force_std=0.5,
+                                       initial_rate_std=0.2)
+        mean, std = smoother.filter(z[:, None], var[:, None], t)
+        np.testing.assert_allclose(means[:, m], mean[:, 0], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(variances[:, m], std[:, 0] ** 2, rtol=1e-9, atol=1e-15)
+
+
+def test_calibration_refuses_bad_truth():
+    z = np.zeros((20, 3))
+    with pytest.raises(InputError, match=r"y_true has shape \(20, 2\)"):
+        KalmanForceSmoother().calibrate(z, np.zeros((20, 2)))
+    with pytest.raises(InputError, match="at least 10 estimates with ground truth"):
+        KalmanForceSmoother().calibrate(z, np.full((20, 3), np.nan))
+    with pytest.raises(InputError, match="coverage must be in"):
+        KalmanForceSmoother().calibrate(z, z, coverage=1.5)

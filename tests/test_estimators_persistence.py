@@ -67,6 +67,22 @@ def test_kalman_smoother_round_trip(tmp_path):
     assert unfitted.process_noise == [1.0, 2.0, 3.0]
 
 
+def test_calibrated_kalman_smoother_keeps_its_model_error_std(tmp_path):
+    rng = np.random.default_rng(2)
+    t = np.arange(80) / 20.0
+    y = np.c_[0.01 * np.sin(t), 0.02 * t, 0.1 * np.cos(t)]
+    bias = np.cumsum(rng.normal(scale=0.004, size=(80, 3)), axis=0)    # slow, not white
+    z = y + bias + rng.normal(scale=0.002, size=(80, 3))
+    smoother = KalmanForceSmoother().calibrate(z, y, ts=t, groups=np.arange(80) // 20)
+    assert smoother.model_error_std_.max() > 0
+    load = load_estimator(save_estimator(smoother, tmp_path / "kalman"))
+    np.testing.assert_array_equal(load.model_error_std_, smoother.model_error_std_)
+    assert load.calibration_ == smoother.calibration_
+    for run in ("filter", "smooth"):
+        for a, b in zip(getattr(load, run)(z, ts=t), getattr(smoother, run)(z, ts=t)):
+            np.testing.assert_array_equal(a, b)
+
+
 def test_tampered_tensor_file_is_refused(data, tmp_path):
     X, y, _ = data
     directory = save_estimator(LinearForceEstimator().fit(X, y), tmp_path / "model")

@@ -21,6 +21,15 @@ of training sequences,
     S_k = H P_k|k-1 H^T + R_k,
 
 (the components decouple because ``F``, ``Q`` and ``R`` are block-diagonal per component).
+That likelihood models the estimates as truth plus *white* noise. When sequences with ground
+truth are at hand, ``calibrate`` fits ``q`` and ``r`` by the filtered error against the
+truth instead and adds a model-error std ``sigma`` (the estimator's slowly varying error,
+which no filter removes) in quadrature to every std the smoother returns,
+
+    std = sqrt(P_ff + sigma^2),
+
+with ``sigma`` the smallest that makes the ±2 std band cover 95.45 % of the true forces
+(:mod:`hybridforce.estimators.kalman_calibration`).
 """
 
 from __future__ import annotations
@@ -36,6 +45,11 @@ from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import check_array, validate_data
 
 from hybridforce.errors import InputError
+from hybridforce.estimators.kalman_calibration import (
+    model_error_std_for_coverage,
+    scale_for_coverage,
+    tune_noise_levels,
+)
 
 __all__ = ["KalmanForceSmoother", "transition_matrix", "process_noise_matrix"]
 
@@ -131,10 +145,14 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
     """Kalman filter / RTS smoother for force sequences, with fitted process noise.
 
     Its scikit-learn face is a transformer: ``fit(Z, ts=, groups=, Rs=)`` learns the noise
-    levels from training sequences of force estimates ``Z`` (n, d); ``transform`` returns the
-    filtered (``causal=True``) or smoothed force means. ``filter`` and ``smooth`` also return
-    the std; ``step`` runs it live, one frame at a time. It works unfitted, with the noise
-    levels given as parameters (hence the ``requires_fit=False`` tag).
+    levels from training sequences of force estimates ``Z`` (n, d) by the innovation
+    likelihood; ``calibrate(Z, y_true, ...)`` learns them, and a model-error std, from
+    sequences with ground truth (use it when the truth is known: the estimators' errors are
+    autocorrelated and the likelihood's band is then far too narrow). ``transform`` returns
+    the filtered (``causal=True``) or smoothed force means. ``filter`` and ``smooth`` also
+    return the std; ``step`` runs it live, one frame at a time. Every std (or covariance)
+    they return includes ``model_error_std_`` in quadrature. It works unfitted, with the
+    noise levels given as parameters (hence the ``requires_fit=False`` tag).
 
     Parameters
     ----------
@@ -164,6 +182,14 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
         Fitted ``r`` per component.
     log_likelihood_ : ndarray of shape (d,)
         Innovation log likelihood of the training sequences at the fitted values.
+    model_error_std_ : ndarray of shape (d,)
+        Std (N) of the estimator's error that the filter cannot remove, added in quadrature
+        to the returned std: ``std = sqrt(P_ff + model_error_std_**2)``. Fitted by
+        :meth:`calibrate`; zero after :meth:`fit` (white errors) and when unfitted.
+    calibration_ : dict
+        After :meth:`calibrate`: ``n_samples``, ``coverage_target``, ``mae_raw_mN``,
+        ``mae_mN`` (of the smoother's output) and ``coverage_2sigma`` (of its ±2 std band)
+        on the calibration sequences.
     n_features_in_ : int
         Force components ``d``.
     """
@@ -213,6 +239,11 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
             return self.process_noise_, self.measurement_noise_scale_
         return (self._per_component(self.process_noise, d, "process_noise"),
                 self._per_component(self.measurement_noise_scale, d, "measurement_noise_scale"))
+
+    def _model_error_var(self, d):
+        """``model_error_std_ ** 2`` (N²) per component; zero when not calibrated."""
+        sigma = getattr(self, "model_error_std_", None)
+        return np.zeros(d) if sigma is None else np.asarray(sigma, dtype=float) ** 2
 
     @property
     def _constant_velocity(self):
@@ -297,19 +328,14 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
         d = Z.shape[1]
         q0 = self._per_component(self.process_noise, d, "process_noise")
         r0 = self._per_component(self.measurement_noise_scale, d, "measurement_noise_scale")
-        dts = [np.diff(t[idx], prepend=t[idx[0]]) for idx in sequences]
-        missing = np.isnan(Z).any(axis=1)
+        pieces = self._pieces(Z, R, t, sequences)
         q_fit, r_fit, ll_fit = np.empty(d), np.empty(d), np.empty(d)
         for j in range(d):
-            pieces = [(np.where(missing[idx], np.nan, Z[idx, j]).tolist(), R[idx, j].tolist(),
-                       dt.tolist()) for idx, dt in zip(sequences, dts)]
 
-            def negative_log_likelihood(log_params, pieces=pieces, j=j):
+            def negative_log_likelihood(log_params, j=j):
                 q = np.exp(log_params[0])
                 r = np.exp(log_params[1]) if self.fit_measurement_scale else r0[j]
-                value = -sum(_innovation_log_likelihood(
-                    z, v, dt, q, r, self.initial_force_std**2, self.initial_rate_std**2,
-                    self._constant_velocity) for z, v, dt in pieces)
+                value = -self._log_likelihood(pieces, j, q, r)
                 return value if np.isfinite(value) else 1e300
 
             start = np.log([q0[j], r0[j]])[: 2 if self.fit_measurement_scale else 1]
@@ -323,7 +349,110 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
             ll_fit[j] = -result.fun
         self.process_noise_, self.measurement_noise_scale_ = q_fit, r_fit
         self.log_likelihood_ = ll_fit
+        self.model_error_std_ = np.zeros(d)
+        self.__dict__.pop("calibration_", None)
         logger.debug("Kalman fit: q %s, r %s, log L %s", q_fit, r_fit, ll_fit)
+        return self
+
+    @staticmethod
+    def _pieces(Z, R, t, sequences):
+        """Per sequence (time order): measurements with NaN for missing rows, R, dt."""
+        missing = np.isnan(Z).any(axis=1)
+        return [(np.where(missing[idx, None], np.nan, Z[idx]), R[idx],
+                 np.diff(t[idx], prepend=t[idx[0]])) for idx in sequences]
+
+    def _log_likelihood(self, pieces, j, q, r):
+        """Innovation log likelihood of component ``j`` over all sequences."""
+        return sum(_innovation_log_likelihood(
+            z[:, j].tolist(), v[:, j].tolist(), dt.tolist(), q, r,
+            self.initial_force_std**2, self.initial_rate_std**2, self._constant_velocity)
+            for z, v, dt in pieces)
+
+    @_fit_context(prefer_skip_nested_validation=True)
+    def calibrate(self, zs, y_true, *, Rs=None, ts=None, groups=None, coverage=0.9545):
+        """Fit the noise levels and the model-error std on sequences with ground truth.
+
+        Per component, ``q`` and ``r`` are chosen on a log grid to minimise the MAE of the
+        causal filter against ``y_true`` and then scaled down together while the filter's
+        ±2 std band still covers ``coverage`` of the truth (the gain, hence the forces, stay
+        the same); then ``model_error_std_`` is the smallest std that,
+        added in quadrature to the std of the smoother's output (the filter, or the RTS
+        smoother when ``causal=False``), makes the ±2 std band hold ``coverage`` of the true
+        forces. Use it instead of :meth:`fit` whenever the truth is known: it does not
+        assume white estimation errors
+        (:mod:`~hybridforce.estimators.kalman_calibration`).
+
+        Parameters
+        ----------
+        zs : array-like of shape (n_samples, d)
+            Force estimates (N) on data the estimator was not fitted on; NaN rows missing.
+        y_true : array-like of shape (n_samples, d)
+            True forces (N); NaN where unknown (not scored).
+        Rs : array-like of shape (n_samples, d), default=None
+            Per-sample measurement variances (N²), e.g. a GP's ``std ** 2``; default
+            ``measurement_noise`` (``r`` absorbs the scale either way).
+        ts : array-like of shape (n_samples,), default=None
+            Time stamps (s); default one second apart.
+        groups : array-like of shape (n_samples,), default=None
+            Sequence label per sample; each sequence is filtered on its own, in time order.
+        coverage : float, default=0.9545
+            Target share of true forces inside the ±2 std band, in (0, 1].
+
+        Returns
+        -------
+        self
+        """
+        Z, R, t, sequences = self._check_sequences(zs, Rs, ts, groups, reset=True)
+        n, d = Z.shape
+        y = np.asarray(y_true, dtype=float)
+        if y.shape != (n, d):
+            raise InputError(f"KalmanForceSmoother.calibrate: y_true has shape {y.shape}, "
+                             f"expected ({n}, {d}) true forces (N) like the estimates")
+        if not 0.0 < coverage <= 1.0:
+            raise InputError(f"KalmanForceSmoother.calibrate: coverage must be in (0, 1], "
+                             f"got {coverage}")
+        scored = np.isfinite(y).all(axis=1) & ~np.isnan(Z).any(axis=1)
+        if scored.sum() < 10:
+            raise InputError(f"KalmanForceSmoother.calibrate needs at least 10 estimates with "
+                             f"ground truth, got {int(scored.sum())}")
+        pieces = self._pieces(Z, R, t, sequences)
+        truth = [y[idx] for idx in sequences]
+        q_fit, r_fit, ll_fit = np.empty(d), np.empty(d), np.empty(d)
+        for j in range(d):
+            q_fit[j], r_fit[j], _ = tune_noise_levels(
+                [z[:, j] for z, _, _ in pieces], [v[:, j] for _, v, _ in pieces],
+                [f[:, j] for f in truth], [dt for _, _, dt in pieces],
+                initial_force_var=self.initial_force_std**2,
+                initial_rate_var=self.initial_rate_std**2,
+                constant_velocity=self._constant_velocity)
+            scale = scale_for_coverage(
+                [z[:, j] for z, _, _ in pieces], [v[:, j] for _, v, _ in pieces],
+                [f[:, j] for f in truth], [dt for _, _, dt in pieces], q_fit[j], r_fit[j],
+                coverage=coverage, initial_force_var=self.initial_force_std**2,
+                initial_rate_var=self.initial_rate_std**2,
+                constant_velocity=self._constant_velocity)
+            q_fit[j], r_fit[j] = scale * q_fit[j], scale * r_fit[j]
+            ll_fit[j] = self._log_likelihood(pieces, j, q_fit[j], r_fit[j])
+        self.process_noise_, self.measurement_noise_scale_ = q_fit, r_fit
+        self.log_likelihood_ = ll_fit
+        self.model_error_std_ = np.zeros(d)
+        mean, std = self._run(Z, R, t, groups, smooth=not self.causal, return_cov=False)
+        known = np.isfinite(y)
+        err = mean - y
+        sigma = np.array([model_error_std_for_coverage(err[known[:, j], j],
+                                                       std[known[:, j], j], coverage)
+                          for j in range(d)])
+        self.model_error_std_ = sigma
+        band = 2.0 * np.sqrt(std**2 + sigma**2)
+        self.calibration_ = {
+            "n_samples": int(scored.sum()),
+            "coverage_target": float(coverage),
+            "mae_raw_mN": float(np.abs(Z[scored] - y[scored]).mean() * 1e3),
+            "mae_mN": float(np.abs(err[known]).mean() * 1e3),
+            "coverage_2sigma": float(np.mean(np.abs(err[known]) <= band[known])),
+        }
+        logger.info("Kalman calibration: q %s, r %s, model error std %s N; %s", q_fit, r_fit,
+                    sigma, self.calibration_)
         return self
 
     # --- batch filtering -----------------------------------------------------------------
@@ -353,6 +482,7 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
                 xs, Ps, _, _ = kf.rts_smoother(xs, Ps, Fs=np.asarray(Fs), Qs=np.asarray(Qs))
             means[idx] = xs[:, :d, 0]
             covs[idx] = Ps[:, :d, :d]
+        covs += np.diag(self._model_error_var(d))      # sqrt(P + sigma^2) on the diagonal
         if return_cov:
             return means, covs
         return means, np.sqrt(np.diagonal(covs, axis1=1, axis2=2))
@@ -378,6 +508,8 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
         means : ndarray of shape (n_samples, d)
             Filtered forces (N), in the rows' original order.
         std : ndarray of shape (n_samples, d), or covs of shape (n_samples, d, d)
+            The filter's std (N), with ``model_error_std_`` added in quadrature (its square
+            on the covariance's diagonal).
         """
         return self._run(zs, Rs, ts, groups, smooth=False, return_cov=return_cov)
 
@@ -412,7 +544,8 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
         Returns
         -------
         mean, std : ndarray of shape (d,)
-            Filtered force (N) and its std (N) at time ``t``.
+            Filtered force (N) and its std (N) at time ``t``, ``model_error_std_`` included
+            in quadrature.
         """
         state = getattr(self, "_stream", None)
         if z is not None:
@@ -446,7 +579,7 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
         else:
             kf.update(None)
         state["t"] = t
-        return kf.x[:d, 0].copy(), np.sqrt(np.diag(kf.P)[:d])
+        return kf.x[:d, 0].copy(), np.sqrt(np.diag(kf.P)[:d] + self._model_error_var(d))
 
     def forecast(self, h):
         """Force predicted ``h`` seconds after the last :meth:`step`, to hide latency.
@@ -454,6 +587,7 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
         Returns
         -------
         mean, std : ndarray of shape (d,)
+            Predicted force (N) and its std (N), ``model_error_std_`` included.
         """
         state = getattr(self, "_stream", None)
         if state is None or state["t"] is None:
@@ -464,7 +598,7 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
         F = transition_matrix(h, d, self.model)
         x = F @ kf.x                                                        # x = F x
         P = F @ kf.P @ F.T + process_noise_matrix(h, state["q"], self.model)  # F P F^T + Q
-        return x[:d, 0], np.sqrt(np.diag(P)[:d])
+        return x[:d, 0], np.sqrt(np.diag(P)[:d] + self._model_error_var(d))
 
     def reset(self):
         """Forget the live stream (the next :meth:`step` starts a new sequence)."""
@@ -477,12 +611,15 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
         for key in ("process_noise", "measurement_noise", "measurement_noise_scale"):
             params[key] = np.asarray(params[key], dtype=float).tolist()
         config = {"params": params,
-                  "n_features_in": getattr(self, "n_features_in_", None)}
+                  "n_features_in": getattr(self, "n_features_in_", None),
+                  "calibration": getattr(self, "calibration_", None)}
         arrays = {}
         if hasattr(self, "process_noise_"):
             arrays = {"process_noise": self.process_noise_,
                       "measurement_noise_scale": self.measurement_noise_scale_,
-                      "log_likelihood": self.log_likelihood_}
+                      "log_likelihood": self.log_likelihood_,
+                      "model_error_std": self._model_error_var(len(self.process_noise_))
+                      ** 0.5}
         return config, arrays
 
     @classmethod
@@ -494,4 +631,9 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
             est.process_noise_ = arrays["process_noise"]
             est.measurement_noise_scale_ = arrays["measurement_noise_scale"]
             est.log_likelihood_ = arrays["log_likelihood"]
+            # folders saved before the calibration existed: white errors, no model error
+            est.model_error_std_ = arrays.get("model_error_std",
+                                              np.zeros(len(est.process_noise_)))
+        if config.get("calibration") is not None:
+            est.calibration_ = dict(config["calibration"])
         return est
