@@ -1,7 +1,8 @@
 # Streaming estimation: press-hold-release and sliding sequences, whole sequences held out,
 # each pipeline's estimates Kalman-filtered per sequence in time order (the GP's predictive
-# std is the measurement noise; the filter's noise levels are fitted on the validation
-# sequences). results.json holds test (raw) and test_smoothed metrics with 2-sigma coverage.
+# std is the measurement noise; the filter's noise levels and model-error std are calibrated
+# against the truth of the validation sequences). results.json holds test (raw) and
+# test_smoothed metrics with 2-sigma coverage.
 #   hybridforce study run pipelines/streaming.yaml
 name: streaming
 description: >-

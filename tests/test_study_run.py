@@ -269,13 +269,13 @@ def test_scheduler_address_from_the_command_line(tmp_path, cache_dir, finished):
 
 
 def test_streaming_study_smooths_each_sequence(tmp_path, cache_dir):
-    # two press-hold-release sequences: one to fit on, one to test
-    sim = {"preset": "sequence", "n_pairs": 60, "shape": [16, 16, 16], "seed": 0}
+    # three press-hold-release sequences: to fit on, to calibrate the smoother on, to test
+    sim = {"preset": "sequence", "n_pairs": 90, "shape": [16, 16, 16], "seed": 0}
     pipelines = [{"name": "flow_gp_kalman", "features": [FLOW],
                   "estimator": "gaussian_process", "smoother": "kalman"}]
     path = _study(tmp_path, cache_dir, pipelines=pipelines, name="stream",
                   dataset={"simulate": sim, "cache_dir": str(cache_dir)},
-                  split={"kind": "sequence", "ratios": [0.5, 0.0, 0.5], "seed": 0})
+                  split={"kind": "sequence", "ratios": [0.34, 0.33, 0.33], "seed": 0})
     out = run_study(path, out=tmp_path / "out")
     doc = json.loads((out / "results.json").read_text())
     assert doc["dataset"]["has_sequences"]
@@ -283,12 +283,19 @@ def test_streaming_study_smooths_each_sequence(tmp_path, cache_dir):
     assert p["status"] == "done", p.get("error")
     raw, smooth = p["metrics"]["test"], p["metrics"]["test_smoothed"]
     assert smooth["n"] == raw["n"]
-    assert 0.0 <= smooth["coverage_2sigma"] <= 1.0
+    # the smoother was calibrated against the truth of the validation sequence, and the
+    # recorded coverage is that of its band, model-error std included
+    smoother = load_pipeline(out, "flow_gp_kalman").smoother
+    assert smoother.calibration_["n_samples"] == doc["split"]["n_val"] > 0
     with np.load(out / p["predictions"]) as z:
         assert z["y_smooth"].shape == z["y_pred"].shape
+        assert np.all(z["y_smooth_std"] >= smoother.model_error_std_)
         assert np.all(z["y_smooth_std"] > 0)
         seq, t = z["sequence"], z["time_s"]
         assert np.all(seq >= 0) and np.all(np.isfinite(t))
+        test = z["split"] == 2
+        inside = np.abs(z["y_true"][test] - z["y_smooth"][test]) <= 2 * z["y_smooth_std"][test]
+    assert smooth["coverage_2sigma"] == pytest.approx(inside.mean())
 
 
 def test_simulated_data_set_is_cached_by_configuration(finished, cache_dir):

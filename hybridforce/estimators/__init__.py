@@ -4,7 +4,8 @@
 - :class:`GaussianProcessForceEstimator` — ARD GP per force component with predictive std;
   subset-of-data hyperparameters and a DTC posterior for large training sets.
 - :class:`KalmanForceSmoother` — Kalman filter / RTS smoother / live ``step`` on sequences of
-  force estimates, process noise fitted by innovation likelihood.
+  force estimates; ``calibrate`` tunes it and a model-error std against ground truth
+  (:mod:`~hybridforce.estimators.kalman_calibration`), ``fit`` by innovation likelihood.
 - :func:`save_estimator` / :func:`load_estimator` — pickle-free persistence
   (``model.json`` + ``model.safetensors``).
 

@@ -232,11 +232,18 @@ def _pipeline_cell(spec: dict) -> dict:
         arrays["time_s"] = ds.times_s[used]
         arrays["sequence"] = ds.sequences[used]
     if spec["streaming"] and pipe.smoother is not None:
-        # noise levels from held-out estimates (train estimates are overfit), then each
-        # (split, sequence) run is filtered on its own, in time order
+        # calibrated against the truth of held-out estimates; the training estimates are
+        # overfit, so without a validation split only the innovation likelihood is left.
+        # Then each (split, sequence) run is filtered on its own, in time order.
         tune = idx["val"] if has_val else idx["train"]
+        if not has_val:
+            logger.warning("pipeline %s: no validation split to calibrate the smoother on; "
+                           "its noise levels are fitted on the training estimates by the "
+                           "innovation likelihood and its 2σ band is not calibrated",
+                           spec["run"])
         pipe.fit_smoother(y_pred[tune], None if y_std is None else y_std[tune],
-                          ds.times_s[tune], ds.sequences[tune])
+                          ds.times_s[tune], ds.sequences[tune],
+                          y_true=y[tune] if has_val else None)
         groups = split[used] * (int(ds.sequences.max()) + 1) + ds.sequences[used]
         y_s, s_s = pipe.smooth(y_pred[used], None if y_std is None else y_std[used],
                                ds.times_s[used], groups)

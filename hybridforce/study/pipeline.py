@@ -239,8 +239,15 @@ class ForcePipeline:
         return np.asarray(self.estimator.predict(X), dtype=np.float64)
 
     # -- smoothing ---------------------------------------------------------------------------
-    def fit_smoother(self, y_pred, y_std, times_s, groups) -> ForcePipeline:
-        """Fit the smoother's noise levels on held-out estimates of whole sequences.
+    def fit_smoother(self, y_pred, y_std, times_s, groups, y_true=None) -> ForcePipeline:
+        """Fit the smoother on held-out estimates of whole sequences.
+
+        With the true forces, the smoother is calibrated against them
+        (:meth:`KalmanForceSmoother.calibrate
+        <hybridforce.estimators.KalmanForceSmoother.calibrate>`: noise levels by the
+        filtered error, and a model-error std so that the ±2σ band covers 95 % of the
+        truth); without, its noise levels are fitted by the innovation likelihood
+        (``fit``), which assumes white estimation errors.
 
         Parameters
         ----------
@@ -248,12 +255,18 @@ class ForcePipeline:
             Estimates (N) and their std (N, or None) on pairs the estimator was not fit on.
         times_s, groups : ndarray of shape (n,)
             Acquisition times (s) and sequence labels.
+        y_true : ndarray of shape (n, 3), optional
+            True forces (N) of the same pairs.
         """
         if self.smoother is None:
             raise InputError(f"pipeline {self.name!r} has no smoother")
         Rs = None if y_std is None else np.asarray(y_std, dtype=np.float64) ** 2
-        self.smoother.fit(np.asarray(y_pred, dtype=np.float64), Rs=Rs,
-                          ts=np.asarray(times_s, dtype=np.float64), groups=groups)
+        zs, ts = np.asarray(y_pred, dtype=np.float64), np.asarray(times_s, dtype=np.float64)
+        if y_true is None:
+            self.smoother.fit(zs, Rs=Rs, ts=ts, groups=groups)
+        else:
+            self.smoother.calibrate(zs, np.asarray(y_true, dtype=np.float64), Rs=Rs, ts=ts,
+                                    groups=groups)
         return self
 
     def smooth(self, y_pred, y_std, times_s, groups=None):
