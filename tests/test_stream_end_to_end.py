@@ -23,8 +23,8 @@ def study(tmp_path_factory):
     root = tmp_path_factory.mktemp("stream_study")
     ds = simulate_sequences(root / "sequence.h5", 16, n_pairs=120, seed=1)
     fit, sequence = split_sequences(ds)
-    pipeline, _, (mean, std) = fit_flow_gp_kalman(ds, fit,
-                                                  flow_params={"levels": 2, "iterations": 2})
+    pipeline, (mean, std) = fit_flow_gp_kalman(ds, fit,
+                                               flow_params={"levels": 2, "iterations": 2})
     pipeline.save(root / "study" / "models" / "flow_gp_kalman")
     (root / "study" / "predictions").mkdir()
     # out-of-fold estimates stand for the study's validation split
@@ -56,7 +56,11 @@ def test_cli_streams_a_simulated_sequence_to_csv(study, tmp_path, capsys):
     rows = list(csv.DictReader(open(out)))
     assert len(rows) == summary["estimates"] == summary["valid"] == n
     assert summary["references"] == 1 and summary["invalid"] == summary["dropped"] == 0
-    assert summary["n_truth"] == n and "calibration" in summary
+    assert summary["n_truth"] == n
+    # the calibration the saved smoother carries (fitted on the out-of-fold estimates)
+    calibration = summary["calibration"]
+    assert len(calibration["model_error_std_N"]) == 3
+    assert calibration["coverage_2sigma"] == pytest.approx(0.9545, abs=0.05)
     assert all(np.isfinite(float(r["force_N_z"])) for r in rows)
     assert summary["latency_ms_p50"] > 0
     # the smoother can only average the estimator's errors, not create new ones

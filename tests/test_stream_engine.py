@@ -81,6 +81,45 @@ def test_smoothing_beats_raw_and_two_sigma_band_is_honest():
     assert abs(summary["raw_error_lag1_autocorrelation"]) < 0.2   # white noise
 
 
+def _slow_bias(rng, n, rho=0.98, std=0.015):
+    """AR(1) estimation error (N), correlated over ~1 / (1 - rho) frames, as from features."""
+    bias = np.empty((n, 3))
+    bias[0] = rng.normal(0, std, 3)
+    for k in range(1, n):
+        bias[k] = rho * bias[k - 1] + rng.normal(0, std * np.sqrt(1 - rho**2), 3)
+    return bias
+
+
+def test_calibrated_smoother_gives_an_honest_band_on_autocorrelated_errors():
+    rng = np.random.default_rng(3)
+    t, truth = _press_hold_release(n=120)
+    reported_std = 0.005                            # what the estimator claims: too little
+    # eight validation sequences with ground truth, as a study's validation split
+    t_val = np.tile(t, 8)
+    y_val = np.tile(truth, (8, 1))
+    groups = np.repeat(np.arange(8), len(t))
+    z_val = y_val + np.concatenate([_slow_bias(rng, len(t)) for _ in range(8)])
+    R = np.full_like(z_val, reported_std**2)
+    coverage = {}
+    for name in ("fit", "calibrate"):
+        smoother = KalmanForceSmoother()
+        if name == "fit":
+            smoother.fit(z_val, Rs=R, ts=t_val, groups=groups)
+        else:
+            smoother.calibrate(z_val, y_val, Rs=R, ts=t_val, groups=groups)
+        frames, inside = 0, 0
+        for seed in range(6):                       # six held-out sequences
+            measured = truth + _slow_bias(np.random.default_rng(100 + seed), len(t))
+            engine = StreamEngine(VoxelForceModel(std_N=reported_std), smoother)
+            engine.run(_frames(t, measured, truth))
+            summary = engine.summary.as_dict()
+            frames += summary["n_truth"]
+            inside += summary["coverage_2sigma"] * summary["n_truth"]
+        coverage[name] = inside / frames
+    assert coverage["fit"] < 0.5, coverage          # white errors assumed: far too narrow
+    assert 0.85 <= coverage["calibrate"] <= 1.0, coverage
+
+
 def test_bad_frames_are_flagged_and_the_run_goes_on():
     t, truth = _press_hold_release(n=12)
     frames = _frames(t, truth, truth)

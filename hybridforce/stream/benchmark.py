@@ -8,8 +8,9 @@ own cost, no queueing):
 ``flow_gp_kalman``
     :class:`~hybridforce.features.FlowFeatures` (flow parameters :data:`STREAM_FLOW_PARAMS`)
     → :class:`~hybridforce.estimators.GaussianProcessForceEstimator` → the live
-    :class:`~hybridforce.estimators.KalmanForceSmoother`, tuned with
-    :func:`~hybridforce.stream.calibration.calibrate_smoother` on two held-out sequences.
+    :class:`~hybridforce.estimators.KalmanForceSmoother`, calibrated
+    (:meth:`~hybridforce.estimators.KalmanForceSmoother.calibrate`) on two held-out
+    sequences.
     Records ``latency_ms_p50``, ``latency_ms_p95``, the breakdown ``features_ms_p50`` (the
     whole feature stage in the engine), ``flow_ms_p50`` and ``descriptors_ms_p50`` (the
     flow alone and the rest of the stage, timed again back to back on the same frames),
@@ -87,23 +88,23 @@ def split_sequences(ds):
 def fit_flow_gp_kalman(ds, fit, *, flow_params=None, random_state: int = 0):
     """Fit flow features + GP on samples ``fit`` and calibrate the smoother on them.
 
-    The smoother is calibrated (:func:`~hybridforce.stream.calibration.calibrate_smoother`)
-    on out-of-fold estimates: each sequence is predicted by a GP fitted on the others (the
-    features are computed once), so the calibration sees the errors of unseen sequences.
+    The smoother is calibrated
+    (:meth:`~hybridforce.estimators.KalmanForceSmoother.calibrate`) on out-of-fold
+    estimates: each sequence is predicted by a GP fitted on the others (the features are
+    computed once), so the calibration sees the errors of unseen sequences.
 
     Returns
     -------
     pipeline : ForcePipeline
-        Fitted on all of ``fit``; ``smoother`` is the tuned :class:`KalmanForceSmoother`.
-    calibration : SmootherCalibration
+        Fitted on all of ``fit``; ``smoother`` is the calibrated :class:`KalmanForceSmoother`
+        (its ``calibration_`` summarises the calibration).
     out_of_fold : (mean, std) ndarrays of shape (len(fit), 3)
         The out-of-fold estimates (N) the calibration used.
     """
     from sklearn.base import clone
 
-    from hybridforce.estimators import GaussianProcessForceEstimator
+    from hybridforce.estimators import GaussianProcessForceEstimator, KalmanForceSmoother
     from hybridforce.features import FEATURES
-    from hybridforce.stream.calibration import calibrate_smoother
     from hybridforce.study import ForcePipeline
 
     fit = np.asarray(fit)
@@ -111,7 +112,7 @@ def fit_flow_gp_kalman(ds, fit, *, flow_params=None, random_state: int = 0):
                             flow_params=dict(STREAM_FLOW_PARAMS if flow_params is None
                                              else flow_params))
     gp = GaussianProcessForceEstimator(random_state=random_state)
-    pipeline = ForcePipeline([flow], gp, name="flow_gp_kalman")
+    pipeline = ForcePipeline([flow], gp, KalmanForceSmoother(), name="flow_gp_kalman")
     X = ds.pairs(fit)
     flow.fit(X)
     F = pipeline.transform(X)
@@ -121,10 +122,9 @@ def fit_flow_gp_kalman(ds, fit, *, flow_params=None, random_state: int = 0):
         held = groups == g
         fold = clone(gp).fit(F[~held], y[~held])
         mean[held], std[held] = fold.predict(F[held], return_std=True)
-    calibration = calibrate_smoother(mean, std, y, ds.times_s[fit], groups)
+    pipeline.fit_smoother(mean, std, ds.times_s[fit], groups, y_true=y)
     pipeline.fit_features(F, y, widths=[F.shape[1]])
-    pipeline.smoother = calibration.smoother
-    return pipeline, calibration, (mean, std)
+    return pipeline, (mean, std)
 
 
 def _stream(engine: StreamEngine, ds, sequence: int, repeats: int) -> dict:
@@ -183,9 +183,8 @@ def _latency_records(name, size, summary, **extra) -> list[dict]:
 
 def _flow_gp_kalman(ds, size, repeats) -> list[dict]:
     fit, sequence = split_sequences(ds)
-    pipeline, calibration, _ = fit_flow_gp_kalman(ds, fit)
-    engine = StreamEngine(PipelineModel(pipeline, shape=ds.shape), pipeline.smoother,
-                          model_error_std_N=calibration.model_error_std_N)
+    pipeline, _ = fit_flow_gp_kalman(ds, fit)
+    engine = StreamEngine(PipelineModel(pipeline, shape=ds.shape), pipeline.smoother)
     summary = _stream(engine, ds, sequence, repeats)
     extra = {"frames": summary["estimates"], "n_train": int(len(fit)),
              "flow_params": {k: list(v) if isinstance(v, tuple) else v

@@ -139,15 +139,18 @@ class StreamEngine:
         No contact means a raw force magnitude below this.
     queue_size : int
         Frames that may wait for a busy engine on a live source; older ones are dropped.
-    model_error_std_N : array-like of shape (3,), optional
-        Std of the estimator's slowly varying error, added in quadrature to the filtered
-        std (``std_N = sqrt(P + σ²)``) so that the band covers the true force; fitted by
-        :func:`~hybridforce.stream.calibration.calibrate_smoother`.
+
+    Notes
+    -----
+    The reported ``std_N`` is the smoother's: a smoother calibrated against ground truth
+    (:meth:`KalmanForceSmoother.calibrate
+    <hybridforce.estimators.KalmanForceSmoother.calibrate>`) includes the estimator's
+    model-error std, so that the ±2σ band covers the true force.
     """
 
     def __init__(self, model, smoother=None, *, measurement_std_N: float = 0.01,
                  rebaseline_after: int | None = None, contact_threshold_N: float = 0.005,
-                 queue_size: int = 2, model_error_std_N=None):
+                 queue_size: int = 2):
         self.model = model
         if smoother is None:
             from hybridforce.estimators import KalmanForceSmoother
@@ -158,8 +161,6 @@ class StreamEngine:
         self.rebaseline_after = rebaseline_after
         self.contact_threshold_N = float(contact_threshold_N)
         self.queue_size = int(queue_size)
-        self.model_error_std_N = (None if model_error_std_N is None else
-                                  np.broadcast_to(np.asarray(model_error_std_N, float), (3,)))
         self.shape = tuple(getattr(model, "shape", None) or ()) or None
         self.reference: np.ndarray | None = None
         self.summary = StreamSummary()
@@ -281,10 +282,7 @@ class StreamEngine:
             variance = np.maximum(std, 1e-6) ** 2             # R = diag(std²), per component
             result = self.smoother.step(z, variance, t)
         self._state = _mean_std(result)
-        mean, std = self._state
-        if self.model_error_std_N is not None:
-            std = np.sqrt(std ** 2 + self.model_error_std_N ** 2)
-        return mean, std
+        return self._state
 
     def _apply_reference_policy(self, raw: np.ndarray, volume: np.ndarray) -> None:
         if np.linalg.norm(raw) < self.contact_threshold_N:
