@@ -133,6 +133,23 @@ def test_bad_ratios_and_split_kind(tmp_path):
     assert "line " in message
 
 
+def test_misspelled_preset_and_negative_seed_are_caught_before_running(tmp_path):
+    def edit(doc):
+        doc["dataset"]["simulate"]["preset"] = "phantm"
+        doc["dataset"]["simulate"]["seed"] = -1
+
+    message = _error(_variant(tmp_path, edit))
+    assert "dataset.simulate.preset: unknown simulator preset 'phantm'; did you mean " \
+           "'phantom'?" in message
+    assert "dataset.simulate.seed: Input should be greater than or equal to 0" in message
+
+
+def test_binary_file_is_not_a_study(tmp_path):
+    path = tmp_path / "data.h5"
+    path.write_bytes(b"\x89HDF\r\n\x1a\n\xff\xfe")
+    assert f"{path}: not a text (UTF-8) study YAML" in _error(path)
+
+
 def test_missing_data_file(tmp_path):
     def edit(doc):
         del doc["dataset"]["simulate"]

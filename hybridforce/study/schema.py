@@ -90,8 +90,16 @@ class SimulateSpec(_Model):
                                 "preset's).")
     shape: tuple[int, int, int] | None = Field(None, description="Working grid (Z, Y, X) in "
                                                "voxels (default: the preset's).")
-    seed: int = Field(0, description="Seed of the simulation.")
+    seed: int = Field(0, ge=0, description="Seed of the simulation.")
     store_displacement: bool = Field(False, description="Also store ground-truth displacement.")
+
+    @field_validator("preset")
+    @classmethod
+    def _known_preset(cls, preset):
+        from hybridforce.sim.presets import get_preset
+
+        get_preset(preset)  # InputError with "did you mean" for an unknown name
+        return preset
 
     @field_validator("shape")
     @classmethod

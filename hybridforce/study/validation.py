@@ -123,7 +123,10 @@ def _problem_block(path, problems: list[tuple[int | None, str, str]]) -> InputEr
 def _read_yaml(path: Path):
     if not path.is_file():
         raise InputError(f"{path}: no such study file")
-    text = path.read_text(encoding="utf-8")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text (UTF-8) study YAML") from None
     try:
         data = yaml.safe_load(text)
         root = yaml.compose(text, Loader=yaml.SafeLoader)
