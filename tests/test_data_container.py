@@ -115,6 +115,16 @@ def test_unfinished_write_leaves_a_partial_that_never_reads_as_complete(tmp_path
         load_dataset(partial)
 
 
+def test_an_unwritable_output_is_an_input_error_naming_it(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(InputError, match=r"file/set\.h5: cannot create its folder"):
+        _write(blocker / "set.h5")
+    (tmp_path / "set.h5.partial").mkdir()        # a folder stands where the .partial goes
+    with pytest.raises(InputError, match=r"set\.h5: cannot write the dataset here"):
+        _write(tmp_path / "set.h5")
+
+
 def test_resume_continues_a_partial_file(tmp_path):
     path = tmp_path / "set.h5"
     first = _write(path, only=[0, 3], finalize=False)

@@ -127,6 +127,12 @@ def test_a_volume_of_another_shape_fails_and_leaves_no_file(folder, tmp_path):
     assert list(tmp_path.glob("x.h5*")) == []
 
 
+def test_an_unwritable_output_is_an_input_error(folder, tmp_path):
+    d, csv, _, _ = folder
+    with pytest.raises(InputError, match=r"forces\.csv/x\.h5: cannot create its folder"):
+        import_dataset("folder", d, csv / "x.h5", forces_csv=csv, spacing_mm=SPACING)
+
+
 def test_folder_import_without_spacing_or_csv_says_what_to_pass(folder, tmp_path):
     d, csv, _, _ = folder
     with pytest.raises(InputError, match="--spacing"):

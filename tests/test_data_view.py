@@ -77,3 +77,15 @@ def test_save_pair_view_writes_a_png_and_rejects_bad_indices(tmp_path, capsys):
     assert main(["view", str(path), "--index", "-5", "-o", str(tmp_path / "x.png")]) == 2
     assert capsys.readouterr().err.startswith("error:")
     assert not (tmp_path / "x.png").exists()
+
+
+def test_save_pair_view_rejects_an_unknown_image_type_and_an_unwritable_place(tmp_path):
+    path = tmp_path / "v.h5"
+    with DatasetWriter(path, shape=SHAPE, spacing_mm=SPACING, n_references=1,
+                       n_samples=1) as w:
+        w.write_reference(0, _volume(0))
+        w.write_sample(0, reference_index=0, deformed=_volume(4), force=[0.0, 0.0, 0.1])
+    with pytest.raises(InputError, match=r"v\.txt: unknown image type '\.txt'.*\.png"):
+        save_pair_view(path, 0, tmp_path / "v.txt")
+    with pytest.raises(InputError, match=r"v\.h5/x\.png: cannot write the image"):
+        save_pair_view(path, 0, path / "x.png")       # a file stands where the folder goes

@@ -491,11 +491,19 @@ class DatasetWriter:
 
     def open(self) -> DatasetWriter:
         h5py = _h5py()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"{self.path}: cannot create its folder ({exc.strerror})") from None
         if self._resume and self.partial.exists():
             self._file, self._written, self._ref_written = self._open_partial(h5py)
         if self._file is None:
-            self._file = self._create()
+            try:
+                self._file = self._create()
+            except OSError as exc:
+                reason = os.strerror(exc.errno) if exc.errno else exc
+                raise InputError(f"{self.path}: cannot write the dataset here ({reason})") \
+                    from None
             self._written = np.zeros(self.n_samples, dtype=bool)
             self._ref_written = np.zeros(self.n_references, dtype=bool)
         self._unflushed = 0

@@ -197,7 +197,8 @@ def _write_dataset(output, *, kind: str, references: list, reference_names: list
                                     subject=s.subject, sequence=s.sequence, time_s=s.time_s,
                                     extra=s.extra, name=s.name)
     except BaseException:
-        writer.partial.unlink(missing_ok=True)     # an import is not resumable: leave nothing
+        if writer.partial.is_file():               # an import is not resumable: leave nothing
+            writer.partial.unlink()
         raise
     logger.info("imported %d samples (%d references) into %s", len(samples), len(references),
                 output)

@@ -187,6 +187,13 @@ def save_pair_view(dataset_path: str | os.PathLike, index: int,
         pair = ds[int(index)]
         fig = plot_pair(pair, ds.spacing_mm,
                         title=f"{Path(dataset_path).name} sample {int(index) % n}")
-    output.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(output, dpi=110)
+    formats = fig.canvas.get_supported_filetypes()
+    if output.suffix.lower().lstrip(".") not in formats:
+        raise InputError(f"{output}: unknown image type {output.suffix or '(no suffix)'!r} "
+                         f"(writable: {', '.join('.' + f for f in sorted(formats))})")
+    try:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(output, dpi=110)
+    except OSError as exc:
+        raise InputError(f"{output}: cannot write the image ({exc.strerror or exc})") from None
     return output
