@@ -200,6 +200,17 @@ def test_existing_output_needs_resume(finished):
     assert main(["study", "run", str(path), "--out", str(out)]) == 2
 
 
+def test_an_unwritable_output_is_one_line_with_exit_2(finished, tmp_path, capsys):
+    path, _ = finished
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main(["study", "run", str(path), "--out", str(blocker)]) == 2
+    assert capsys.readouterr().err == f"error: {blocker}: --out names a file, not a folder\n"
+    assert main(["study", "run", str(path), "--out", str(blocker / "out")]) == 2
+    assert capsys.readouterr().err.startswith(f"error: {blocker / 'out'}: cannot create the "
+                                              "output folder")
+
+
 def test_interrupted_study_resumes_where_it_stopped(tmp_path, cache_dir, monkeypatch):
     pipelines = [PIPELINES[0], PIPELINES[3], {"name": "ridge_b", "features": ["surface"],
                                               "estimator": "ridge"}]

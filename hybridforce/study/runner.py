@@ -78,11 +78,16 @@ def _attach_log(out: Path):
 
 
 def _prepare_out(out: Path, resume: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: --out names a file, not a folder")
     if out.exists() and not resume and any(out.iterdir()):
         raise InputError(f"{out}: output folder exists and is not empty; rerun with --resume "
                          "to continue it or choose another --out")
-    for sub in _SUBDIRS:
-        (out / sub).mkdir(parents=True, exist_ok=True)
+    try:
+        for sub in _SUBDIRS:
+            (out / sub).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{out}: cannot create the output folder ({exc.strerror})") from None
 
 
 def _dataset_summary(ds, path: Path, cfg: StudyConfig) -> dict:
