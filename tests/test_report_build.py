@@ -269,3 +269,10 @@ def test_results_that_are_not_json_are_a_clear_error(tmp_path):
     (tmp_path / "results.json").write_text("{\"schema\": \"hybridforce.results\",")
     with pytest.raises(InputError, match="results.json is not valid JSON"):
         build_report(tmp_path)
+
+
+def test_an_unwritable_report_folder_is_a_clear_error(tmp_path):
+    make_study_folder(tmp_path, full=False)
+    (tmp_path / "report").write_text("")          # a file stands where the folder goes
+    with pytest.raises(InputError, match=r"report: cannot write the report's figures"):
+        build_report(tmp_path)

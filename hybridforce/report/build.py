@@ -15,6 +15,7 @@ from pathlib import Path
 import matplotlib
 
 from hybridforce import __version__
+from hybridforce.errors import InputError
 from hybridforce.report.pages import PAGES
 from hybridforce.report.study_folder import StudyResults, load_study_results
 from hybridforce.report.tables import (
@@ -79,10 +80,14 @@ def build_report(study_dir) -> Path:
     """
     study = load_study_results(study_dir)
     folder = study.study_dir / FIGURE_FOLDER
-    folder.mkdir(exist_ok=True)
-    _clear_previous(folder)
-    for name, table in report_tables(study).items():
-        table.to_csv(folder / f"table_{name}.csv")
+    try:
+        folder.mkdir(exist_ok=True)
+        _clear_previous(folder)
+        for name, table in report_tables(study).items():
+            table.to_csv(folder / f"table_{name}.csv")
+    except OSError as exc:
+        raise InputError(f"{folder}: cannot write the report's figures and tables here "
+                         f"({exc.strerror or exc})") from None
 
     from matplotlib.backends.backend_pdf import PdfPages
 
