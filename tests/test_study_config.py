@@ -60,6 +60,15 @@ def test_template_validates_and_is_commented(tmp_path):
         write_template(path)
 
 
+def test_template_into_a_folder_or_an_unwritable_place_is_an_input_error(tmp_path):
+    with pytest.raises(InputError, match="is a folder"):
+        write_template(tmp_path, overwrite=True)
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(InputError, match=r"file/s\.yaml: cannot write the template"):
+        write_template(blocker / "s.yaml")
+
+
 def test_cli_init_then_validate(tmp_path, capsys):
     path = tmp_path / "s.yaml"
     assert main(["study", "init", str(path)]) == 0

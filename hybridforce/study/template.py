@@ -75,6 +75,11 @@ def write_template(path: str | os.PathLike = "study.yaml", *, overwrite: bool = 
     path = Path(path)
     if path.exists() and not overwrite:
         raise InputError(f"{path}: file exists; pass --force to overwrite it")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(TEMPLATE, encoding="utf-8")
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder; give the study file to write (study.yaml)")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(TEMPLATE, encoding="utf-8")
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write the template ({exc.strerror or exc})") from None
     return path
