@@ -130,6 +130,18 @@ def test_misspelled_keys_and_parameters(tmp_path):
            "did you mean 'alpha'?" in message
 
 
+def test_out_of_range_parameters_are_caught_before_running(tmp_path):
+    def edit(doc):
+        doc["pipelines"][0]["estimator"] = {"ridge": {"alpha": -1.0}}
+        doc["pipelines"][2]["cnn"]["width"] = 0
+
+    message = _error(_variant(tmp_path, edit))
+    assert "pipelines[0].estimator.ridge: estimator 'ridge': The 'alpha' parameter" in message
+    assert "Got -1.0 instead" in message
+    assert "The 'width' parameter of CNNForceEstimator must be an int in the range [1, inf)" \
+        in message
+
+
 def test_bad_ratios_and_split_kind(tmp_path):
     def edit(doc):
         doc["split"]["ratios"] = [0.8, 0.1, 0.2]

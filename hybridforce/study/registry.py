@@ -105,6 +105,12 @@ def check_params(cls, params: dict[str, Any], what: str) -> list[str]:
             did = f"; did you mean {hint!r}?" if hint else ""
             problems.append(f"unknown parameter {key!r} of {what}{did} "
                             f"(valid: {', '.join(sorted(names))})")
+    if not problems and params and hasattr(cls, "_parameter_constraints"):
+        # scikit-learn's own checks (types, ranges), which would otherwise fail only in fit
+        try:
+            cls(**_restore_tuples(cls, params))._validate_params()
+        except (TypeError, ValueError) as exc:
+            problems.append(f"{what}: {exc}")
     return problems
 
 
