@@ -211,6 +211,24 @@ def test_an_unwritable_output_is_one_line_with_exit_2(finished, tmp_path, capsys
                                               "output folder")
 
 
+def test_unlabelled_samples_are_an_input_error(tmp_path, cache_dir, capsys):
+    from hybridforce.data import DatasetWriter
+
+    data = tmp_path / "unlabelled.h5"
+    rng = np.random.default_rng(0)
+    with DatasetWriter(data, shape=(8, 8, 8), spacing_mm=(0.1, 0.1, 0.1), n_references=1,
+                       n_samples=4) as w:
+        w.write_reference(0, rng.random((8, 8, 8)))
+        for i in range(4):
+            force = [0.0, 0.0, 0.1] if i else [np.nan] * 3
+            w.write_sample(i, reference_index=0, deformed=rng.random((8, 8, 8)), force=force)
+    path = _study(tmp_path, cache_dir, pipelines=PIPELINES[:1], dataset={"path": str(data)})
+    assert main(["study", "run", str(path), "--out", str(tmp_path / "out")]) == 2
+    assert capsys.readouterr().err.endswith(
+        f"error: {data}: 1 of 4 samples have no force label (NaN); a study needs every "
+        "sample labelled\n")
+
+
 def test_interrupted_study_resumes_where_it_stopped(tmp_path, cache_dir, monkeypatch):
     pipelines = [PIPELINES[0], PIPELINES[3], {"name": "ridge_b", "features": ["surface"],
                                               "estimator": "ridge"}]

@@ -250,6 +250,10 @@ def run_study(file: str | os.PathLike, out: str | os.PathLike | None = None, res
                     len(cfg.run_seeds), out)
         ds_path = prepare_dataset(cfg.dataset)
         ds = load_dataset(ds_path)
+        unlabelled = int(np.isnan(ds.forces).any(axis=1).sum())
+        if unlabelled:
+            raise InputError(f"{ds_path}: {unlabelled} of {len(ds)} samples have no force "
+                             "label (NaN); a study needs every sample labelled")
         train, val, test = split_indices(ds, cfg.split)
         split = {"train": train, "val": val, "test": test}
         split_info = {
