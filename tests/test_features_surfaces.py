@@ -7,6 +7,7 @@ from hybridforce.errors import InputError
 from hybridforce.features import (
     indentation_map,
     register_surfaces,
+    surface_depth_map,
     surface_point_cloud,
     surface_points,
     tool_shadow_mask,
@@ -84,3 +85,11 @@ def test_bad_depth_maps_are_reported():
         indentation_map(np.zeros((4, 4)), np.zeros((4, 5)), SPACING)
     with pytest.raises(InputError, match="spacing_mm"):
         surface_points(bumpy_surface(), (1.0, -1.0, 1.0))
+
+
+@pytest.mark.parametrize("nz", [1, 2])
+def test_depth_map_of_a_volume_too_thin_for_a_parabola_is_the_argmax(nz):
+    volume = np.zeros((nz, 3, 4), np.float32)
+    volume[nz - 1, 1, 2] = 1.0
+    depth = surface_depth_map(volume)
+    np.testing.assert_array_equal(depth, np.argmax(volume, axis=0).astype(np.float32))

@@ -58,9 +58,9 @@ def surface_depth_map(volume, *, subvoxel: bool = True) -> np.ndarray:
     """
     volume = _check_volume(volume).astype(np.float32, copy=False)
     z = np.argmax(volume, axis=0)
-    if not subvoxel:
-        return z.astype(np.float32)
     nz = volume.shape[0]
+    if not subvoxel or nz < 3:  # a parabola needs the argmax and two neighbours
+        return z.astype(np.float32)
     zc = np.clip(z, 1, nz - 2)
     yy, xx = np.indices(z.shape)
     a = volume[zc - 1, yy, xx]
