@@ -194,6 +194,12 @@ def test_a_killed_writer_process_leaves_no_complete_file_and_resume_recovers(tmp
         np.testing.assert_allclose(ds.deformed(i), 0.1 * i, atol=1e-3)
 
 
+def test_a_folder_is_an_input_error_in_one_line(tmp_path):
+    with pytest.raises(InputError) as exc:
+        load_dataset(tmp_path)
+    assert str(exc.value) == f"{tmp_path}: is a folder, not a dataset file (.h5)"
+
+
 def test_truncated_file_is_an_input_error_naming_it(tmp_path):
     path = tmp_path / "whole.h5"
     _write(path)

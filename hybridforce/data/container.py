@@ -368,6 +368,8 @@ def _open_checked(path: Path):
         hint = (f"; an unfinished {partial.name} exists: rerun the command that writes it "
                 "with --resume") if partial.exists() else ""
         raise InputError(f"{path}: no such dataset file{hint}")
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder, not a dataset file (.h5)")
     try:
         f = h5py.File(path, "r")
     except OSError as exc:
