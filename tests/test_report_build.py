@@ -276,3 +276,9 @@ def test_an_unwritable_report_folder_is_a_clear_error(tmp_path):
     (tmp_path / "report").write_text("")          # a file stands where the folder goes
     with pytest.raises(InputError, match=r"report: cannot write the report's figures"):
         build_report(tmp_path)
+
+
+def test_a_file_given_as_the_study_folder_is_a_clear_error(tmp_path):
+    (tmp_path / "results.json").write_text("{}")
+    with pytest.raises(InputError, match=r"results\.json is a file, not a study folder"):
+        build_report(tmp_path / "results.json")

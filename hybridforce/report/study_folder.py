@@ -230,6 +230,9 @@ def load_study_results(study_dir) -> StudyResults:
     """
     study_dir = Path(study_dir)
     path = study_dir / "results.json"
+    if study_dir.is_file():
+        raise InputError(f"{study_dir} is a file, not a study folder (give the --out folder "
+                         "of 'hybridforce study run')")
     if not study_dir.is_dir():
         raise InputError(f"study folder {study_dir} does not exist")
     if not path.is_file():
