@@ -194,6 +194,12 @@ def test_a_killed_writer_process_leaves_no_complete_file_and_resume_recovers(tmp
         np.testing.assert_allclose(ds.deformed(i), 0.1 * i, atol=1e-3)
 
 
+def test_a_dataset_file_must_be_named_h5(tmp_path):
+    with pytest.raises(InputError, match=r"set\.txt: a dataset file is HDF5; name it with \.h5"):
+        _write(tmp_path / "set.txt")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_folder_is_an_input_error_in_one_line(tmp_path):
     with pytest.raises(InputError) as exc:
         load_dataset(tmp_path)

@@ -457,6 +457,9 @@ class DatasetWriter:
                  source="", store_displacement=False, volume_dtype="float16", resume=False,
                  store_names=False, extra_fields=None, flush_every=16):
         self.path = Path(path)
+        if self.path.suffix.lower() not in (".h5", ".hdf5"):
+            raise InputError(f"{self.path}: a dataset file is HDF5; name it with .h5 or .hdf5 "
+                             f"(got {self.path.suffix or 'no suffix'!r})")
         self.partial = self.path.with_name(self.path.name + ".partial")
         self.shape = tuple(int(s) for s in shape)
         if len(self.shape) != 3 or min(self.shape) < 1:
