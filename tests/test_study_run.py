@@ -283,6 +283,14 @@ def test_dask_cluster_gives_the_same_metrics_as_a_local_pool(tmp_path, cache_dir
             np.testing.assert_array_equal(za["y_pred"], zb["y_pred"])
 
 
+def test_a_malformed_scheduler_address_is_an_input_error():
+    from hybridforce.errors import InputError
+    from hybridforce.study.executors import DaskExecutor
+
+    with pytest.raises(InputError, match="cannot reach dask scheduler 'notanaddress'"):
+        DaskExecutor(scheduler="notanaddress")._get_client()
+
+
 def test_scheduler_address_from_the_command_line(tmp_path, cache_dir, finished):
     from dask.distributed import LocalCluster
 

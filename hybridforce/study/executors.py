@@ -210,7 +210,7 @@ class DaskExecutor(Executor):
                 logger.info("connecting to dask scheduler %s", self.scheduler)
                 try:
                     self._client = Client(self.scheduler, timeout="20s")
-                except OSError as exc:
+                except (OSError, ValueError) as exc:  # ValueError: a malformed address
                     from hybridforce.errors import InputError
 
                     raise InputError(f"executor.scheduler: cannot reach dask scheduler "
