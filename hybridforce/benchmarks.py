@@ -71,6 +71,10 @@ def environment() -> dict:
 def run_benchmark(name: str, *, sizes=None, repeats=None, device=None) -> dict:
     """Run benchmark ``name`` and return the JSON-ready envelope with its records."""
     name = look_up_option(name, BENCHMARKS, what="benchmark")
+    if device is not None:
+        from hybridforce.estimators.nets.runtime import resolve_device
+
+        resolve_device(device)  # InputError for an unknown or unavailable device
     module = importlib.import_module(BENCHMARKS[name])
     sizes = list(sizes) if sizes else [32, 64]
     records = module.run(sizes=sizes, repeats=repeats, device=device)

@@ -26,6 +26,12 @@ def test_unknown_command_is_a_one_line_error():
     assert "Traceback" not in proc.stderr
 
 
+def test_unknown_benchmark_device_is_a_one_line_error(capsys):
+    assert main(["bench", "flow", "--sizes", "16", "--device", "gpu"]) == 2
+    assert capsys.readouterr().err == ("error: device 'gpu': expected 'auto', 'cpu', 'cuda' "
+                                       "or 'cuda:N'\n")
+
+
 def test_unknown_benchmark_suggests_nearest(capsys):
     assert main(["bench", "flwo"]) == 2
     err = capsys.readouterr().err
