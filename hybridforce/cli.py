@@ -1,7 +1,9 @@
 """The ``hybridforce`` command line: argparse subcommands that only parse and call the library.
 
 Every command exits 0 on success and 2 with a one-line ``error: ...`` for bad input
-(an :class:`~hybridforce.errors.HybridforceError`); heavy imports happen inside the command.
+(an :class:`~hybridforce.errors.HybridforceError`); ``study run`` exits 1 when some of its
+runs failed (their results and the report are still written). Heavy imports happen inside
+the command.
 """
 
 from __future__ import annotations
@@ -156,12 +158,18 @@ def _add_study(sub):
 
 
 def _cmd_study_run(args):
-    from hybridforce.study import format_results_table, run_study
+    from hybridforce.study import failed_runs, format_results_table, run_study
 
     out = run_study(args.file, out=args.out, resume=args.resume, executor=args.executor,
                     scheduler=args.scheduler)
     print(format_results_table(out / "results.json"))
+    failed = failed_runs(out / "results.json")
+    if failed:
+        print(f"error: {len(failed)} run(s) failed: {', '.join(failed)} (see {out / 'study.log'}"
+              "; --resume retries them)", file=sys.stderr)
+        return 1
     print(f"study finished: {out}")
+    return 0
 
 
 def _cmd_study_validate(args):
@@ -279,7 +287,7 @@ def main(argv=None) -> int:
     saved = (logger.handlers[:], logger.level, logger.propagate)
     _configure_logging(args.verbose, args.quiet)
     try:
-        args.func(args)
+        code = args.func(args) or 0
     except HybridforceError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -291,7 +299,7 @@ def main(argv=None) -> int:
         logger.handlers[:] = saved[0]
         logger.setLevel(saved[1])
         logger.propagate = saved[2]
-    return 0
+    return int(code)
 
 
 if __name__ == "__main__":

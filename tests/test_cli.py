@@ -36,3 +36,27 @@ def test_unknown_benchmark_suggests_nearest(capsys):
     assert main(["bench", "flwo"]) == 2
     err = capsys.readouterr().err
     assert "did you mean 'flow'" in err
+
+
+def test_study_run_exits_1_when_a_run_failed(tmp_path, monkeypatch, capsys):
+    """Results and report are kept, but a partly failed study is not a success."""
+    import json
+
+    import hybridforce.study as study
+
+    out = tmp_path / "out"
+    out.mkdir()
+    entry = {"run": "flow_gp", "status": "failed", "error": "boom", "metrics": {}}
+    ok = {"run": "flow_ridge", "status": "done", "train_time_s": 0.1,
+          "latency_ms_median": 1.0,
+          "metrics": {"test": {"mae_mN": 5.0, "mae_std_mN": 1.0, "acc": 0.9, "rmae": 0.2,
+                               "r2": 0.8}}}
+    (out / "results.json").write_text(json.dumps({"pipelines": [ok, entry]}))
+    monkeypatch.setattr(study, "run_study", lambda *a, **k: out)
+    assert main(["study", "run", str(tmp_path / "any.yaml")]) == 1
+    err = capsys.readouterr().err
+    assert "1 run(s) failed: flow_gp" in err
+    entry["status"] = "done"
+    entry.update(ok, run="flow_gp")
+    (out / "results.json").write_text(json.dumps({"pipelines": [ok, entry]}))
+    assert main(["study", "run", str(tmp_path / "any.yaml")]) == 0

@@ -345,6 +345,14 @@ def format_results_table(results_path: str | os.PathLike) -> str:
     return "\n".join(lines)
 
 
+def failed_runs(results_path: str | os.PathLike) -> list[str]:
+    """Names of the runs of a results.json that did not finish (``status != "done"``)."""
+    import json
+
+    doc = json.loads(Path(results_path).read_text())
+    return [p["run"] for p in doc["pipelines"] if p.get("status") != "done"]
+
+
 def _write_example_pair(out: Path, ds, test: np.ndarray, specs, entries) -> None:
     """``example_pair.npz`` for the report: the first test pair, its flow and estimate."""
     if test.size == 0 or (out / "example_pair.npz").is_file():
