@@ -56,6 +56,7 @@ def _add_simulate(sub):
     p.add_argument("--displacement", action="store_true",
                    help="also store the ground-truth displacement fields (float16)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    p.add_argument("--force", action="store_true", help="replace an existing output file")
     p.add_argument("--workers", type=_positive_int, default=None,
                    help="rendering processes (default: up to 2); the data do not depend on it")
     p.add_argument("--raw", action="store_true",
@@ -70,7 +71,7 @@ def _cmd_simulate(args):
     path = simulate_dataset(args.output, preset=args.preset, n_pairs=args.pairs,
                             shape=args.shape, seed=args.seed,
                             store_displacement=args.displacement, resume=args.resume,
-                            workers=args.workers, raw=args.raw)
+                            workers=args.workers, raw=args.raw, overwrite=args.force)
     print(f"wrote {path}")
 
 
@@ -99,6 +100,7 @@ def _add_import(sub):
     p.add_argument("kind", help="importer: folder, thorlabs, recording4d or needle_poses")
     p.add_argument("source", nargs="+", help="input folder(s) or file(s)")
     p.add_argument("-o", "--output", required=True, help="dataset file to write (.h5)")
+    p.add_argument("--force", action="store_true", help="replace an existing output file")
     p.add_argument("--forces", help="forces CSV: file,fx,fy,fz[,t,subject,reference,sequence] "
                    "in N (folder, thorlabs)")
     p.add_argument("--spacing", type=float, nargs=3, metavar=("DZ", "DY", "DX"),
@@ -116,7 +118,7 @@ def _cmd_import(args):
 
     path = import_dataset(args.kind, args.source, args.output, forces_csv=args.forces,
                           spacing_mm=args.spacing, reference=args.reference,
-                          shape=args.shape)
+                          shape=args.shape, overwrite=args.force)
     print(f"wrote {path}")
 
 

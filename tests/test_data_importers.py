@@ -278,6 +278,13 @@ def test_cli_import_succeeds_and_reports_bad_input_in_one_line(folder, tmp_path,
     assert main(["import", "folder", str(d), "-o", str(out), "--forces", str(csv),
                  "--spacing", "0.01", "0.1", "0.2"]) == 0
     assert out.exists() and "wrote" in capsys.readouterr().out
+    assert main(["import", "folder", str(d), "-o", str(out), "--forces", str(csv),
+                 "--spacing", "0.01", "0.1", "0.2"]) == 2          # never replaced silently
+    assert "exists" in capsys.readouterr().err
+    assert main(["import", "folder", str(d), "-o", str(out), "--forces", str(csv),
+                 "--spacing", "0.01", "0.1", "0.2", "--force"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "bad.h5"
     short = _csv(tmp_path / "short.csv", "file,fx,fy,fz", [("v1.npy", 0, 0, 0.1)])
     assert main(["import", "folder", str(d), "-o", str(out), "--forces", str(short),
                  "--spacing", "0.01", "0.1", "0.2"]) == 2

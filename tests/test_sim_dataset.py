@@ -101,3 +101,18 @@ def test_benchmark_records(monkeypatch):
     (rec,) = run_benchmark(sizes=[16], repeats=1)
     assert rec["name"] == "phantom" and rec["metric"] == "pairs_per_s" and rec["size"] == 16
     assert rec["value"] > 0 and rec["n_pairs"] == 20
+
+
+def test_an_existing_dataset_is_replaced_only_with_force(tmp_path, capsys):
+    out = tmp_path / "p.h5"
+    args = ["simulate", "--preset", "phantom", "--pairs", "4", "--shape", "16", "16", "16",
+            "--workers", "1", "-o", str(out)]
+    assert main(args) == 0
+    uid = load_dataset(out).uid
+    capsys.readouterr()
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "exists" in err and "--force" in err
+    assert load_dataset(out).uid == uid  # untouched
+    assert main([*args, "--force"]) == 0
+    assert load_dataset(out).uid != uid

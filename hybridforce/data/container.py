@@ -45,8 +45,8 @@ import numpy as np
 
 from hybridforce.errors import InputError
 
-__all__ = ["Pair", "Dataset", "PairArray", "DatasetWriter", "load_dataset", "FORMAT",
-           "FORMAT_VERSION"]
+__all__ = ["Pair", "Dataset", "PairArray", "DatasetWriter", "load_dataset",
+           "check_output_path", "FORMAT", "FORMAT_VERSION"]
 
 logger = logging.getLogger(__name__)
 
@@ -393,6 +393,19 @@ def _open_checked(path: Path):
         f.close()
         raise InputError(f"{path}: dataset lacks {', '.join(missing)}")
     return f
+
+
+def check_output_path(path: str | os.PathLike, *, overwrite: bool = False) -> Path:
+    """Refuse to replace an existing dataset unless ``overwrite``; returns ``Path(path)``.
+
+    Commands that write a dataset call this before doing any work, so that a typo in an
+    output name never silently destroys a data set that took hours to make.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise InputError(f"{path}: exists; choose another output name or replace it with "
+                         "--force (overwrite=True)")
+    return path
 
 
 def load_dataset(path: str | os.PathLike) -> Dataset:

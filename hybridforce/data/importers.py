@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridforce.data.container import DatasetWriter
+from hybridforce.data.container import DatasetWriter, check_output_path
 from hybridforce.data.preprocess import resample_volume
 from hybridforce.data.readers import read_volume, to_unit_intensity, volume_suffixes
 from hybridforce.errors import InputError, look_up_option
@@ -557,7 +557,7 @@ IMPORTERS: dict[str, Callable[..., Path]] = {
 
 
 def import_dataset(kind: str, sources, output, *, forces_csv=None, spacing_mm=None,
-                   reference=None, shape=None) -> Path:
+                   reference=None, shape=None, overwrite: bool = False) -> Path:
     """Import real data of ``kind`` (one of :data:`IMPORTERS`) into a dataset file.
 
     Parameters
@@ -576,11 +576,14 @@ def import_dataset(kind: str, sources, output, *, forces_csv=None, spacing_mm=No
         The reference volume's file name (``folder``, ``thorlabs``, ``needle_poses``).
     shape : sequence of 3 int, optional
         Resample to this working grid (Z, Y, X).
+    overwrite : bool
+        Replace an existing ``output`` (otherwise an existing file is an InputError).
 
     Returns
     -------
     Path
     """
     kind = look_up_option(kind, IMPORTERS, what="importer")
+    check_output_path(output, overwrite=overwrite)
     return IMPORTERS[kind](sources, output, forces_csv=forces_csv, spacing_mm=spacing_mm,
                            reference=reference, shape=shape)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridforce.data.container import DatasetWriter
+from hybridforce.data.container import DatasetWriter, check_output_path
 from hybridforce.errors import InputError
 from hybridforce.progress import progress
 from hybridforce.sim.geometry import Grid
@@ -58,7 +58,7 @@ def _worker_init():
 def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: int = 0,
                      store_displacement: bool = False, resume: bool = False,
                      workers: int | None = None, raw: bool = False,
-                     volume_dtype: str = "float16") -> Path:
+                     volume_dtype: str = "float16", overwrite: bool = False) -> Path:
     """Simulate a data set and write it to ``path`` (HDF5, see :mod:`hybridforce.data`).
 
     Parameters
@@ -84,12 +84,15 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
     volume_dtype : {"float16", "uint8"}
         Storage of the volumes (float16 keeps the sub-1/255 detail that flow uses;
         the default phantom set of 6,600 pairs at 64³ takes about 3.6 GB).
+    overwrite : bool
+        Replace an existing ``path`` (otherwise an existing file is an InputError).
 
     Returns
     -------
     Path
         The completed file.
     """
+    check_output_path(path, overwrite=overwrite)
     preset = resolve_preset(preset)
     seed = check_seed(seed)
     grid = Grid(tuple(preset.shape if shape is None else shape))
