@@ -346,8 +346,8 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
             network.eval()
         fmt = torch.contiguous_format
         if fast_layout:
-            fmt = runtime.inference_memory_format(ARCHITECTURES[self.architecture].spatial_dims,
-                                                  device)
+            arch = ARCHITECTURES[self.architecture]
+            fmt = runtime.inference_memory_format(arch.spatial_dims, device, arch.siamese)
         if getattr(self, "_memory_format", torch.contiguous_format) != fmt:
             network.to(memory_format=fmt)  # weights re-laid out once, not on every call
             self._memory_format = fmt

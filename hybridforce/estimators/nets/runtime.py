@@ -7,8 +7,9 @@ CPU lessons applied here (see PERFORMANCE.md of the design documents):
   :func:`tune_cpu_allocator` keeps freed memory in the process (``mallopt``), at a higher
   peak memory; set ``HYBRIDFORCE_MALLOPT=0`` to leave the allocator alone.
 - ``channels_last(_3d)`` memory layout: measured here with SIAMCNN at 64³, batch 1, it
-  speeds CPU inference 1.6× with two threads but slows it 1.35× with one; so inference uses
-  it on CPU only with more than one thread (:func:`inference_memory_format`). Training
+  speeds CPU inference 1.6× with two threads but slows it 1.35× with one, and it slows the
+  single-path DIFFCNN; so inference uses it on CPU only for Siamese networks with more than
+  one thread (:func:`inference_memory_format`). Training
   keeps the default layout.
 - ``torch.set_num_threads``: one thread is nearly as fast as two for batch-1 inference.
 """
@@ -119,9 +120,17 @@ def make_grad_scaler(device: torch.device, enabled: bool):
     return None
 
 
-def inference_memory_format(spatial_dims: int, device: torch.device) -> torch.memory_format:
-    """The faster layout for inference: channels-last on multi-threaded CPU, else default."""
-    if device.type == "cpu" and torch.get_num_threads() > 1:
+def inference_memory_format(spatial_dims: int, device: torch.device,
+                            siamese: bool = True) -> torch.memory_format:
+    """The faster layout for inference: channels-last for Siamese networks on a
+    multi-threaded CPU, else the default.
+
+    Measured at batch 1 with two threads (network only): SIAMCNN 23.5 → 18.4 ms at 64³ and
+    4.0 → 3.4 ms at 32³ with channels-last, but DIFFCNN− 27.2 → 32.5 ms and 4.0 → 4.4 ms —
+    the Siamese paths run as a batch of two, which the channels-last kernels split across
+    threads; a single path of batch one does not gain.
+    """
+    if device.type == "cpu" and siamese and torch.get_num_threads() > 1:
         return torch.channels_last_3d if spatial_dims == 3 else torch.channels_last
     return torch.contiguous_format
 
