@@ -3,19 +3,11 @@
 import json
 
 import pytest
-import torch
 
 from hybridforce.benchmarks import run_benchmark
 from hybridforce.estimators.nets import ARCHITECTURES, ForceResNet, count_parameters
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One torch thread: tiny networks gain nothing from two, and lose much on a busy CPU."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_cnn_benchmark_records_every_architecture_on_the_cpu():

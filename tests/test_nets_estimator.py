@@ -16,13 +16,7 @@ from hybridforce.estimators.nets import ARCHITECTURES, CNNForceEstimator
 SIZE = 16
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One torch thread: tiny networks gain nothing from two, and lose much on a busy CPU."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _pairs(n, seed=0, size=SIZE):

@@ -9,14 +9,7 @@ from hybridforce.estimators.nets.architectures import network_input_shape, prepa
 from hybridforce.estimators.nets.network import _BOTTLENECK_REDUCTION, block_plan
 from hybridforce.features.surfaces import max_intensity_projection, surface_depth_map
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One torch thread: tiny networks gain nothing from two, and lose much on a busy CPU."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _bottleneck_params(cin, cout, stride, dims):
