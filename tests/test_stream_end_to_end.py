@@ -132,3 +132,36 @@ def test_dataset_source_replays_at_the_recorded_rate(study):
     assert all(f.force_N is not None for f in frames if not f.reference)
     with pytest.raises(InputError, match="no sequence 999"):
         DatasetSource(data, 999)
+
+
+def test_cli_refuses_a_dataset_of_another_voxel_spacing(study, tmp_path, capsys):
+    """The pipeline's features are in mm: a data set of another spacing is a user error."""
+    from hybridforce.data.container import DatasetWriter
+    from hybridforce.stream.model import pipeline_spacing_mm
+    from hybridforce.stream.run import study_spacing_mm
+    from hybridforce.study import load_pipeline
+
+    study_dir, data, sequence = study
+    ds = load_dataset(data)
+    trained = tuple(ds.spacing_mm)
+    assert pipeline_spacing_mm(load_pipeline(study_dir)) == pytest.approx(trained)
+    assert study_spacing_mm(study_dir) == pytest.approx(trained)   # what a CNN is given
+    idx = np.flatnonzero(ds.sequences == sequence)[:2]
+    other = (2 * trained[0], trained[1], trained[2])
+    path = tmp_path / "deeper.h5"
+    with DatasetWriter(path, shape=ds.shape, spacing_mm=other, n_references=1,
+                       n_samples=len(idx)) as writer:
+        writer.write_reference(0, ds.reference(ds.reference_index[idx[0]]))
+        for k, i in enumerate(idx):
+            writer.write_sample(k, reference_index=0, deformed=ds.deformed(i),
+                                force=ds.forces[i], sequence=0, time_s=float(ds.times_s[i]))
+    out = tmp_path / "estimates.csv"
+    code = main(["stream", "--model", str(study_dir), "--source", f"dataset:{path}",
+                 "--out", str(out)])
+    err = [line for line in capsys.readouterr().err.splitlines() if "error" in line]
+    assert code == 2 and len(err) == 1 and err[0].startswith("error: ")
+    err = err[0]
+    fmt = "(" + ", ".join(f"{v:.5g}" for v in other) + ") mm"
+    assert f"voxel spacing {fmt}" in err
+    assert "trained on (" + ", ".join(f"{v:.5g}" for v in trained) + ") mm" in err
+    assert not out.exists()                                  # refused before any work

@@ -213,3 +213,87 @@ def test_pipeline_model_checks_its_staged_path(offset, staged):
     np.testing.assert_allclose(std, 0.01)
     assert ("mean" in model.last_timings_ms) is staged
     assert ("pipeline" in model.last_timings_ms) is not staged
+
+
+# -- voxel spacing ------------------------------------------------------------------------------
+SPACING = (0.04, 0.15, 0.15)
+
+
+def _spaced_model():
+    model = VoxelForceModel()
+    model.spacing_mm = SPACING
+    return model
+
+
+def test_frames_of_another_voxel_spacing_are_flagged_and_the_run_goes_on():
+    t, truth = _press_hold_release(n=8)
+    frames = _frames(t, truth, truth)
+    frames[0].spacing_mm = SPACING
+    frames[2].spacing_mm = (0.08, 0.15, 0.15)                   # twice as deep voxels
+    frames[3].spacing_mm = tuple(s * (1 + 2e-4) for s in SPACING)  # within the tolerance
+    frames[5].spacing_mm = (0.04, 0.15, 0.1502)                 # 1.3e-3 off in dx
+    engine = StreamEngine(_spaced_model(), KalmanForceSmoother())
+    out = [engine.process(f) for f in frames]
+    assert out[0] is None and engine.reference is not None
+    flagged = {e["frame"]: e["reason"] for e in out[1:] if not e["valid"]}
+    assert set(flagged) == {2, 5}
+    assert "spacing (0.08, 0.15, 0.15) mm != model spacing (0.04, 0.15, 0.15) mm" in flagged[2]
+    assert out[2]["raw_force_N"] is None and all(np.isfinite(out[2]["force_N"]))
+    assert engine.summary.as_dict()["valid"] == len(t) - 2     # unknown spacing: not checked
+    # a reference of another spacing is refused like one of another shape
+    engine = StreamEngine(_spaced_model(), KalmanForceSmoother())
+    assert engine.process(Frame(np.zeros(SHAPE, np.float32), t=0.0, reference=True,
+                                spacing_mm=(0.08, 0.15, 0.15))) is None
+    assert engine.reference is None and engine.summary.rejected == 1
+    # a model without a spacing checks none
+    engine = StreamEngine(VoxelForceModel(), KalmanForceSmoother())
+    assert all(e is None or e["valid"] for e in map(engine.process, frames))
+
+
+def test_tcp_frames_of_another_voxel_spacing_are_flagged_and_the_run_goes_on():
+    source = TcpSource("127.0.0.1", 0, idle_timeout_s=1.0).start()
+    engine = StreamEngine(_spaced_model(), KalmanForceSmoother(), queue_size=50)
+    estimates, results = [], {}
+    thread = threading.Thread(target=lambda: results.update(
+        engine.run(source, on_estimate=estimates.append)), daemon=True)
+    thread.start()
+    frames = [(np.zeros(SHAPE, np.float32), 0.0, {"reference": True, "spacing_mm": SPACING})]
+    for i in range(1, 6):
+        spacing = (0.04, 0.3, 0.3) if i == 3 else SPACING
+        frames.append((_volume_with([0, 0, 0.01 * i]), 0.1 * i, {"spacing_mm": spacing}))
+    send_frames(source.address, frames)
+    thread.join(20)
+    assert not thread.is_alive()
+    assert [e["valid"] for e in estimates] == [True, True, False, True, True]
+    assert "spacing (0.04, 0.3, 0.3) mm" in estimates[2]["reason"]
+    assert (results["valid"], results["invalid"], results["dropped"]) == (4, 1, 0)
+
+
+def _write_sequence(path, spacing_mm, n=3):
+    from hybridforce.data.container import DatasetWriter
+
+    with DatasetWriter(path, shape=SHAPE, spacing_mm=spacing_mm, n_references=1,
+                       n_samples=n) as writer:
+        writer.write_reference(0, np.zeros(SHAPE, np.float32))
+        for i in range(n):
+            writer.write_sample(i, reference_index=0, deformed=_volume_with([0, 0, 0.01 * i]),
+                                force=[0, 0, 0.01 * i], sequence=0, time_s=0.1 * (i + 1))
+    return path
+
+
+def test_dataset_source_of_another_voxel_spacing_is_refused_before_the_first_frame(tmp_path):
+    from hybridforce.errors import InputError
+    from hybridforce.stream import DatasetSource
+
+    path = _write_sequence(tmp_path / "coarse.h5", (0.08, 0.15, 0.15))
+    source = DatasetSource(path)
+    model = _spaced_model()
+    engine = StreamEngine(model, KalmanForceSmoother())
+    with pytest.raises(InputError, match=r"coarse\.h5: volumes of voxel spacing "
+                       r"\(0\.08, 0\.15, 0\.15\) mm .* trained on \(0\.04, 0\.15, 0\.15\) mm"):
+        engine.run(source)
+    assert model.prepared == 0 and engine.summary.as_dict()["estimates"] == 0
+    # the right spacing (to within the tolerance) streams
+    path = _write_sequence(tmp_path / "same.h5", tuple(s * (1 - 5e-4) for s in SPACING))
+    summary = StreamEngine(_spaced_model(), KalmanForceSmoother()).run(DatasetSource(path))
+    assert (summary["valid"], summary["invalid"], summary["references"]) == (3, 0, 1)

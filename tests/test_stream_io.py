@@ -58,15 +58,18 @@ def test_frame_round_trip_through_a_socket_pair():
     vol = _volume()
     a, b = socket.socketpair()
     with a, b:
-        a.sendall(encode_frame(vol, 1.25, reference=True, force_N=[0.1, 0.2, 0.3]))
+        a.sendall(encode_frame(vol, 1.25, reference=True, force_N=[0.1, 0.2, 0.3],
+                               spacing_mm=np.array([0.04, 0.15, 0.15])))
         a.sendall(encode_frame((vol * 255).astype(np.uint8), 1.5))
         from hybridforce.stream.protocol import read_frame
 
         header, got = read_frame(b)
         assert header["t"] == 1.25 and header["reference"] is True
         assert header["force_N"] == [0.1, 0.2, 0.3]
+        assert header["spacing_mm"] == (0.04, 0.15, 0.15)
         np.testing.assert_array_equal(got, vol)
         header, got = read_frame(b)
+        assert "spacing_mm" not in header
         # uint8 is scaled to [0, 1] by 255
         np.testing.assert_allclose(got, np.floor(vol * 255) / 255, atol=1e-6)
         a.close()
@@ -82,6 +85,12 @@ def test_frame_round_trip_through_a_socket_pair():
     (json.dumps({"shape": [2, 2, 2], "dtype": "float32", "t": "x"}).encode(), "number"),
     (json.dumps({"shape": [1024, 1024, 1024], "dtype": "float32", "t": 0}).encode(),
      "exceeds the limit"),
+    *[(json.dumps({"shape": [2, 2, 2], "dtype": "float32", "t": 0, "spacing_mm": bad}).encode(),
+       "'spacing_mm' must be three finite positive") for bad in
+      ([0.04, 0.15], [0.04, 0.0, 0.15], [0.04, -0.1, 0.15], [0.04, "0.1", 0.15],
+       [0.04, True, 0.15], 0.1, {"dz": 0.04})],
+    (b'{"shape": [2, 2, 2], "dtype": "float32", "t": 0, "spacing_mm": [NaN, 0.1, 0.1]}',
+     "'spacing_mm' must be three finite positive"),
 ])
 def test_bad_headers_are_rejected(header, message):
     with pytest.raises(FrameError, match=message):
@@ -91,6 +100,8 @@ def test_bad_headers_are_rejected(header, message):
 def test_unsendable_dtype_is_refused():
     with pytest.raises(FrameError, match="not sendable"):
         encode_frame(np.zeros((2, 2, 2), dtype=np.int64), 0.0)
+    with pytest.raises(FrameError, match="spacing_mm"):
+        encode_frame(np.zeros((2, 2, 2), dtype=np.float32), 0.0, spacing_mm=(0.1, 0.1))
 
 
 # -- TCP source ----------------------------------------------------------------------------
@@ -192,9 +203,18 @@ def test_folder_source_picks_up_files_written_while_running(tmp_path):
 def test_folder_source_skips_unreadable_files(tmp_path):
     (tmp_path / "bad.npy").write_bytes(b"not a numpy file at all")
     np.savez(tmp_path / "nokey.npz", data=np.zeros(3))
+    np.savez(tmp_path / "badspacing.npz", volume=_volume(), spacing_mm=[0.04, 0.0, 0.15])
+    np.savez(tmp_path / "textspacing.npz", volume=_volume(), spacing_mm=["a", "b", "c"])
     source = FolderSource(tmp_path, poll_s=0.01, idle_timeout_s=0.2)
     assert list(source) == []
-    assert source.rejected == 2
+    assert source.rejected == 4
+
+
+def test_folder_source_reads_the_spacing_of_npz_files(tmp_path):
+    np.savez(tmp_path / "a.npz", volume=_volume(), t=0.0, spacing_mm=[0.04, 0.15, 0.15])
+    source = FolderSource(tmp_path, poll_s=0.01, idle_timeout_s=0.2)
+    frames = list(source)
+    assert [f.spacing_mm for f in frames] == [(0.04, 0.15, 0.15)]
 
 
 # -- queue and sinks ----------------------------------------------------------------------------

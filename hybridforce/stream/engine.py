@@ -4,8 +4,15 @@ For every frame the engine validates the volume and its timestamp, asks the mode
 force (and its standard deviation when the model has one), and feeds it to a Kalman
 smoother with the frame's real time step; the smoother's predictive variance per
 component is the GP's (``R = diag(std²)``) when the model gives one. A frame that cannot be
-used (NaN or inf, wrong shape, timestamp not after the last) becomes a prediction-only step
-flagged ``valid: false`` with a ``reason``.
+used (NaN or inf, wrong shape, a voxel spacing other than the model's, timestamp not after
+the last) becomes a prediction-only step flagged ``valid: false`` with a ``reason``.
+
+Features are in millimetres, so a volume of another voxel spacing would silently give a
+wrong force: when the model knows the spacing it was trained on (``model.spacing_mm``),
+a source's fixed spacing (``source.spacing_mm``, e.g. a dataset) is checked once before the
+first frame (an :class:`~hybridforce.errors.InputError` naming both), and a frame's own
+(``Frame.spacing_mm``, e.g. a TCP header or an ``.npz`` key) on every frame. Spacings agree
+within a relative :data:`SPACING_RTOL`; a model without a spacing skips the check.
 
 The model is anything with ``estimate(reference, deformed) -> (force (3,), std (3,) or
 None)`` in newtons; if it also has ``prepare_reference(reference)``, the engine calls it
@@ -36,9 +43,23 @@ from hybridforce.errors import InputError
 from hybridforce.stream.protocol import Frame
 from hybridforce.stream.summary import StreamSummary
 
-__all__ = ["StreamEngine", "FrameQueue"]
+__all__ = ["StreamEngine", "FrameQueue", "SPACING_RTOL", "same_spacing"]
 
 logger = logging.getLogger(__name__)
+
+#: Relative tolerance within which two voxel spacings are the same.
+SPACING_RTOL = 1e-3
+
+
+def same_spacing(a, b, rtol: float = SPACING_RTOL) -> bool:
+    """Whether spacings ``a`` and ``b`` ``(dz, dy, dx)`` agree within ``rtol`` per axis."""
+    a = np.asarray(a, dtype=np.float64).reshape(3)
+    b = np.asarray(b, dtype=np.float64).reshape(3)
+    return bool(np.all(np.abs(a - b) <= rtol * np.abs(b)))
+
+
+def _format_spacing(spacing) -> str:
+    return "(" + ", ".join(f"{float(v):.5g}" for v in spacing) + ") mm"
 
 
 class FrameQueue:
@@ -122,8 +143,10 @@ class StreamEngine:
     ----------
     model : object
         ``estimate(reference, deformed) -> (force (3,), std (3,) or None)``, newtons;
-        optionally ``prepare_reference(reference)`` and a ``shape`` attribute (the grid it
-        was trained on; otherwise the first reference sets it).
+        optionally ``prepare_reference(reference)``, a ``shape`` attribute (the grid it
+        was trained on; otherwise the first reference sets it) and a ``spacing_mm``
+        attribute (the voxel spacing (dz, dy, dx) in mm it was trained on; otherwise the
+        spacing is not checked).
     smoother : object, optional
         A Kalman smoother with ``step(z, R, t)`` (``z=None``: predict only; ``R`` the
         measurement variances (3,) in N²; returns the filtered mean and std (3,)) and
@@ -162,6 +185,8 @@ class StreamEngine:
         self.contact_threshold_N = float(contact_threshold_N)
         self.queue_size = int(queue_size)
         self.shape = tuple(getattr(model, "shape", None) or ()) or None
+        spacing = getattr(model, "spacing_mm", None)
+        self.spacing_mm = None if spacing is None else tuple(float(v) for v in spacing)
         self.reference: np.ndarray | None = None
         self.summary = StreamSummary()
         self._reference_requested = False
@@ -171,10 +196,15 @@ class StreamEngine:
         self._frames = 0
 
     # -- reference --------------------------------------------------------------------------
-    def set_reference(self, volume: np.ndarray, *, reset: bool = True) -> None:
-        """Take ``volume`` (Z, Y, X) as the reference; ``reset`` restarts the smoother."""
+    def set_reference(self, volume: np.ndarray, *, reset: bool = True,
+                      spacing_mm=None) -> None:
+        """Take ``volume`` (Z, Y, X) as the reference; ``reset`` restarts the smoother.
+
+        ``spacing_mm`` (dz, dy, dx), when known, must match the model's.
+        """
         volume = np.ascontiguousarray(volume, dtype=np.float32)
-        problem = self._check_volume(volume, need_shape=self.shape is not None)
+        problem = self._check_volume(volume, need_shape=self.shape is not None,
+                                     spacing_mm=spacing_mm)
         if problem:
             raise InputError(f"reference volume rejected: {problem}")
         if self.shape is None:
@@ -196,11 +226,16 @@ class StreamEngine:
         self._reference_requested = True
 
     # -- one frame --------------------------------------------------------------------------
-    def _check_volume(self, volume: np.ndarray, need_shape: bool = True) -> str | None:
+    def _check_volume(self, volume: np.ndarray, need_shape: bool = True,
+                      spacing_mm=None) -> str | None:
         if volume.ndim != 3:
             return f"expected a (Z, Y, X) volume, got shape {volume.shape}"
         if need_shape and self.shape is not None and volume.shape != self.shape:
             return f"shape {volume.shape} != model grid {self.shape}"
+        if (spacing_mm is not None and self.spacing_mm is not None
+                and not same_spacing(spacing_mm, self.spacing_mm)):
+            return (f"voxel spacing {_format_spacing(spacing_mm)} != model spacing "
+                    f"{_format_spacing(self.spacing_mm)}")
         if not np.isfinite(volume).all():
             return "volume holds NaN or inf"
         return None
@@ -212,11 +247,13 @@ class StreamEngine:
         volume = np.asarray(frame.volume)
         if volume.dtype != np.float32:
             volume = volume.astype(np.float32)
+        spacing = frame.spacing_mm
         take_reference = frame.reference or self.reference is None or (
-            self._reference_requested and self._check_volume(volume) is None)
+            self._reference_requested and self._check_volume(volume, spacing_mm=spacing) is None)
         if take_reference:
             try:
-                self.set_reference(volume, reset=frame.reference or self.reference is None)
+                self.set_reference(volume, reset=frame.reference or self.reference is None,
+                                   spacing_mm=spacing)
                 self._reference_requested = False
                 return None
             except InputError as exc:
@@ -225,7 +262,7 @@ class StreamEngine:
                     self.summary.rejected += 1
                     return None
         t = float(frame.t)
-        reason = self._check_volume(volume)
+        reason = self._check_volume(volume, spacing_mm=spacing)
         if reason is None and not np.isfinite(t):
             reason = f"timestamp {t} is not finite"
         if reason is None and self._last_t is not None and t <= self._last_t:
@@ -294,14 +331,33 @@ class StreamEngine:
             self.set_reference(volume.copy(), reset=False)
 
     # -- a whole stream -----------------------------------------------------------------------
+    def check_source(self, source) -> None:
+        """Raise InputError when ``source.spacing_mm`` (if any) is not the model's spacing."""
+        spacing = getattr(source, "spacing_mm", None)
+        if spacing is None or self.spacing_mm is None or same_spacing(spacing, self.spacing_mm):
+            return
+        label = getattr(source, "path", None) or f"source {type(source).__name__}"
+        raise InputError(f"{label}: volumes of voxel spacing {_format_spacing(spacing)} "
+                         f"(dz, dy, dx) but the model was trained on "
+                         f"{_format_spacing(self.spacing_mm)}; features are in mm, so resample "
+                         "the volumes to the model's spacing or use a model trained on this one")
+
     def run(self, source: Iterable[Frame], sink=None, *, max_frames: int | None = None,
             on_estimate: Callable[[dict], None] | None = None) -> dict:
         """Process a source until it ends (or ``max_frames`` frames); returns the summary.
 
-        Live sources (``source.live``) are read by a thread into a :class:`FrameQueue` of
+        A source with a fixed ``spacing_mm`` is checked first (:meth:`check_source`). Live
+        sources (``source.live``) are read by a thread into a :class:`FrameQueue` of
         ``queue_size`` frames, so that the engine always works on the newest volumes and
         drops the oldest when it falls behind; other sources are read on demand.
         """
+        try:
+            self.check_source(source)
+        except InputError:
+            close = getattr(source, "close", None)
+            if close is not None:
+                close()
+            raise
         live = bool(getattr(source, "live", False))
         started = time.perf_counter()
         queue = FrameQueue(self.queue_size) if live else None

@@ -16,6 +16,10 @@ When a reference is set, the staged prediction of the pair (reference, reference
 checked against ``pipeline.predict`` on the same pair (this also warms the stages up, off
 the per-frame path); if the two disagree the model falls back to ``pipeline.predict`` for
 good (and says so), so a stage's fast path can never silently change the numbers.
+
+:attr:`PipelineModel.spacing_mm` is the voxel spacing the pipeline was trained on (given,
+or else the one its feature stages carry, :func:`pipeline_spacing_mm`), so that the engine
+can refuse volumes of another spacing.
 """
 
 from __future__ import annotations
@@ -26,7 +30,9 @@ import time
 
 import numpy as np
 
-__all__ = ["PipelineModel", "stage_name"]
+from hybridforce.errors import InputError
+
+__all__ = ["PipelineModel", "stage_name", "pipeline_spacing_mm"]
 
 logger = logging.getLogger(__name__)
 
@@ -36,6 +42,29 @@ def stage_name(transformer) -> str:
     name = type(transformer).__name__.lstrip("_")
     name = re.sub(r"Features?$", "", name) or name
     return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
+
+
+def pipeline_spacing_mm(pipeline) -> tuple[float, float, float] | None:
+    """The voxel spacing (dz, dy, dx) in mm that a pipeline's feature stages compute in.
+
+    None when no stage sets ``spacing_mm`` (a CNN, or stages that take it from the data).
+
+    Raises
+    ------
+    InputError
+        Two stages carry different spacings.
+    """
+    found = None
+    for t in getattr(pipeline, "features", []):
+        spacing = getattr(t, "spacing_mm", None)
+        if spacing is None:
+            continue
+        spacing = tuple(float(v) for v in spacing)
+        if found is not None and not np.allclose(spacing, found, rtol=1e-9, atol=0):
+            raise InputError(f"the feature stages of {getattr(pipeline, 'name', None)!r} "
+                             f"disagree on the voxel spacing: {found} and {spacing} mm")
+        found = spacing
+    return found
 
 
 class PipelineModel:
@@ -48,13 +77,19 @@ class PipelineModel:
         ``predict(X, return_std=True)``.
     shape : tuple of int, optional
         The grid the pipeline was trained on (Z, Y, X); default: the first reference's.
+    spacing_mm : tuple of 3 float, optional
+        The voxel spacing (dz, dy, dx) in mm it was trained on; default: its feature
+        stages' (:func:`pipeline_spacing_mm`); None for neither (not checked).
     check_first : bool
         Check the staged prediction against ``pipeline.predict`` on every new reference.
     """
 
-    def __init__(self, pipeline, *, shape=None, check_first: bool = True):
+    def __init__(self, pipeline, *, shape=None, spacing_mm=None, check_first: bool = True):
         self.pipeline = pipeline
         self.shape = tuple(shape) if shape is not None else None
+        if spacing_mm is None:
+            spacing_mm = pipeline_spacing_mm(pipeline)
+        self.spacing_mm = None if spacing_mm is None else tuple(float(v) for v in spacing_mm)
         self.check_first = bool(check_first)
         self.last_timings_ms: dict[str, float] = {}
         self._buffer: np.ndarray | None = None

@@ -20,10 +20,16 @@ Header keys:
     Take this volume as the new reference (no contact).
 ``force_N`` (list of 3 floats, optional)
     Ground-truth force when the sender knows it (for evaluation).
+``spacing_mm`` (list of 3 floats, optional)
+    Voxel spacing ``(dz, dy, dx)`` in mm, each finite and positive. The engine compares it
+    with the spacing the model was trained on (relative tolerance
+    :data:`~hybridforce.stream.engine.SPACING_RTOL`): a frame of another spacing becomes a
+    prediction-only step flagged invalid, as a frame of the wrong shape does (features are
+    in mm, so its force would be wrong). Without it the spacing is not checked.
 
-A frame whose header is not JSON, lacks a key, names a type outside the allow-list, or
-announces more than ``max_frame_bytes`` is rejected with :class:`FrameError`; nothing on the
-wire is ever unpickled or evaluated.
+A frame whose header is not JSON, lacks a key, names a type outside the allow-list, has an
+ill-typed optional key, or announces more than ``max_frame_bytes`` is rejected with
+:class:`FrameError`; nothing on the wire is ever unpickled or evaluated.
 """
 
 from __future__ import annotations
@@ -39,7 +45,7 @@ import numpy as np
 
 __all__ = ["MAGIC", "ALLOWED_DTYPES", "MAX_HEADER_BYTES", "DEFAULT_MAX_FRAME_BYTES",
            "FrameError", "Frame", "encode_frame", "decode_header", "read_frame",
-           "send_frames", "volume_to_float32"]
+           "send_frames", "volume_to_float32", "check_spacing_mm"]
 
 MAGIC = b"HFV1"
 #: Volume element types accepted on the wire (always little-endian).
@@ -80,6 +86,9 @@ class Frame:
         ``time.perf_counter()`` when the frame arrived (latency is measured from here).
     meta : dict
         Source-specific extras (file name, sample index ...).
+    spacing_mm : tuple of 3 float or None
+        Voxel spacing ``(dz, dy, dx)`` in mm when the source knows it per frame (checked
+        against the model's by the engine); None: not checked.
     """
 
     volume: np.ndarray
@@ -89,6 +98,21 @@ class Frame:
     force_N: np.ndarray | None = None
     received: float = 0.0
     meta: dict = field(default_factory=dict)
+    spacing_mm: tuple[float, float, float] | None = None
+
+
+def check_spacing_mm(value, what: str = "spacing_mm") -> tuple[float, float, float]:
+    """Return ``value`` as ``(dz, dy, dx)`` floats in mm, else raise ValueError.
+
+    Three finite, positive real numbers are expected (a list, tuple or array of 3).
+    """
+    values = np.asarray(value).reshape(-1).tolist() if isinstance(value, np.ndarray) else value
+    if (not isinstance(values, (list, tuple)) or len(values) != 3
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                       and math.isfinite(v) and v > 0 for v in values)):
+        raise ValueError(f"{what} must be three finite positive numbers (dz, dy, dx) in mm, "
+                         f"got {value!r}")
+    return tuple(float(v) for v in values)
 
 
 def volume_to_float32(volume: np.ndarray) -> np.ndarray:
@@ -100,7 +124,7 @@ def volume_to_float32(volume: np.ndarray) -> np.ndarray:
 
 
 def encode_frame(volume: np.ndarray, t: float, *, reference: bool = False,
-                 force_N=None) -> bytes:
+                 force_N=None, spacing_mm=None) -> bytes:
     """Serialise one volume and its timestamp as a protocol frame.
 
     Parameters
@@ -113,6 +137,8 @@ def encode_frame(volume: np.ndarray, t: float, *, reference: bool = False,
         Mark the volume as the new reference.
     force_N : array-like of shape (3,), optional
         Ground-truth force in newtons.
+    spacing_mm : (dz, dy, dx), optional
+        Voxel spacing in mm (lets the receiver check it against its model's).
     """
     volume = np.asarray(volume)
     name = volume.dtype.name
@@ -124,6 +150,11 @@ def encode_frame(volume: np.ndarray, t: float, *, reference: bool = False,
         header["reference"] = True
     if force_N is not None:
         header["force_N"] = [float(v) for v in np.asarray(force_N).reshape(3)]
+    if spacing_mm is not None:
+        try:
+            header["spacing_mm"] = list(check_spacing_mm(spacing_mm))
+        except ValueError as exc:
+            raise FrameError(str(exc)) from None
     head = json.dumps(header).encode("utf-8")
     payload = np.ascontiguousarray(volume, dtype=ALLOWED_DTYPES[name]).tobytes()
     return _PREFIX.pack(MAGIC, len(head)) + head + payload
@@ -163,6 +194,12 @@ def decode_header(raw: bytes, *, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES)
     if force is not None and (not isinstance(force, list) or len(force) != 3 or not all(
             isinstance(v, (int, float)) and not isinstance(v, bool) for v in force)):
         raise FrameError(f"frame header 'force_N' must be three numbers, got {force!r}")
+    spacing = header.get("spacing_mm")
+    if spacing is not None:
+        try:
+            header["spacing_mm"] = check_spacing_mm(spacing, "frame header 'spacing_mm'")
+        except ValueError as exc:
+            raise FrameError(str(exc)) from None
     np_dtype = ALLOWED_DTYPES[dtype]
     nbytes = math.prod(shape) * np_dtype.itemsize
     if nbytes > max_frame_bytes:
@@ -230,7 +267,8 @@ def send_frames(address: tuple[str, int] | str, frames: Iterable, *,
     address : (host, port) or "host:port"
     frames : iterable
         Items ``(volume, t)`` or ``(volume, t, options)`` with ``options`` a dict of
-        :func:`encode_frame` keywords (``reference``, ``force_N``), or ready ``bytes``.
+        :func:`encode_frame` keywords (``reference``, ``force_N``, ``spacing_mm``), or
+        ready ``bytes``.
     timeout : float
         Socket timeout in seconds.
 

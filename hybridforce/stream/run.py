@@ -10,11 +10,11 @@ import numpy as np
 
 from hybridforce.errors import InputError
 from hybridforce.stream.engine import StreamEngine
-from hybridforce.stream.model import PipelineModel
+from hybridforce.stream.model import PipelineModel, pipeline_spacing_mm
 from hybridforce.stream.sinks import open_sink
 from hybridforce.stream.sources import open_source
 
-__all__ = ["run_stream", "study_grid_shape"]
+__all__ = ["run_stream", "study_grid_shape", "study_spacing_mm"]
 
 logger = logging.getLogger(__name__)
 
@@ -29,11 +29,25 @@ def study_grid_shape(model_dir) -> tuple[int, int, int] | None:
     return tuple(int(s) for s in shape) if shape and len(shape) == 3 else None
 
 
+def study_spacing_mm(model_dir) -> tuple[float, float, float] | None:
+    """The voxel spacing (dz, dy, dx) in mm of a study's data set (from ``results.json``)."""
+    path = Path(model_dir) / "results.json"
+    try:
+        spacing = json.loads(path.read_text()).get("dataset", {}).get("spacing_mm")
+        return tuple(float(s) for s in spacing) if spacing and len(spacing) == 3 else None
+    except (OSError, json.JSONDecodeError, TypeError, ValueError):
+        return None
+
+
 def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
                realtime: bool = False, out: str | None = None, max_frames: int | None = None,
                idle_timeout_s: float | None = None, rebaseline_after: int | None = None,
                queue_size: int = 2) -> dict:
     """Stream force estimates from ``source`` to ``out`` with a pipeline of a finished study.
+
+    The model's voxel spacing is its feature stages' ``spacing_mm`` or, for a pipeline
+    without one (a CNN), the study data set's (``results.json``); volumes of another
+    spacing are refused (see :mod:`hybridforce.stream.engine`).
 
     Parameters
     ----------
@@ -86,8 +100,14 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
                        "band describes the filter alone and is too narrow for estimators "
                        "with autocorrelated errors (rerun the study to calibrate it)",
                        getattr(pipe, "name", None) or pipeline)
-    engine = StreamEngine(PipelineModel(pipe, shape=shape), smoother,
+    spacing = pipeline_spacing_mm(pipe) or study_spacing_mm(model_dir)
+    engine = StreamEngine(PipelineModel(pipe, shape=shape, spacing_mm=spacing), smoother,
                           rebaseline_after=rebaseline_after, queue_size=queue_size)
+    try:
+        engine.check_source(src)
+    except InputError:
+        src.close()
+        raise
     sink = open_sink(out)
     logger.info("streaming %s with %s", source, pipe)
     try:

@@ -5,6 +5,11 @@ Every source is an iterable of :class:`~hybridforce.stream.protocol.Frame` with
 ``live`` (bool)
     Frames arrive on their own clock (the engine must drop the oldest when it falls behind)
     rather than on demand (a recording replayed as fast as possible waits for the engine).
+``spacing_mm`` (optional)
+    The voxel spacing ``(dz, dy, dx)`` in mm of every volume, when the source knows it for
+    all of them (a dataset); the engine checks it once against the model's before the
+    first frame. Sources that learn the spacing per volume put it on the frame
+    (``Frame.spacing_mm``) instead.
 ``close()``
     Release files, sockets and threads.
 
@@ -32,6 +37,7 @@ from hybridforce.stream.protocol import (
     DEFAULT_MAX_FRAME_BYTES,
     Frame,
     FrameError,
+    check_spacing_mm,
     read_frame,
     volume_to_float32,
 )
@@ -65,6 +71,7 @@ class DatasetSource:
                  speed: float = 1.0):
         from hybridforce.data import load_dataset
 
+        self.path = Path(path)
         self.dataset = load_dataset(path)
         ds = self.dataset
         sequences = ds.sequences
@@ -90,7 +97,7 @@ class DatasetSource:
             raise InputError(f"replay speed must be positive, got {speed}")
         self.speed = float(speed)
         self.shape = ds.shape
-        self.spacing_mm = ds.spacing_mm
+        self.spacing_mm = tuple(float(s) for s in ds.spacing_mm)
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -143,6 +150,13 @@ def _load_volume_file(path: Path) -> tuple[np.ndarray, dict]:
                 extras["reference"] = bool(z["reference"])
             if "force_N" in z.files:
                 extras["force_N"] = np.asarray(z["force_N"], dtype=np.float64).reshape(3)
+            if "spacing_mm" in z.files:
+                spacing = z["spacing_mm"]
+                if spacing.dtype.kind not in "fiu":
+                    raise InputError(f"{path}: 'spacing_mm' of dtype {spacing.dtype} (expected "
+                                     "three positive numbers (dz, dy, dx) in mm)")
+                extras["spacing_mm"] = check_spacing_mm(spacing.astype(np.float64),
+                                                        f"{path}: 'spacing_mm'")
     if volume.dtype.kind not in "fu":
         raise InputError(f"{path}: volume of dtype {volume.dtype} (expected float or uint)")
     return volume_to_float32(volume), extras
@@ -157,8 +171,10 @@ class FolderSource:
     already there when watching starts are taken too, oldest first. A file that cannot be
     read is skipped (counted in :attr:`rejected`) and tried again if it changes.
 
-    ``.npz`` files may carry ``volume`` (required), ``t`` (s), ``reference`` (bool) and
-    ``force_N`` (3,); a ``.npy`` holds the volume alone and is timed by its modification
+    ``.npz`` files may carry ``volume`` (required), ``t`` (s), ``reference`` (bool),
+    ``force_N`` (3,) and ``spacing_mm`` (3,) (dz, dy, dx; finite and positive, else the file
+    is skipped as unreadable; a spacing other than the model's makes the frame invalid, as
+    a wrong shape does); a ``.npy`` holds the volume alone and is timed by its modification
     time. A file whose name starts with ``reference`` is a new reference.
 
     Parameters
@@ -230,7 +246,7 @@ class FolderSource:
                 reference = extras.get("reference", path.name.startswith("reference"))
                 yield Frame(volume, t=float(t), index=n, reference=reference,
                             force_N=extras.get("force_N"), received=time.perf_counter(),
-                            meta={"file": path.name})
+                            meta={"file": path.name}, spacing_mm=extras.get("spacing_mm"))
                 n += 1
                 last_arrival = time.monotonic()
             if (self.idle_timeout_s is not None
@@ -352,7 +368,8 @@ class TcpSource:
                                        reference=bool(header.get("reference", False)),
                                        force_N=None if force is None else np.asarray(force),
                                        received=time.perf_counter(),
-                                       meta={"peer": f"{peer[0]}:{peer[1]}"}))
+                                       meta={"peer": f"{peer[0]}:{peer[1]}"},
+                                       spacing_mm=header.get("spacing_mm")))
 
     def __iter__(self) -> Iterator[Frame]:
         self.start()
