@@ -218,7 +218,8 @@ def _add_stream(sub):
     p.add_argument("--rebaseline-after", type=_positive_int, default=None, metavar="N",
                    help="take a new reference after N frames without contact")
     p.add_argument("--queue-size", type=_positive_int, default=2,
-                   help="frames that may wait before the oldest are dropped (default: 2)")
+                   help="tcp and --realtime sources: frames that may wait before the oldest "
+                   "are dropped (default: 2; a folder never drops a file)")
     p.set_defaults(func=_cmd_stream)
 
 

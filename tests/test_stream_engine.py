@@ -297,3 +297,33 @@ def test_dataset_source_of_another_voxel_spacing_is_refused_before_the_first_fra
     path = _write_sequence(tmp_path / "same.h5", tuple(s * (1 - 5e-4) for s in SPACING))
     summary = StreamEngine(_spaced_model(), KalmanForceSmoother()).run(DatasetSource(path))
     assert (summary["valid"], summary["invalid"], summary["references"]) == (3, 0, 1)
+
+
+# -- folder source: files are not perishable ----------------------------------------------------
+def test_folder_source_never_drops_a_file_for_a_slow_engine(tmp_path):
+    """32 files waiting before the start, a queue of one, a model slower than reading."""
+    from hybridforce.stream import FolderSource
+
+    n = 32
+    np.savez(tmp_path / "f000.npz", volume=np.zeros(SHAPE, np.float32), t=0.0, reference=True)
+    for k in range(1, n + 1):
+        np.savez(tmp_path / f"f{k:03d}.npz", volume=_volume_with([0, 0, 0.001 * k]),
+                 t=0.1 * k)
+    source = FolderSource(tmp_path, poll_s=0.01, idle_timeout_s=0.5)
+    engine = StreamEngine(VoxelForceModel(delay_s=0.02), KalmanForceSmoother(), queue_size=1)
+    estimates = []
+
+    def on_estimate(estimate):
+        estimates.append(estimate)
+        if len(estimates) == 5:  # one more file, written while the engine runs
+            np.savez(tmp_path / ".late.npz", volume=_volume_with([0, 0, 0.5]), t=99.0)
+            (tmp_path / ".late.npz").rename(tmp_path / "late.npz")
+
+    summary = engine.run(source, on_estimate=on_estimate)
+    assert (summary["dropped"], summary["invalid"], summary["references"]) == (0, 0, 1)
+    assert summary["valid"] == len(estimates) == n + 1
+    assert [e["t"] for e in estimates] == pytest.approx([0.1 * k for k in range(1, n + 1)]
+                                                        + [99.0])
+    raw_z = [e["raw_force_N"][2] for e in estimates]
+    assert raw_z == pytest.approx([0.001 * k for k in range(1, n + 1)] + [0.5], abs=1e-6)
+    assert not source.live                   # pulled on demand: the files wait on disk

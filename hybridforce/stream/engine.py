@@ -161,7 +161,9 @@ class StreamEngine:
     contact_threshold_N : float
         No contact means a raw force magnitude below this.
     queue_size : int
-        Frames that may wait for a busy engine on a live source; older ones are dropped.
+        Frames that may wait for a busy engine on a live source (socket, real-time replay);
+        older ones are dropped. Sources that are not live (a folder, a replay as fast as
+        possible) are read on demand and never lose a frame.
 
     Notes
     -----

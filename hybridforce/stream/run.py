@@ -68,7 +68,8 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
     rebaseline_after : int, optional
         Take a new reference after this many frames without contact.
     queue_size : int
-        Frames that may wait on a live source before the oldest are dropped.
+        Frames that may wait on a live source (TCP, ``realtime`` replay) before the oldest
+        are dropped; a folder is read on demand and never drops a file.
 
     Returns
     -------

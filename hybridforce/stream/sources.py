@@ -3,8 +3,10 @@
 Every source is an iterable of :class:`~hybridforce.stream.protocol.Frame` with
 
 ``live`` (bool)
-    Frames arrive on their own clock (the engine must drop the oldest when it falls behind)
-    rather than on demand (a recording replayed as fast as possible waits for the engine).
+    Frames arrive on their own clock and perish if not taken in time (a socket, a real-time
+    replay: the engine reads them in a thread and drops the oldest when it falls behind)
+    rather than wait to be asked for (a recording replayed as fast as possible, files in a
+    folder: the engine pulls the next frame when it is ready for it, so none is dropped).
 ``spacing_mm`` (optional)
     The voxel spacing ``(dz, dy, dx)`` in mm of every volume, when the source knows it for
     all of them (a dataset); the engine checks it once against the model's before the
@@ -171,6 +173,12 @@ class FolderSource:
     already there when watching starts are taken too, oldest first. A file that cannot be
     read is skipped (counted in :attr:`rejected`) and tried again if it changes.
 
+    Files are not perishable, so none is ever dropped because the engine is slower than the
+    writer: the folder is not a ``live`` source, the engine pulls the next file when it is
+    ready for it (backpressure: the files waiting on disk are the queue, however many). A
+    slow engine falls behind but estimates every file once, in order. ``Frame.received`` is
+    the time the file was read, so latency does not count the time it waited on disk.
+
     ``.npz`` files may carry ``volume`` (required), ``t`` (s), ``reference`` (bool),
     ``force_N`` (3,) and ``spacing_mm`` (3,) (dz, dy, dx; finite and positive, else the file
     is skipped as unreadable; a spacing other than the model's makes the frame invalid, as
@@ -186,7 +194,7 @@ class FolderSource:
         Stop when no new file arrived for this long (default: watch until closed).
     """
 
-    live = True
+    live = False
     suffixes = (".npy", ".npz")
 
     def __init__(self, directory, *, poll_s: float = 0.05, idle_timeout_s: float | None = None):
