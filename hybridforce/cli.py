@@ -38,6 +38,19 @@ def _positive_int(text: str) -> int:
     return value
 
 
+class _GridShape(argparse.Action):
+    """``--shape Z Y X``: three sizes checked as a working grid when parsed (before any work)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from hybridforce.data.preprocess import check_grid_shape
+        from hybridforce.errors import InputError
+
+        try:
+            setattr(namespace, self.dest, check_grid_shape(values))
+        except InputError as exc:
+            parser.error(f"argument {option_string}: {exc}")
+
+
 def _print_json(obj) -> None:
     json.dump(obj, sys.stdout, indent=2, default=str)
     sys.stdout.write("\n")
@@ -51,7 +64,9 @@ def _add_simulate(sub):
     p.add_argument("--pairs", type=_positive_int, default=None,
                    help="number of samples (default: the preset's)")
     p.add_argument("--shape", type=_positive_int, nargs=3, metavar=("Z", "Y", "X"),
-                   default=None, help="working grid (default: the preset's, 64 64 64)")
+                   action=_GridShape, default=None,
+                   help="working grid, at least 4 voxels per axis (default: the preset's, "
+                   "64 64 64)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     p.add_argument("--displacement", action="store_true",
                    help="also store the ground-truth displacement fields (float16)")
@@ -108,8 +123,9 @@ def _add_import(sub):
     p.add_argument("--reference", default=None,
                    help="file name of the reference volume (default: the first in name order)")
     p.add_argument("--shape", type=_positive_int, nargs=3, metavar=("Z", "Y", "X"),
-                   default=None, help="resample to this working grid (default: keep the "
-                   "native grid)")
+                   action=_GridShape, default=None,
+                   help="resample to this working grid, at least 4 voxels per axis "
+                   "(default: keep the native grid)")
     p.set_defaults(func=_cmd_import)
 
 

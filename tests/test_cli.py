@@ -60,3 +60,27 @@ def test_study_run_exits_1_when_a_run_failed(tmp_path, monkeypatch, capsys):
     entry.update(ok, run="flow_gp")
     (out / "results.json").write_text(json.dumps({"pipelines": [ok, entry]}))
     assert main(["study", "run", str(tmp_path / "any.yaml")]) == 0
+
+
+@pytest.mark.parametrize("command", [
+    ["simulate", "--preset", "phantom"],
+    ["import", "folder", "no-such-folder"],
+])
+def test_a_working_grid_below_four_voxels_is_refused_when_parsed(command, tmp_path, capsys):
+    """The same message as the library's, before any input is read or output written."""
+    from hybridforce.data.preprocess import check_grid_shape
+    from hybridforce.errors import InputError
+
+    out = tmp_path / "small.h5"
+    with pytest.raises(SystemExit) as exc:
+        main([*command, "-o", str(out), "--shape", "16", "3", "16"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    with pytest.raises(InputError) as library:
+        check_grid_shape((16, 3, 16))
+    assert err == f"error: hybridforce {command[0]}: argument --shape: {library.value}\n"
+    assert "at least 4 voxels" in err
+    assert list(tmp_path.iterdir()) == []
+    # four voxels per axis passes the parser
+    args = build_parser().parse_args([*command, "-o", str(out), "--shape", "4", "4", "4"])
+    assert args.shape == (4, 4, 4)

@@ -13,6 +13,7 @@ from hybridforce.data.importers import (
     NEEDLE_POSES_ARTEFACT_ROWS,
     NEEDLE_POSES_SPACING_MM,
     import_dataset,
+    import_folder,
     read_forces_csv,
 )
 from hybridforce.data.preprocess import block_average
@@ -79,14 +80,14 @@ def test_folder_import_with_reference_time_and_subject_columns(folder, tmp_path)
 
 
 def test_folder_import_reads_nrrd_spacing_and_resamples(tmp_path):
-    vols = _u8_volumes(2, seed=4)
+    vols = np.random.default_rng(4).integers(0, 256, (2, 8, 8, 8), dtype=np.uint8)
     for k, v in enumerate(vols):   # NRRD spacings are listed fastest axis (X) first
         nrrd.write(str(tmp_path / f"n{k}.nrrd"), v, {"spacings": SPACING[::-1]},
                    index_order="C")
     csv = _csv(tmp_path / "f.csv", "file,fx,fy,fz", [("n1.nrrd", 0, 0, 0.1)])
     ds = load_dataset(import_dataset("folder", [tmp_path / "n0.nrrd", tmp_path / "n1.nrrd"],
-                                     tmp_path / "r.h5", forces_csv=csv, shape=(4, 3, 2)))
-    assert ds.shape == (4, 3, 2)
+                                     tmp_path / "r.h5", forces_csv=csv, shape=(4, 4, 4)))
+    assert ds.shape == (4, 4, 4)
     assert ds.spacing_mm == pytest.approx((0.02, 0.2, 0.4))
     np.testing.assert_allclose(ds.deformed(0), block_average(vols[1] / 255.0, (2, 2, 2)),
                                atol=5e-4)
@@ -269,6 +270,24 @@ def test_needle_pose_npz_files_import_with_nan_forces_and_the_hexapod_pose(tmp_p
     np.testing.assert_array_equal(ds[2].reference, ds.deformed(0))
     with pytest.raises(InputError, match="carry no forces"):
         import_dataset("needle_poses", tmp_path, tmp_path / "x.h5", forces_csv="f.csv")
+
+
+def test_a_working_grid_below_four_voxels_is_refused_before_any_file_is_read(folder, tmp_path):
+    d, csv, _, _ = folder
+    out = tmp_path / "small.h5"
+    message = (r"working grid \(8, 3, 4\) is too small: need at least 4 voxels along every "
+               r"axis \(Z, Y, X\)")
+    with pytest.raises(InputError, match=message):
+        import_dataset("folder", d, out, forces_csv=csv, spacing_mm=SPACING, shape=(8, 3, 4))
+    with pytest.raises(InputError, match=message):     # not even the sources are looked at
+        import_dataset("thorlabs", tmp_path / "missing", out, shape=(8, 3, 4))
+    with pytest.raises(InputError, match=message):     # nor by an importer called directly
+        import_folder(d, out, forces_csv=csv, spacing_mm=SPACING, shape=(8, 3, 4))
+    assert not out.exists() and not (tmp_path / "small.h5.partial").exists()
+    # four voxels is the smallest grid the flow takes, and it imports
+    ds = load_dataset(import_dataset("folder", d, out, forces_csv=csv, spacing_mm=SPACING,
+                                     shape=(4, 4, 4)))
+    assert ds.shape == (4, 4, 4)
 
 
 # --- the CLI ------------------------------------------------------------------------------

@@ -89,10 +89,27 @@ def test_simulate_command(tmp_path, capsys):
     assert main(["simulate", "--preset", "tisue", "-o", str(tmp_path / "u.h5")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and "did you mean 'tissue'" in err
-    assert main(["simulate", "--shape", "2", "16", "16", "-o", str(tmp_path / "v.h5")]) == 2
-    assert "grid shape" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:          # refused by argparse, before any work
+        main(["simulate", "--shape", "2", "16", "16", "-o", str(tmp_path / "v.h5")])
+    assert exc.value.code == 2
+    assert capsys.readouterr().err == (
+        "error: hybridforce simulate: argument --shape: working grid (2, 16, 16) is too "
+        "small: need at least 4 voxels along every axis (Z, Y, X) for the optical flow and "
+        "the features\n")
     assert main(["simulate", "--seed", "-3", "-o", str(tmp_path / "w.h5")]) == 2
     assert "seed" in capsys.readouterr().err
+
+
+def test_a_grid_below_four_voxels_is_refused_by_the_library_too(tmp_path):
+    from hybridforce.sim import simulate_pair
+
+    message = r"working grid \(16, 16, 3\) is too small: need at least 4 voxels"
+    with pytest.raises(InputError, match=message):
+        simulate_dataset(tmp_path / "x.h5", n_pairs=2, shape=(16, 16, 3))
+    with pytest.raises(InputError, match=message):
+        simulate_pair(shape=(16, 16, 3))
+    assert list(tmp_path.iterdir()) == []
+    assert simulate_pair(shape=(4, 4, 4)).reference.shape == (4, 4, 4)
 
 
 def test_benchmark_records(monkeypatch):

@@ -165,6 +165,15 @@ def test_misspelled_preset_and_negative_seed_are_caught_before_running(tmp_path)
     assert "dataset.simulate.seed: Input should be greater than or equal to 0" in message
 
 
+def test_a_simulated_grid_below_four_voxels_is_caught_before_running(tmp_path):
+    def edit(doc):
+        doc["dataset"]["simulate"]["shape"] = [16, 2, 16]
+
+    message = _error(_variant(tmp_path, edit))
+    assert "dataset.simulate.shape: working grid (16, 2, 16) is too small: need at least 4 " \
+           "voxels along every axis" in message
+
+
 def test_binary_file_is_not_a_study(tmp_path):
     path = tmp_path / "data.h5"
     path.write_bytes(b"\x89HDF\r\n\x1a\n\xff\xfe")

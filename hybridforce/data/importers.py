@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridforce.data.container import DatasetWriter, check_output_path
-from hybridforce.data.preprocess import resample_volume
+from hybridforce.data.preprocess import check_grid_shape, resample_volume
 from hybridforce.data.readers import read_volume, to_unit_intensity, volume_suffixes
 from hybridforce.errors import InputError, look_up_option
 from hybridforce.progress import progress
@@ -156,9 +156,7 @@ def _target_grid(shape, spacing_mm, target):
     """Spacing after resampling ``shape`` to ``target`` (None keeps the native grid)."""
     if target is None:
         return tuple(shape), tuple(spacing_mm)
-    target = tuple(int(s) for s in target)
-    if len(target) != 3 or min(target) < 1:
-        raise InputError(f"working grid must be three positive sizes (Z, Y, X), got {target}")
+    target = check_grid_shape(target)
     return target, tuple(float(d) * n / t for d, n, t in zip(spacing_mm, shape, target))
 
 
@@ -575,7 +573,8 @@ def import_dataset(kind: str, sources, output, *, forces_csv=None, spacing_mm=No
     reference : str, optional
         The reference volume's file name (``folder``, ``thorlabs``, ``needle_poses``).
     shape : sequence of 3 int, optional
-        Resample to this working grid (Z, Y, X).
+        Resample to this working grid (Z, Y, X), at least
+        :data:`~hybridforce.data.preprocess.MIN_GRID_EDGE` voxels along every axis.
     overwrite : bool
         Replace an existing ``output`` (otherwise an existing file is an InputError).
 
@@ -584,6 +583,8 @@ def import_dataset(kind: str, sources, output, *, forces_csv=None, spacing_mm=No
     Path
     """
     kind = look_up_option(kind, IMPORTERS, what="importer")
+    if shape is not None:
+        shape = check_grid_shape(shape)   # before any file is read
     check_output_path(output, overwrite=overwrite)
     return IMPORTERS[kind](sources, output, forces_csv=forces_csv, spacing_mm=spacing_mm,
                            reference=reference, shape=shape)

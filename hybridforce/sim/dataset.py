@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridforce.data.container import DatasetWriter, check_output_path
+from hybridforce.data.preprocess import check_grid_shape
 from hybridforce.errors import InputError
 from hybridforce.progress import progress
 from hybridforce.sim.geometry import Grid
@@ -70,7 +71,8 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
     n_pairs : int, optional
         Number of samples (default: the preset's).
     shape : tuple of 3 int, optional
-        Working grid (Z, Y, X) (default: the preset's, 64³).
+        Working grid (Z, Y, X) (default: the preset's, 64³), at least
+        :data:`~hybridforce.data.preprocess.MIN_GRID_EDGE` voxels along every axis.
     seed : int
         Same seed, same data (for any number of workers).
     store_displacement : bool
@@ -92,6 +94,8 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
     Path
         The completed file.
     """
+    if shape is not None:
+        shape = check_grid_shape(shape)
     check_output_path(path, overwrite=overwrite)
     preset = resolve_preset(preset)
     seed = check_seed(seed)

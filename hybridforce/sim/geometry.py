@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hybridforce.data.preprocess import check_grid_shape
 from hybridforce.errors import InputError
 
 __all__ = ["FOV_MM", "RAW_SHAPE", "WORKING_SHAPE", "Grid"]
@@ -34,7 +35,8 @@ class Grid:
     Parameters
     ----------
     shape : tuple of 3 int
-        Voxels (Z, Y, X); every size at least 4.
+        Voxels (Z, Y, X); every size at least
+        :data:`~hybridforce.data.preprocess.MIN_GRID_EDGE` (4).
     fov_mm : tuple of 3 float
         Extent (Z in OPL, Y, X) in mm; default the scanner's :data:`FOV_MM`.
     """
@@ -43,10 +45,7 @@ class Grid:
     fov_mm: tuple[float, float, float] = FOV_MM
 
     def __post_init__(self):
-        shape = tuple(int(s) for s in self.shape)
-        if len(shape) != 3 or min(shape) < 4:
-            raise InputError(f"grid shape must be three sizes (Z, Y, X) of at least 4 voxels, "
-                             f"got {tuple(self.shape)}")
+        shape = check_grid_shape(self.shape, what="grid shape")
         if len(self.fov_mm) != 3 or min(self.fov_mm) <= 0:
             raise InputError(f"field of view must be three positive lengths in mm, got "
                              f"{self.fov_mm}")

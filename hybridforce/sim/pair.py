@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from hybridforce.data.container import Pair
+from hybridforce.data.preprocess import check_grid_shape
 from hybridforce.errors import InputError
 from hybridforce.sim.geometry import Grid
 from hybridforce.sim.presets import Preset, get_preset
@@ -53,7 +54,9 @@ def simulate_pair(preset="phantom", *, shape=(64, 64, 64), seed: int = 0, pose=N
         ``"phantom"``, ``"tissue"`` or ``"sequence"`` (the latter two give a pair of their
         material; every preset uses the quasi-static pairs protocol here).
     shape : tuple of 3 int
-        Working grid (Z, Y, X); at least 4 voxels per axis (16³ and up is realistic).
+        Working grid (Z, Y, X); at least
+        :data:`~hybridforce.data.preprocess.MIN_GRID_EDGE` (4) voxels per axis (16³ and up
+        is realistic).
     seed : int
         Everything random follows from it: the same seed gives identical output.
     pose : array_like of 4 float, optional
@@ -70,6 +73,7 @@ def simulate_pair(preset="phantom", *, shape=(64, 64, 64), seed: int = 0, pose=N
         (uz, uy, ux); ``meta`` with ``force_clean``, ``pose``, ``subject``, ``spacing_mm``,
         ``contact_radius_mm`` and the usual sample fields.
     """
+    shape = check_grid_shape(shape)
     preset = resolve_preset(preset)
     seed = check_seed(seed)
     rng = np.random.default_rng(seed)

@@ -104,9 +104,9 @@ class SimulateSpec(_Model):
     @field_validator("shape")
     @classmethod
     def _positive_shape(cls, shape):
-        if shape is not None and min(shape) < 4:
-            raise ValueError(f"every edge of the grid must be at least 4 voxels, got {shape}")
-        return shape
+        from hybridforce.data.preprocess import check_grid_shape
+
+        return None if shape is None else check_grid_shape(shape)
 
 
 class DatasetSpec(_Model):
