@@ -320,10 +320,11 @@ def test_streaming_study_smooths_each_sequence(tmp_path, cache_dir):
     assert p["status"] == "done", p.get("error")
     raw, smooth = p["metrics"]["test"], p["metrics"]["test_smoothed"]
     assert smooth["n"] == raw["n"]
-    # the smoother was calibrated against the truth of the validation sequence, and the
-    # recorded coverage is that of its band, model-error std included
+    # the smoother was calibrated against the truth of out-of-fold estimates of every
+    # train and validation sequence, and the recorded coverage is that of its band,
+    # model-error std included
     smoother = load_pipeline(out, "flow_gp_kalman").smoother
-    assert smoother.calibration_["n_samples"] == doc["split"]["n_val"] > 0
+    assert smoother.calibration_["n_samples"] == doc["split"]["n_train"] + doc["split"]["n_val"]
     with np.load(out / p["predictions"]) as z:
         assert z["y_smooth"].shape == z["y_pred"].shape
         assert np.all(z["y_smooth_std"] >= smoother.model_error_std_)
@@ -342,3 +343,21 @@ def test_simulated_data_set_is_cached_by_configuration(finished, cache_dir):
     assert os.path.samefile(json.loads((finished[1] / "results.json").read_text())
                             ["dataset"]["path"], cached)
     assert cached.stat().st_mtime_ns == stamp
+
+
+def test_out_of_fold_estimates_never_see_their_own_sequence():
+    from sklearn.dummy import DummyRegressor
+
+    from hybridforce.study.cells import out_of_fold_estimates
+
+    rng = np.random.default_rng(0)
+    groups = np.repeat([3, 7, 8, 11, 20, 21, 40], 5)
+    y = rng.normal(size=(groups.size, 3))
+    F = rng.normal(size=(groups.size, 2))
+    mean, std = out_of_fold_estimates(DummyRegressor(), F, y, groups, n_folds=3)
+    assert std is None
+    labels = np.unique(groups)
+    for k in range(3):   # groups dealt round-robin: fold k holds labels[k::3]
+        held = np.isin(groups, labels[k::3])
+        np.testing.assert_allclose(mean[held], np.broadcast_to(y[~held].mean(0), mean[held].shape))
+    assert out_of_fold_estimates(DummyRegressor(), F[:5], y[:5], groups[:5]) is None

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["feature_cell", "pipeline_cell", "atomic_write_json", "atomic_savez",
-           "load_features"]
+           "load_features", "out_of_fold_estimates"]
 
 logger = logging.getLogger(__name__)
 
@@ -131,6 +131,54 @@ def _time_single_predictions(pipe, X, indices, repeats_warmup: int = 1) -> list[
     return times
 
 
+def out_of_fold_estimates(estimator, F, y, groups, *, n_folds: int = 5,
+                          return_std: bool = False):
+    """Estimates of every row by a clone of ``estimator`` fitted without its group.
+
+    The groups (whole sequences) are dealt round-robin into ``n_folds`` folds; each fold is
+    predicted by a clone fitted on the others, so the estimates carry the errors of unseen
+    sequences, which is what a smoother's calibration needs.
+
+    Parameters
+    ----------
+    estimator : scikit-learn regressor
+        Unfitted or fitted; it is cloned, never changed.
+    F : ndarray of shape (n, k)
+        Features.
+    y : ndarray of shape (n, 3)
+        Forces (N).
+    groups : ndarray of shape (n,)
+        Sequence label of each row.
+    n_folds : int
+        At most this many folds (fewer with fewer groups).
+    return_std : bool
+        Also return the predictive std (the estimator must support ``return_std``).
+
+    Returns
+    -------
+    (mean, std) : ndarrays of shape (n, 3), or None
+        ``std`` is None unless ``return_std``; None altogether with fewer than two groups.
+    """
+    from sklearn.base import clone
+
+    labels = np.unique(groups)
+    n_folds = min(int(n_folds), labels.size)
+    if n_folds < 2:
+        return None
+    fold_of = {g: i % n_folds for i, g in enumerate(labels)}
+    fold = np.array([fold_of[g] for g in groups])
+    mean = np.empty((len(F), 3))
+    std = np.empty((len(F), 3)) if return_std else None
+    for k in range(n_folds):
+        held = fold == k
+        model = clone(estimator).fit(F[~held], y[~held])
+        if return_std:
+            mean[held], std[held] = model.predict(F[held], return_std=True)
+        else:
+            mean[held] = model.predict(F[held])
+    return mean, std
+
+
 def _coverage(y_true, mean, std, k: float) -> float | None:
     if std is None or not np.all(np.isfinite(std)):
         return None
@@ -232,18 +280,32 @@ def _pipeline_cell(spec: dict) -> dict:
         arrays["time_s"] = ds.times_s[used]
         arrays["sequence"] = ds.sequences[used]
     if spec["streaming"] and pipe.smoother is not None:
-        # calibrated against the truth of held-out estimates; the training estimates are
-        # overfit, so without a validation split only the innovation likelihood is left.
+        # calibrated against the truth of held-out estimates (the training estimates are
+        # overfit): a hybrid pipeline's estimator is refitted fold by fold on whole
+        # sequences of train + val, so every one of them is estimated unseen; a CNN uses
+        # the validation split; with neither, only the innovation likelihood is left.
         # Then each (split, sequence) run is filtered on its own, in time order.
-        tune = idx["val"] if has_val else idx["train"]
-        if not has_val:
-            logger.warning("pipeline %s: no validation split to calibrate the smoother on; "
-                           "its noise levels are fitted on the training estimates by the "
-                           "innovation likelihood and its 2σ band is not calibrated",
-                           spec["run"])
-        pipe.fit_smoother(y_pred[tune], None if y_std is None else y_std[tune],
-                          ds.times_s[tune], ds.sequences[tune],
-                          y_true=y[tune] if has_val else None)
+        fit_rows = np.concatenate([idx["train"], idx["val"]])
+        folds = None
+        if pipe.kind == "hybrid":
+            folds = out_of_fold_estimates(pipe.estimator, F[fit_rows], y[fit_rows],
+                                          ds.sequences[fit_rows],
+                                          return_std=y_std is not None)
+        if folds is not None:
+            tune, z_tune, s_tune, truth = fit_rows, folds[0], folds[1], y[fit_rows]
+            logger.info("pipeline %s: smoother calibrated on out-of-fold estimates of %d "
+                        "sequences", spec["run"], len(np.unique(ds.sequences[fit_rows])))
+        else:
+            tune = idx["val"] if has_val else idx["train"]
+            z_tune, truth = y_pred[tune], (y[tune] if has_val else None)
+            s_tune = None if y_std is None else y_std[tune]
+            if not has_val:
+                logger.warning("pipeline %s: no validation split to calibrate the smoother "
+                               "on; its noise levels are fitted on the training estimates by "
+                               "the innovation likelihood and its 2σ band is not calibrated",
+                               spec["run"])
+        pipe.fit_smoother(z_tune, s_tune, ds.times_s[tune], ds.sequences[tune],
+                          y_true=truth)
         groups = split[used] * (int(ds.sequences.max()) + 1) + ds.sequences[used]
         y_s, s_s = pipe.smooth(y_pred[used], None if y_std is None else y_std[used],
                                ds.times_s[used], groups)
