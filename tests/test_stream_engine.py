@@ -327,3 +327,23 @@ def test_folder_source_never_drops_a_file_for_a_slow_engine(tmp_path):
     raw_z = [e["raw_force_N"][2] for e in estimates]
     assert raw_z == pytest.approx([0.001 * k for k in range(1, n + 1)] + [0.5], abs=1e-6)
     assert not source.live                   # pulled on demand: the files wait on disk
+
+
+def test_error_whiteness_splits_a_slow_bias_from_white_noise():
+    from hybridforce.stream.summary import error_whiteness
+
+    rng = np.random.default_rng(5)
+    n, rho, bias_std, white_std = 20000, 0.98, 0.015, 0.004
+    err = _slow_bias(rng, n, rho=rho, std=bias_std) + rng.normal(0, white_std, (n, 3))
+    out = error_whiteness(err)
+    # closed forms: E[Δe²] / 2 = σb² (1 − ρ) + σw², E[e²] = σb² + σw²
+    white_ms = bias_std**2 * (1 - rho) + white_std**2
+    total_ms = bias_std**2 + white_std**2
+    assert out["raw_error_rms_mN"] == pytest.approx(1e3 * np.sqrt(total_ms), rel=0.1)
+    assert out["raw_error_white_rms_mN"] == pytest.approx(1e3 * np.sqrt(white_ms), rel=0.05)
+    assert out["smoothing_ratio_bound"] == pytest.approx(np.sqrt(1 - white_ms / total_ms),
+                                                         abs=0.02)
+    white = error_whiteness(rng.normal(0, white_std, (n, 3)))
+    assert white["smoothing_ratio_bound"] < 0.2          # white noise: all of it can go
+    assert white["raw_error_white_rms_mN"] == pytest.approx(1e3 * white_std, rel=0.03)
+    assert error_whiteness(err[:3]) == {}

@@ -7,25 +7,66 @@ turns them into one JSON-ready dict (:meth:`StreamSummary.as_dict`)::
     latency_ms_p50 / _p95 / _max, timings_ms_p50 {stage: ms} (the model's stages,
     ``filter``, and ``cpu``: the process's CPU time per frame, all its threads),
     mae_raw_mN, mae_smoothed_mN, smoothing_ratio, coverage_2sigma, coverage_2sigma_raw,
-    raw_error_lag1_autocorrelation, n_truth
+    raw_error_lag1_autocorrelation, raw_error_rms_mN, raw_error_white_rms_mN,
+    smoothing_ratio_bound, n_truth
 
 The accuracy keys are present when the source carries ground truth; they use the valid
 frames that have it (MAE: mean over frames of the mean over Fx, Fy, Fz of |F − F̂|, mN;
-coverage: share of components whose true force lies within ±2σ of the estimate). The
-lag-1 autocorrelation of the raw errors (mean over components, frames in arrival order)
-tells how much a causal smoother can gain: near 0 the errors are white and average out,
-near 1 they are a slowly varying bias that no filter removes.
+coverage: share of components whose true force lies within ±2σ of the estimate).
+
+The last keys tell how much any smoother could gain on this stream. Write the raw error
+as a slowly varying bias plus white noise; consecutive differences cancel the bias, so
+``raw_error_white_rms_mN = rms(Δerror) / √2`` estimates the white part (from above: a
+bias that changes between frames adds to it), ``raw_error_rms_mN`` is the whole, and
+``smoothing_ratio_bound = √(1 − white² / rms²)`` is the RMS error ratio of an ideal
+smoother that removes all of the white part and none of the bias — smoothing cannot do
+much better than this. The lag-1 autocorrelation of the raw errors (mean over components,
+frames in arrival order) says the same in another way: near 0 the errors are white and
+average out, near 1 they are a bias that no filter removes.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["StreamSummary", "format_summary"]
+__all__ = ["StreamSummary", "format_summary", "error_whiteness"]
 
 
 def _percentile(values, q) -> float | None:
     return float(np.percentile(values, q)) if len(values) else None
+
+
+def error_whiteness(err) -> dict:
+    """How white the raw errors of one stream are (see the module docstring).
+
+    Parameters
+    ----------
+    err : ndarray of shape (n, 3)
+        Raw estimate − truth (N), frames in arrival order.
+
+    Returns
+    -------
+    dict
+        ``raw_error_lag1_autocorrelation`` (mean over components), ``raw_error_rms_mN``,
+        ``raw_error_white_rms_mN``, ``smoothing_ratio_bound``; empty with fewer than 4
+        frames.
+    """
+    err = np.asarray(err, dtype=float)
+    if len(err) < 4:
+        return {}
+    out = {}
+    e = err - err.mean(axis=0)
+    denom = (e * e).sum(axis=0)
+    r1 = (e[1:] * e[:-1]).sum(axis=0) / np.where(denom > 0, denom, np.nan)
+    if np.isfinite(r1).any():
+        out["raw_error_lag1_autocorrelation"] = float(np.nanmean(r1))
+    ms = float(np.mean(err ** 2))
+    white_ms = min(float(np.mean(np.diff(err, axis=0) ** 2)) / 2.0, ms)
+    out["raw_error_rms_mN"] = float(np.sqrt(ms) * 1e3)
+    out["raw_error_white_rms_mN"] = float(np.sqrt(white_ms) * 1e3)
+    if ms > 0:
+        out["smoothing_ratio_bound"] = float(np.sqrt(1.0 - white_ms / ms))
+    return out
 
 
 class StreamSummary:
@@ -90,13 +131,7 @@ class StreamSummary:
         }
         if np.isfinite(raw_std).all():
             out["coverage_2sigma_raw"] = float((np.abs(raw - truth) <= 2 * raw_std).mean())
-        err = raw - truth
-        if len(err) > 3:
-            e = err - err.mean(axis=0)
-            denom = (e * e).sum(axis=0)
-            r1 = (e[1:] * e[:-1]).sum(axis=0) / np.where(denom > 0, denom, np.nan)
-            if np.isfinite(r1).any():
-                out["raw_error_lag1_autocorrelation"] = float(np.nanmean(r1))
+        out.update(error_whiteness(raw - truth))
         return out
 
     def as_dict(self) -> dict:
@@ -140,4 +175,9 @@ def format_summary(summary: dict) -> str:
             f"MAE raw {summary['mae_raw_mN']:.2f} mN, smoothed {summary['mae_smoothed_mN']:.2f} "
             f"mN (ratio {'-' if ratio is None else f'{ratio:.2f}'}), 2-sigma coverage "
             f"{100 * summary['coverage_2sigma']:.1f} % over {summary['n_truth']} frames")
+    if "raw_error_white_rms_mN" in summary:
+        lines.append(
+            f"raw error rms {summary['raw_error_rms_mN']:.2f} mN, of which white (frame to "
+            f"frame) {summary['raw_error_white_rms_mN']:.2f} mN: no smoother can reduce "
+            f"the rms much below {summary.get('smoothing_ratio_bound', 1.0):.2f} × raw")
     return "\n".join(lines)
