@@ -78,9 +78,10 @@ def test_tissue_preset_has_17_distinct_subjects():
     assert ref_subjects == sorted(ref_subjects)
 
 
-def test_sequences_share_a_reference_and_relax_while_held():
-    preset = get_preset("sequence")
-    plan = plan_dataset(preset, n_pairs=200, seed=2)
+@pytest.mark.parametrize("name", ["sequence", "sequence_fast"])
+def test_sequences_share_a_reference_and_relax_while_held(name):
+    preset = get_preset(name)
+    plan = plan_dataset(preset, n_pairs=200 if name == "sequence" else 4000, seed=2)
     rate = preset.sequence.volume_rate_hz
     seq = np.array([s.sequence for s in plan.samples])
     for k in np.unique(seq):
@@ -110,4 +111,13 @@ def test_bad_preset_and_values_are_input_errors():
         plan_dataset("phantom", n_pairs=0)
     with pytest.raises(InputError, match="seed"):
         plan_dataset("phantom", n_pairs=3, seed=-1)
-    assert set(PRESETS) == {"phantom", "tissue", "sequence"}
+    assert set(PRESETS) == {"phantom", "tissue", "sequence", "sequence_fast"}
+
+
+def test_fast_sequence_preset_trades_sensitivity_for_volume_rate():
+    slow, fast = get_preset("sequence"), get_preset("sequence_fast")
+    assert fast.sequence.volume_rate_hz == 100.0
+    # shot-noise-limited sensitivity ∝ exposure per A-scan: 91 kHz vs 100 × 128² A-scans/s
+    loss_db = 10 * np.log10(100 * 128 * 128 / 91e3)
+    assert slow.optics.bulk_snr_db - fast.optics.bulk_snr_db == pytest.approx(loss_db)
+    assert fast.materials is slow.materials and fast.tool == slow.tool

@@ -9,6 +9,10 @@
   strongly viscoelastic.
 * ``sequence`` — the phantom imaged continuously at the Telesto's ≈ 4.5 volumes/s during
   press–hold–release and sliding trajectories (streaming evaluation).
+* ``sequence_fast`` — the same trajectories imaged by a fast swept-source system at 100
+  volumes/s (128² A-scans per volume: a 1.64 MHz A-scan rate). Shot-noise-limited
+  sensitivity scales with the exposure per A-scan, 18× shorter than the Telesto's 91 kHz,
+  so the bulk sits 12.6 dB lower above the noise floor (38 → 25.4 dB).
 """
 
 from __future__ import annotations
@@ -156,6 +160,19 @@ PRESETS: dict[str, Preset] = {
         protocol="sequence", n_pairs=1200, materials=_phantom_materials,
         lateral_jitter_mm=0.0),
 }
+
+
+#: A-scan rate of the Telesto (Hz) and of a 100 volumes/s swept source at 128² A-scans.
+_TELESTO_ASCAN_HZ = 91e3
+_FAST_ASCAN_HZ = 100.0 * 128 * 128
+PRESETS["sequence_fast"] = PRESETS["sequence"].with_changes(
+    name="sequence_fast",
+    description="silicone phantom imaged at 100 volumes/s by a swept source (lower "
+                "sensitivity per volume) during press–hold–release and sliding trajectories",
+    n_pairs=6000,
+    optics=replace(Optics(), bulk_snr_db=Optics().bulk_snr_db
+                   - 10.0 * float(np.log10(_FAST_ASCAN_HZ / _TELESTO_ASCAN_HZ))),
+    sequence=SequenceSettings(volume_rate_hz=100.0, window_substeps=4))
 
 
 def get_preset(name: str) -> Preset:

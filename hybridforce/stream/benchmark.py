@@ -17,7 +17,11 @@ own cost, no queueing):
     ``estimator_ms_p50``, ``filter_ms_p50``, ``cpu_ms_p50`` (CPU time of all threads per
     frame: a cost that load hardly changes, about the wall time with one idle thread),
     and the accuracy on the replayed
-    sequence: ``mae_raw_mN``, ``mae_smoothed_mN``, ``smoothing_ratio``, ``coverage_2sigma``.
+    sequence: ``mae_raw_mN``, ``mae_smoothed_mN``, ``smoothing_ratio``, ``coverage_2sigma``,
+    and how white the raw errors are (:func:`~hybridforce.stream.summary.error_whiteness`):
+    ``raw_error_lag1_autocorrelation``, ``raw_error_rms_mN``, ``raw_error_white_rms_mN``,
+    ``smoothing_ratio_bound`` (the rms ratio of an ideal smoother that removes all of the
+    frame-to-frame error).
 ``siamcnn``
     :class:`~hybridforce.estimators.nets.CNNForceEstimator` at the paper's layout, trained
     for one epoch only (its latency does not depend on its weights): ``latency_ms_p50``,
@@ -200,7 +204,9 @@ def _flow_gp_kalman(ds, size, repeats) -> list[dict]:
                           **extra))
     for metric, unit in (("mae_raw_mN", "mN"), ("mae_smoothed_mN", "mN"),
                          ("smoothing_ratio", "1"), ("coverage_2sigma", "1"),
-                         ("raw_error_lag1_autocorrelation", "1")):
+                         ("raw_error_lag1_autocorrelation", "1"),
+                         ("raw_error_rms_mN", "mN"), ("raw_error_white_rms_mN", "mN"),
+                         ("smoothing_ratio_bound", "1")):
         if summary.get(metric) is not None:
             records.append(record("flow_gp_kalman", size, metric, summary[metric], unit,
                                   **extra))
