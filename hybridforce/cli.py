@@ -60,7 +60,8 @@ def _print_json(obj) -> None:
 def _add_simulate(sub):
     p = sub.add_parser("simulate", help="simulate an OCT indentation data set (HDF5)")
     p.add_argument("--preset", default="phantom",
-                   help="simulator preset: phantom, tissue, sequence or sequence_fast (default: phantom)")
+                   help="simulator preset: phantom, tissue, sequence or sequence_fast "
+                   "(default: phantom)")
     p.add_argument("--pairs", type=_positive_int, default=None,
                    help="number of samples (default: the preset's)")
     p.add_argument("--shape", type=_positive_int, nargs=3, metavar=("Z", "Y", "X"),

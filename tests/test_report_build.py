@@ -122,7 +122,7 @@ def make_study_folder(folder, *, full=True, seed=0):
                     "force_std_mN": (y_true.std(0) * 1e3).tolist(),
                     "force_min_mN": (y_true.min(0) * 1e3).tolist(),
                     "force_max_mN": (y_true.max(0) * 1e3).tolist(),
-                    "has_sequences": full},
+                    "has_sequences": full, "label_noise_mae_mN": 2.345},
         "split": {"kind": "random", "ratios": [0.6, 0.1, 0.3], "seed": 0, "n_train": N_TRAIN,
                   "n_val": N_VAL, "n_test": N_TEST, "test_subjects": []},
         "environment": {"python": "3.11", "packages": {"numpy": np.__version__},
@@ -178,6 +178,7 @@ def test_pdf_has_the_expected_pages(full_report):
         assert sum(expected in text for text in pages) >= 1, expected
     assert "Gessert et al. 2018, phantom/porcine data — other data" in pages[1]
     assert "7.70 ± 4.3" in pages[1]
+    assert "label noise (MAE vs noise-free) mN" in pages[0] and "2.35" in pages[0]
 
 
 def _fmt(value, digits):

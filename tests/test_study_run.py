@@ -68,6 +68,11 @@ def test_results_list_every_pipeline_with_the_paper_metrics(finished):
     assert doc["study"]["finished"] and doc["study"]["status"] == "complete"
     assert doc["dataset"]["n_samples"] == SIM["n_pairs"]
     assert doc["dataset"]["shape"] == SIM["shape"]
+    # the floor of every MAE against the labels: the sensor's noise on the simulated forces
+    with load_dataset(doc["dataset"]["path"]) as ds:
+        floor = 1e3 * np.abs(ds.forces - ds.forces_clean).mean()
+    assert doc["dataset"]["label_noise_mae_mN"] == pytest.approx(floor)
+    assert 0.5 < floor < 5.0      # σ 1–3 mN per axis plus 1/256 N quantisation
     split = doc["split"]
     assert split["n_train"] + split["n_val"] + split["n_test"] == SIM["n_pairs"]
     assert [p["name"] for p in doc["pipelines"]] == [p["name"] for p in PIPELINES]
@@ -361,3 +366,10 @@ def test_out_of_fold_estimates_never_see_their_own_sequence():
         held = np.isin(groups, labels[k::3])
         np.testing.assert_allclose(mean[held], np.broadcast_to(y[~held].mean(0), mean[held].shape))
     assert out_of_fold_estimates(DummyRegressor(), F[:5], y[:5], groups[:5]) is None
+
+
+def test_results_table_names_the_label_noise_floor(finished):
+    _, out = finished
+    doc = json.loads((out / "results.json").read_text())
+    table = runner.format_results_table(out / "results.json")
+    assert f"MAE {doc['dataset']['label_noise_mae_mN']:.2f} mN" in table.splitlines()[-1]

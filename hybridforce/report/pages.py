@@ -98,6 +98,9 @@ def title_page(study: StudyResults) -> list[Figure]:
         ("force max mN", format_vector(data.get("force_max_mN"))),
         ("sequences", "yes" if data.get("has_sequences") else "no"),
     ]
+    if data.get("label_noise_mae_mN") is not None:
+        dataset_items.append(("label noise (MAE vs noise-free) mN",
+                              f"{data['label_noise_mae_mN']:.2f}"))
     y_left = write_key_values(fig, 0.05, top, "Data set", dataset_items)
     ratios = split.get("ratios")
     split_items = [

@@ -90,6 +90,19 @@ def _prepare_out(out: Path, resume: bool) -> None:
         raise InputError(f"{out}: cannot create the output folder ({exc.strerror})") from None
 
 
+def label_noise_mae_mN(ds) -> float | None:
+    """MAE (mN) of the labels against the noise-free forces, where the data set has both.
+
+    The floor that no estimator scored against the labels can beat (sensor noise,
+    quantisation, drift); None for data without noise-free forces (real recordings).
+    """
+    clean = ds.forces_clean
+    known = np.isfinite(clean).all(axis=1) & np.isfinite(ds.forces).all(axis=1)
+    if not known.any():
+        return None
+    return float(np.abs(ds.forces[known] - clean[known]).mean() * 1e3)
+
+
 def _dataset_summary(ds, path: Path, cfg: StudyConfig) -> dict:
     f = ds.forces * 1e3
     return {
@@ -106,6 +119,7 @@ def _dataset_summary(ds, path: Path, cfg: StudyConfig) -> dict:
         "force_min_mN": f.min(axis=0).tolist(),
         "force_max_mN": f.max(axis=0).tolist(),
         "has_sequences": bool(np.any(ds.sequences >= 0)),
+        "label_noise_mae_mN": label_noise_mae_mN(ds),
     }
 
 
@@ -342,6 +356,10 @@ def format_results_table(results_path: str | os.PathLike) -> str:
                          f"{_fmt(m['rmae'], 3):>6} {_fmt(m['r2'], 3):>6} "
                          f"{_fmt(p['train_time_s'], 1):>8} "
                          f"{_fmt(p.get('latency_ms_median'), 1):>8}")
+    floor = (doc.get("dataset") or {}).get("label_noise_mae_mN")
+    if floor is not None:
+        lines.append(f"label noise (labels vs noise-free forces): MAE {floor:.2f} mN, "
+                     "the floor of every MAE above")
     return "\n".join(lines)
 
 

@@ -85,7 +85,8 @@ Component = Annotated[ComponentSpec, BeforeValidator(_component)]
 class SimulateSpec(_Model):
     """Simulate the data set with :func:`hybridforce.sim.simulate_dataset` (cached)."""
 
-    preset: str = Field("phantom", description="Simulator preset: phantom, tissue, sequence or sequence_fast.")
+    preset: str = Field("phantom", description="Simulator preset: phantom, tissue, sequence "
+                        "or sequence_fast.")
     n_pairs: int | None = Field(None, ge=1, description="Number of samples (default: the "
                                 "preset's).")
     shape: tuple[int, int, int] | None = Field(None, description="Working grid (Z, Y, X) in "
