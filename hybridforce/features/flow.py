@@ -3,8 +3,9 @@
 The default method is a coarse-to-fine, iterative Lucas–Kanade flow with warping, written in
 torch so that the same code runs on a CPU or a GPU:
 
-1. both volumes are pre-smoothed (Gaussian, ``presmooth_sigma``) and reduced to a pyramid by
-   averaging pairs of voxels along Z at every step and along Y, X only from step
+1. both volumes are optionally pre-smoothed (Gaussian, ``presmooth_sigma``, off by
+   default) and reduced to a pyramid by averaging pairs of voxels along Z at every step and
+   along Y, X only from step
    ``lateral_from`` on (2 on a 64² or finer lateral grid, else never): an indenting tool
    moves tissue by up to 10–25 axial voxels (41.6 µm each at 64³) but rarely by more than
    one or two lateral ones (156 µm), and the steep lateral fall-off of the axial
@@ -62,7 +63,7 @@ _DEFAULTS = {
     "window_sigma": (3.0, 1.5, 1.5),
     "smoothing_sigma": (0.0, 1.0, 1.0),
     "fill_sigma": 4.0,
-    "presmooth_sigma": 0.8,
+    "presmooth_sigma": 0.0,
     "regularization": 0.02,
     "signal_floor": 0.12,
     "texture_floor": 0.1,
@@ -102,7 +103,10 @@ def optical_flow_3d(reference, deformed, *, method: str = "hybridforce",
         levels), ``window_sigma`` (``(3, 1.5, 1.5)`` voxels (z, y, x); Lucas–Kanade window),
         ``smoothing_sigma`` (``(0, 1, 1)``; regularisation of the field after each step),
         ``fill_sigma`` (4; reach of the fill of unconfident voxels), ``presmooth_sigma``
-        (0.8), ``regularization`` (0.02; Tikhonov weight relative to the mean tensor trace),
+        (0: none; a Gaussian blur in voxels before the pyramid — it erases the lateral
+        texture that carries the tangential displacement: 0.8 doubled the lateral
+        end-point error and the tangential force error on simulated data),
+        ``regularization`` (0.02; Tikhonov weight relative to the mean tensor trace),
         ``signal_floor`` (0.12; intensity under which a voxel carries no signal),
         ``texture_floor`` (0.1; tensor eigenvalue, relative to its mean, at which texture
         counts as half-confident), ``robust_scale`` (0.05; residual scale of the Lorentzian

@@ -145,7 +145,10 @@ def _feature_jobs(cfg, ds, ds_path, out, chunk):
 
 def _stage_key(stage_spec, ds) -> str:
     stage = {"name": stage_spec.name, "params": stage_spec.params}
-    return f"{stage_spec.name}-{config_hash([stage, ds.fingerprint, list(ds.spacing_mm)])}"
+    from hybridforce.features.cache import FEATURES_VERSION
+
+    key = config_hash([stage, ds.fingerprint, list(ds.spacing_mm), FEATURES_VERSION])
+    return f"{stage_spec.name}-{key}"
 
 
 def _pipeline_jobs(cfg, ds, ds_path, out, split, files, resume):
