@@ -7,6 +7,12 @@ from filterpy.kalman import KalmanFilter
 
 from hybridforce.errors import InputError
 from hybridforce.estimators import KalmanForceSmoother
+from hybridforce.estimators.kalman_calibration import (
+    MEASUREMENT_SCALE_GRID,
+    PROCESS_NOISE_GRID,
+    filter_grid,
+    tune_noise_levels,
+)
 
 
 def _irregular_times(n, rng, mean_dt=0.1):
@@ -281,3 +287,48 @@ def test_calibration_refuses_bad_truth():
         KalmanForceSmoother().calibrate(z, np.full((20, 3), np.nan))
     with pytest.raises(InputError, match="coverage must be in"):
         KalmanForceSmoother().calibrate(z, z, coverage=1.5)
+
+
+def _slow_sequences(rng, n_seq, n=80, dt=0.2):
+    t = np.arange(n) * dt
+    truth = [0.05 * np.sin(2 * np.pi * t / 8.0 + rng.uniform(0, 6)) for _ in range(n_seq)]
+    return truth, [np.full(n, dt) for _ in range(n_seq)]
+
+
+def test_noise_levels_follow_the_one_standard_error_rule():
+    rng = np.random.default_rng(4)
+    truth, dts = _slow_sequences(rng, 5)
+    # a per-sequence bias plus a little white noise: smoothing barely matters
+    z = [y + rng.normal(0, 0.01) + rng.normal(0, 0.002, y.shape) for y in truth]
+    var = [np.full(y.shape, 1e-4) for y in truth]
+    kw = dict(initial_force_var=1.0, initial_rate_var=1.0)
+    q, r, mae = tune_noise_levels(z, var, truth, dts, **kw)
+    # the grid's MAE, per sequence and overall, recomputed directly
+    zc, yc = np.concatenate(z), np.concatenate(truth)
+    scale = np.mean((zc - yc) ** 2) / 1e-4
+    qq, rr = np.meshgrid(PROCESS_NOISE_GRID, scale * MEASUREMENT_SCALE_GRID, indexing="ij")
+    qq, rr = qq.ravel(), rr.ravel()
+    per_seq = np.array([np.abs(filter_grid(zs, vs, dt, qq, rr, **kw)[0] - ys[:, None]).mean(0)
+                        for zs, vs, ys, dt in zip(z, var, truth, dts)])
+    grid_mae = per_seq.mean(axis=0)          # equal lengths: the pooled MAE
+    best = np.argmin(grid_mae)
+    limit = grid_mae[best] + per_seq[:, best].std(ddof=1) / np.sqrt(len(z))
+    assert mae == pytest.approx(grid_mae[np.argmin(np.abs(qq - q) + np.abs(rr - r))])
+    assert mae <= limit + 1e-12
+    assert q / r == pytest.approx(np.max((qq / rr)[grid_mae <= limit]))
+    assert q / r > 1e3 * (qq / rr)[best]     # the rule moved far from the noisy minimum
+
+
+def test_calibrated_filter_still_averages_white_noise_away():
+    rng = np.random.default_rng(6)
+    truth, dts = _slow_sequences(rng, 6, n=200, dt=0.05)
+    ts = np.concatenate([np.cumsum(dt) for dt in dts])
+    groups = np.repeat(np.arange(6), 200)
+    y = np.concatenate(truth)[:, None].repeat(3, axis=1)
+    z = y + rng.normal(0, 0.01, y.shape)            # white estimation noise only
+    smoother = KalmanForceSmoother().calibrate(z[groups < 4], y[groups < 4], ts=ts[groups < 4],
+                                               groups=groups[groups < 4])
+    held = groups >= 4
+    filtered = smoother.filter(z[held], ts=ts[held], groups=groups[held])
+    filtered = filtered[0] if isinstance(filtered, tuple) else filtered
+    assert np.abs(filtered - y[held]).mean() <= 0.6 * np.abs(z[held] - y[held]).mean()

@@ -10,7 +10,9 @@ process, not the distance to the true force. When sequences with ground truth ar
 <hybridforce.estimators.KalmanForceSmoother.calibrate>` fits, per force component ``k``:
 
 1. the process noise ``q_k`` and measurement-noise scale ``r_k`` that minimise the
-   filtered MAE against the truth, on a log grid (:func:`tune_noise_levels`); the MAE fixes
+   filtered MAE against the truth, on a log grid, by the one-standard-error rule over
+   sequences (the least smoothing within one standard error of the minimum:
+   :func:`tune_noise_levels`); the MAE fixes
    their ratio, their common scale (the filter's own variance) is then the smallest whose
    ``±2 std`` band still covers ``coverage`` of the truth (:func:`scale_for_coverage`);
 2. a model-error std ``σ_k`` added in quadrature to the smoother's std,
@@ -97,6 +99,13 @@ def tune_noise_levels(z, var, y_true, dts, *, initial_force_var: float,
                       q_grid=PROCESS_NOISE_GRID, r_grid=MEASUREMENT_SCALE_GRID):
     """The ``(q, r)`` of the grid whose filtered forces are closest to the truth (MAE).
 
+    With a few sequences the grid's minimum is itself noisy, and the heavily smoothing
+    corners of the grid can win by chance (a filter that lags behind every later press).
+    The one-standard-error rule of cross-validation guards against that: among the grid
+    points whose MAE is within one standard error of the minimum (the spread of the
+    per-sequence MAEs at the minimum, over √(number of sequences)), the one that smooths
+    least — the largest ``q / r``, hence the largest Kalman gain — is returned.
+
     Parameters
     ----------
     z, var, y_true : list of ndarray of shape (n_s,)
@@ -125,16 +134,26 @@ def tune_noise_levels(z, var, y_true, dts, *, initial_force_var: float,
     qq, rr = np.meshgrid(np.asarray(q_grid, float), ratio * np.asarray(r_grid, float),
                          indexing="ij")
     qq, rr = qq.ravel(), rr.ravel()
-    abs_error, count = np.zeros(qq.size), 0
+    abs_error, count, per_sequence = np.zeros(qq.size), 0, []
     for zs, vs, ys, dt in zip(z, var, y_true, dts):
         means, _ = filter_grid(zs, vs, dt, qq, rr, initial_force_var=initial_force_var,
                                initial_rate_var=initial_rate_var,
                                constant_velocity=constant_velocity)
         known = np.isfinite(ys)
-        abs_error += np.abs(means[known] - ys[known, None]).sum(axis=0)
+        if not known.any():
+            continue
+        errors = np.abs(means[known] - ys[known, None])
+        abs_error += errors.sum(axis=0)
         count += int(known.sum())
-    best = int(np.argmin(abs_error))
-    return float(qq[best]), float(rr[best]), float(abs_error[best] / max(count, 1))
+        per_sequence.append(errors.mean(axis=0))
+    mae = abs_error / max(count, 1)
+    best = int(np.argmin(mae))
+    if len(per_sequence) > 1:
+        spread = np.asarray(per_sequence)[:, best]
+        limit = mae[best] + spread.std(ddof=1) / np.sqrt(len(spread))
+        candidates = np.flatnonzero(mae <= limit)
+        best = int(candidates[np.argmax(qq[candidates] / rr[candidates])])
+    return float(qq[best]), float(rr[best]), float(mae[best])
 
 
 def scale_for_coverage(z, var, y_true, dts, q: float, r: float, *, coverage: float = 0.9545,
