@@ -6,6 +6,8 @@
 - :class:`KalmanForceSmoother` — Kalman filter / RTS smoother / live ``step`` on sequences of
   force estimates; ``calibrate`` tunes it and a model-error std against ground truth
   (:mod:`~hybridforce.estimators.kalman_calibration`), ``fit`` by innovation likelihood.
+- :func:`~hybridforce.estimators.out_of_fold.out_of_fold_estimates` — every row estimated by
+  a clone fitted without its group (sequence), with std: what a smoother calibrates on.
 - :func:`save_estimator` / :func:`load_estimator` — pickle-free persistence
   (``model.json`` + ``model.safetensors``).
 

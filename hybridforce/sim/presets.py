@@ -170,8 +170,8 @@ PRESETS["sequence_fast"] = PRESETS["sequence"].with_changes(
     description="silicone phantom imaged at 100 volumes/s by a swept source (lower "
                 "sensitivity per volume) during press–hold–release and sliding trajectories",
     n_pairs=6000,
-    optics=replace(Optics(), bulk_snr_db=Optics().bulk_snr_db
-                   - 10.0 * float(np.log10(_FAST_ASCAN_HZ / _TELESTO_ASCAN_HZ))),
+    optics=Optics(bulk_snr_db=Optics().bulk_snr_db
+                  - 10.0 * float(np.log10(_FAST_ASCAN_HZ / _TELESTO_ASCAN_HZ))),
     sequence=SequenceSettings(volume_rate_hz=100.0, window_substeps=4))
 
 

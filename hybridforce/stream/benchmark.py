@@ -105,9 +105,8 @@ def fit_flow_gp_kalman(ds, fit, *, flow_params=None, random_state: int = 0):
     out_of_fold : (mean, std) ndarrays of shape (len(fit), 3)
         The out-of-fold estimates (N) the calibration used.
     """
-    from sklearn.base import clone
-
     from hybridforce.estimators import GaussianProcessForceEstimator, KalmanForceSmoother
+    from hybridforce.estimators.out_of_fold import out_of_fold_estimates
     from hybridforce.features import FEATURES
     from hybridforce.study import ForcePipeline
 
@@ -121,11 +120,8 @@ def fit_flow_gp_kalman(ds, fit, *, flow_params=None, random_state: int = 0):
     flow.fit(X)
     F = pipeline.transform(X)
     y, groups = ds.forces[fit], ds.sequences[fit]
-    mean, std = np.empty_like(y), np.empty_like(y)
-    for g in np.unique(groups):
-        held = groups == g
-        fold = clone(gp).fit(F[~held], y[~held])
-        mean[held], std[held] = fold.predict(F[held], return_std=True)
+    mean, std = out_of_fold_estimates(gp, F, y, groups, n_folds=len(np.unique(groups)),
+                                      return_std=True)   # one sequence per fold
     pipeline.fit_smoother(mean, std, ds.times_s[fit], groups, y_true=y)
     pipeline.fit_features(F, y, widths=[F.shape[1]])
     return pipeline, (mean, std)

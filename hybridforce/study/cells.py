@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["feature_cell", "pipeline_cell", "atomic_write_json", "atomic_savez",
-           "load_features", "out_of_fold_estimates"]
+           "load_features"]
 
 logger = logging.getLogger(__name__)
 
@@ -129,54 +129,6 @@ def _time_single_predictions(pipe, X, indices, repeats_warmup: int = 1) -> list[
         pipe.predict(x)
         times.append((time.perf_counter() - t0) * 1e3)
     return times
-
-
-def out_of_fold_estimates(estimator, F, y, groups, *, n_folds: int = 5,
-                          return_std: bool = False):
-    """Estimates of every row by a clone of ``estimator`` fitted without its group.
-
-    The groups (whole sequences) are dealt round-robin into ``n_folds`` folds; each fold is
-    predicted by a clone fitted on the others, so the estimates carry the errors of unseen
-    sequences, which is what a smoother's calibration needs.
-
-    Parameters
-    ----------
-    estimator : scikit-learn regressor
-        Unfitted or fitted; it is cloned, never changed.
-    F : ndarray of shape (n, k)
-        Features.
-    y : ndarray of shape (n, 3)
-        Forces (N).
-    groups : ndarray of shape (n,)
-        Sequence label of each row.
-    n_folds : int
-        At most this many folds (fewer with fewer groups).
-    return_std : bool
-        Also return the predictive std (the estimator must support ``return_std``).
-
-    Returns
-    -------
-    (mean, std) : ndarrays of shape (n, 3), or None
-        ``std`` is None unless ``return_std``; None altogether with fewer than two groups.
-    """
-    from sklearn.base import clone
-
-    labels = np.unique(groups)
-    n_folds = min(int(n_folds), labels.size)
-    if n_folds < 2:
-        return None
-    fold_of = {g: i % n_folds for i, g in enumerate(labels)}
-    fold = np.array([fold_of[g] for g in groups])
-    mean = np.empty((len(F), 3))
-    std = np.empty((len(F), 3)) if return_std else None
-    for k in range(n_folds):
-        held = fold == k
-        model = clone(estimator).fit(F[~held], y[~held])
-        if return_std:
-            mean[held], std[held] = model.predict(F[held], return_std=True)
-        else:
-            mean[held] = model.predict(F[held])
-    return mean, std
 
 
 def _coverage(y_true, mean, std, k: float) -> float | None:
@@ -288,6 +240,8 @@ def _pipeline_cell(spec: dict) -> dict:
         fit_rows = np.concatenate([idx["train"], idx["val"]])
         folds = None
         if pipe.kind == "hybrid":
+            from hybridforce.estimators.out_of_fold import out_of_fold_estimates
+
             folds = out_of_fold_estimates(pipe.estimator, F[fit_rows], y[fit_rows],
                                           ds.sequences[fit_rows],
                                           return_std=y_std is not None)
