@@ -47,9 +47,12 @@ def test_paper_layout_parameter_count_matches_closed_form():
         expected += sum(_bottleneck_params(i, o, s, 3) for i, o, s in plan)
         expected += plan[-1][1] * 3 + 3  # fully connected layer
         assert count_parameters(net) == expected
+        if arch == "siamcnn":
+            paper_layout = expected
+    # the default constructor is the paper layout, whose size PERFORMANCE.md gives as 1.7 M
     siam = count_parameters(ForceResNet(3, True))
-    print(f"SIAMCNN paper layout: {siam} parameters")
-    assert 1.5e6 < siam < 1.8e6  # PERFORMANCE.md: width 16 is 1.7 M
+    assert siam == paper_layout
+    assert siam == pytest.approx(1.7e6, rel=0.02)
 
 
 @pytest.mark.parametrize("name", sorted(ARCHITECTURES))
