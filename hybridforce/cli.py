@@ -42,8 +42,8 @@ class _GridShape(argparse.Action):
     """``--shape Z Y X``: three sizes checked as a working grid when parsed (before any work)."""
 
     def __call__(self, parser, namespace, values, option_string=None):
-        from hybridforce.data.preprocess import check_grid_shape
         from hybridforce.errors import InputError
+        from hybridforce.grid import check_grid_shape
 
         try:
             setattr(namespace, self.dest, check_grid_shape(values))
@@ -177,12 +177,14 @@ def _add_study(sub):
 
 
 def _cmd_study_run(args):
-    from hybridforce.study import failed_runs, format_results_table, run_study
+    from hybridforce.results import failed_runs, format_results, load_study_results
+    from hybridforce.study import run_study
 
     out = run_study(args.file, out=args.out, resume=args.resume, executor=args.executor,
                     scheduler=args.scheduler)
-    print(format_results_table(out / "results.json"))
-    failed = failed_runs(out / "results.json")
+    study = load_study_results(out)
+    print(format_results(study))
+    failed = failed_runs(study)
     if failed:
         print(f"error: {len(failed)} run(s) failed: {', '.join(failed)} (see {out / 'study.log'}"
               "; --resume retries them)", file=sys.stderr)
@@ -261,15 +263,22 @@ def _add_bench(sub):
     p.add_argument("--repeats", type=_positive_int, default=None,
                    help="timing repeats (default: the benchmark's)")
     p.add_argument("--device", default=None, help="torch device for cnn/stream (cpu, cuda)")
+    p.add_argument("--samples", type=_positive_int, nargs="+", default=None,
+                   help="estimators: training-set sizes (default: 5000)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_bench)
 
 
 def _cmd_bench(args):
-    from hybridforce.benchmarks import format_benchmark, run_benchmark
+    from hybridforce.bench import format_benchmark, run_benchmark
 
+    options = {"samples": args.samples} if args.samples else {}
+    if options and args.name != "estimators":
+        from hybridforce.errors import InputError
+
+        raise InputError("--samples is an option of the estimators benchmark only")
     result = run_benchmark(args.name, sizes=args.sizes, repeats=args.repeats,
-                           device=args.device)
+                           device=args.device, **options)
     if args.json:
         _print_json(result)
     else:

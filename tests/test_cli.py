@@ -51,14 +51,18 @@ def test_study_run_exits_1_when_a_run_failed(tmp_path, monkeypatch, capsys):
           "latency_ms_median": 1.0,
           "metrics": {"test": {"mae_mN": 5.0, "mae_std_mN": 1.0, "acc": 0.9, "rmae": 0.2,
                                "r2": 0.8}}}
-    (out / "results.json").write_text(json.dumps({"pipelines": [ok, entry]}))
+    (out / "results.json").write_text(json.dumps({"schema": "hybridforce.results",
+                                                   "schema_version": 2,
+                                                   "pipelines": [ok, entry]}))
     monkeypatch.setattr(study, "run_study", lambda *a, **k: out)
     assert main(["study", "run", str(tmp_path / "any.yaml")]) == 1
     err = capsys.readouterr().err
     assert "1 run(s) failed: flow_gp" in err
     entry["status"] = "done"
     entry.update(ok, run="flow_gp")
-    (out / "results.json").write_text(json.dumps({"pipelines": [ok, entry]}))
+    (out / "results.json").write_text(json.dumps({"schema": "hybridforce.results",
+                                                   "schema_version": 2,
+                                                   "pipelines": [ok, entry]}))
     assert main(["study", "run", str(tmp_path / "any.yaml")]) == 0
 
 
@@ -68,8 +72,8 @@ def test_study_run_exits_1_when_a_run_failed(tmp_path, monkeypatch, capsys):
 ])
 def test_a_working_grid_below_four_voxels_is_refused_when_parsed(command, tmp_path, capsys):
     """The same message as the library's, before any input is read or output written."""
-    from hybridforce.data.preprocess import check_grid_shape
     from hybridforce.errors import InputError
+    from hybridforce.grid import check_grid_shape
 
     out = tmp_path / "small.h5"
     with pytest.raises(SystemExit) as exc:

@@ -58,6 +58,8 @@ def test_sklearn_compatible(estimator, check):
 
 def test_importing_the_package_does_not_import_torch():
     code = ("import sys, hybridforce.estimators as e; "
-            "assert 'torch' not in sys.modules, 'torch imported'; "
-            "assert set(e.ESTIMATORS) >= {'ridge', 'linear', 'gaussian_process'}")
+            "from hybridforce.pipeline import registry; "
+            "assert registry.component_class('estimator', 'ridge') is e.LinearForceEstimator; "
+            "assert registry.names('architecture'); "
+            "assert 'torch' not in sys.modules, 'torch imported'")
     subprocess.run([sys.executable, "-c", code], check=True)

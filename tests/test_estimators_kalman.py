@@ -122,7 +122,7 @@ def test_missing_measurement_widens_the_covariance():
     _, std = KalmanForceSmoother().filter(z, ts=t)
     assert np.all(std[20] > std[19]) and np.all(std[20] > std[21])
     # streaming: a None frame predicts only, and the std grows with each one
-    live = KalmanForceSmoother()
+    live = KalmanForceSmoother().live()
     for k in range(20):
         live.step(z[k], t=t[k])
     _, before = live.step(z[19], t=2.0)
@@ -138,19 +138,31 @@ def test_streaming_steps_equal_the_batch_filter_and_forecast_extrapolates():
     R = np.full_like(z, 0.005**2)
     smoother = KalmanForceSmoother(process_noise=0.1)
     batch_mean, batch_std = smoother.filter(z, R, t)
+    live = smoother.live()
     for k in range(30):
-        mean, std = smoother.step(z[k], R=R[k], t=t[k])
+        mean, std = live.step(z[k], R=R[k], t=t[k])
         np.testing.assert_allclose(mean, batch_mean[k], rtol=1e-12, atol=1e-15)
         np.testing.assert_allclose(std, batch_std[k], rtol=1e-12)
-    # forecast: x = F(h) x (force + h rate), P = F P F^T + Q(h)
-    state = smoother._stream["kf"]
-    h = 0.25
-    ahead, ahead_std = smoother.forecast(h)
-    np.testing.assert_allclose(ahead, state.x[:3, 0] + h * state.x[3:, 0])
+    # forecast: x = F(h) x (force + h rate), P = F P F^T + Q(h), against filterpy
+    d, h = 3, 0.25
+    kf = KalmanFilter(dim_x=2 * d, dim_z=d)
+    kf.x, kf.P, kf.H = np.zeros((2 * d, 1)), np.eye(2 * d), np.eye(d, 2 * d)
+    for k, dt in enumerate(np.diff(t, prepend=t[0])):
+        kf.predict(F=np.block([[np.eye(d), dt * np.eye(d)], [np.zeros((d, d)), np.eye(d)]]),
+                   Q=Q_continuous_white_noise(dim=2, dt=dt, spectral_density=0.1,
+                                              block_size=d, order_by_dim=False))
+        kf.update(z[k], R=np.diag(R[k]))
+    F = np.block([[np.eye(d), h * np.eye(d)], [np.zeros((d, d)), np.eye(d)]])
+    Q = Q_continuous_white_noise(dim=2, dt=h, spectral_density=0.1, block_size=d,
+                                 order_by_dim=False)
+    ahead, ahead_std = live.forecast(h)
+    np.testing.assert_allclose(ahead, (F @ kf.x)[:d, 0], rtol=1e-10)
+    np.testing.assert_allclose(ahead_std, np.sqrt(np.diag(F @ kf.P @ F.T + Q)[:d]),
+                               rtol=1e-10)
     assert np.all(ahead_std > std)
-    np.testing.assert_allclose(smoother.forecast(0.0)[0], mean)
-    smoother.reset()
-    np.testing.assert_allclose(smoother.step(z[0], R=R[0], t=t[0])[0], batch_mean[0])
+    np.testing.assert_allclose(live.forecast(0.0)[0], mean)
+    live.reset()
+    np.testing.assert_allclose(live.step(z[0], R=R[0], t=t[0])[0], batch_mean[0])
 
 
 def test_groups_are_filtered_separately_and_in_time_order():
@@ -174,11 +186,12 @@ def test_bad_sequences_are_refused():
         smoother.filter(z, Rs=np.ones((5, 2)))
     with pytest.raises(InputError, match="ts must hold 5"):
         smoother.filter(z, ts=np.arange(4.0))
-    with pytest.raises(InputError, match="needs a measurement"):
-        KalmanForceSmoother().step(None)
-    smoother.step(np.zeros(3), t=1.0)
-    with pytest.raises(InputError, match="before the previous"):
-        smoother.step(np.zeros(3), t=0.5)
+    live = smoother.live()
+    live.step(np.zeros(3), t=1.0)
+    with pytest.raises(ValueError, match="before the previous"):
+        live.step(np.zeros(3), t=0.5)
+    with pytest.raises(ValueError, match="needs a step first"):
+        smoother.live().forecast(0.1)
 
 
 # --- calibration against ground truth ----------------------------------------------------
@@ -247,11 +260,12 @@ def test_model_error_std_is_added_in_quadrature_everywhere():
         np.testing.assert_allclose(np.sqrt(np.diagonal(cov, axis1=1, axis2=2)), std)
     first = g == 0
     batch_mean, batch_std = smoother.filter(z[first], ts=t[first])
+    live = smoother.live()
     for k in np.flatnonzero(first):
-        mean, std = smoother.step(z[k], t=t[k])
+        mean, std = live.step(z[k], t=t[k])
     np.testing.assert_allclose(mean, batch_mean[-1])
     np.testing.assert_allclose(std, batch_std[-1])
-    assert np.all(smoother.forecast(0.0)[1] >= sigma)
+    assert np.all(live.forecast(0.0)[1] >= sigma)
     # a likelihood fit forgets the calibration
     assert np.all(smoother.fit(z, ts=t, groups=g).model_error_std_ == 0)
     assert not hasattr(smoother, "calibration_")

@@ -127,7 +127,7 @@ def test_unknown_method_and_parameter_suggest_names():
 
 
 def test_sign_convention_against_the_simulator_ground_truth():
-    from hybridforce.features.benchmark import endpoint_errors, evaluation_masks
+    from hybridforce.bench.flow import endpoint_errors, evaluation_masks
     from hybridforce.sim import simulate_pair
 
     pair = simulate_pair("phantom", shape=(32, 32, 32), seed=3)

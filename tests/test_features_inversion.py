@@ -5,7 +5,7 @@ import pytest
 
 from hybridforce.errors import InputError
 from hybridforce.features import boussinesq_inversion
-from hybridforce.sim.elasticity import point_load_displacement
+from hybridforce.halfspace import point_load_displacement
 
 SPACING = np.array([0.0416, 0.156, 0.156])
 SHAPE = (32, 32, 32)

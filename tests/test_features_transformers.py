@@ -10,7 +10,6 @@ from sklearn.pipeline import make_pipeline
 from hybridforce.data.container import DatasetWriter, load_dataset
 from hybridforce.errors import InputError
 from hybridforce.features import (
-    FEATURES,
     FLOW_FEATURE_NAMES,
     FeatureCache,
     FlowFeatures,
@@ -64,12 +63,6 @@ def pairs():
 def hybrid_out(pairs):
     hybrid = HybridFeatures(spacing_mm=SPACING).fit(pairs)
     return hybrid, hybrid.transform(pairs)
-
-
-def test_registry_names_the_transformers():
-    assert FEATURES["flow"] is FlowFeatures
-    assert FEATURES["surface"] is SurfaceFeatures
-    assert FEATURES["inversion"] is InversionFeatures
 
 
 def test_hybrid_equals_the_families_side_by_side(pairs, hybrid_out):

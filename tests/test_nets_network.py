@@ -49,7 +49,7 @@ def test_paper_layout_parameter_count_matches_closed_form():
         assert count_parameters(net) == expected
         if arch == "siamcnn":
             paper_layout = expected
-    # the default constructor is the paper layout, whose size PERFORMANCE.md gives as 1.7 M
+    # the default constructor is the paper layout: width 16, 1.7 M parameters
     siam = count_parameters(ForceResNet(3, True))
     assert siam == paper_layout
     assert siam == pytest.approx(1.7e6, rel=0.02)

@@ -15,8 +15,8 @@ import pytest
 
 from hybridforce.cli import main
 from hybridforce.errors import InputError
+from hybridforce.metrics import force_metrics
 from hybridforce.report import build_report
-from hybridforce.study.metrics import force_metrics
 
 N_TRAIN, N_VAL, N_TEST = 48, 8, 24
 N_FEATURES = 12
@@ -223,13 +223,16 @@ def test_every_page_is_a_png_and_every_table_a_csv(full_report):
     with (folder / "report" / "table_results.csv").open() as handle:
         rows = list(csv.DictReader(handle))
     names = {e["name"] for e in results["pipelines"]}
-    assert {row["Pipeline"] for row in rows} == names
+    smoothed = {f"{e['name']} (smoothed)" for e in results["pipelines"]
+                if e["metrics"].get("test_smoothed")}
+    assert {row["Pipeline"] for row in rows} == names | smoothed
     ridge = next(e for e in results["pipelines"] if e["name"] == "flow_ridge")
     row = next(r for r in rows if r["Pipeline"] == "flow_ridge")
     assert row["R²"] == _fmt(ridge["metrics"]["test"]["r2"], 3)
     # best first: the rows are sorted by test MAE
     maes = [float(re.match(r"[\d.]+", r["Test MAE (mN)"]).group()) for r in rows
-            if not r["Test MAE (mN)"].startswith("failed")]
+            if not r["Test MAE (mN)"].startswith("failed")
+            and not r["Pipeline"].endswith("(smoothed)")]
     assert maes == sorted(maes)
     for name in ("errors", "paper_gessert2018", "results_per_run"):
         assert (folder / "report" / f"table_{name}.csv").is_file()
@@ -256,7 +259,7 @@ def test_missing_results_is_a_clear_error(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("change, message", [
-    ({"schema_version": 2}, "schema_version 2 is not supported"),
+    ({"schema_version": 3}, "schema_version 3 is not supported"),
     ({"schema": "other.results"}, "schema 'other.results' is not 'hybridforce.results'"),
 ])
 def test_other_schema_is_a_clear_error(tmp_path, change, message):

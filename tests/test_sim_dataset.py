@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
+from hybridforce.bench.simulate import run as run_benchmark
 from hybridforce.cli import main
 from hybridforce.data import load_dataset
 from hybridforce.errors import InputError
 from hybridforce.sim import dataset as sim_dataset
 from hybridforce.sim import plan_dataset, simulate_dataset
-from hybridforce.sim.benchmark import run as run_benchmark
 
 SHAPE = (16, 16, 16)
 
@@ -113,7 +113,7 @@ def test_a_grid_below_four_voxels_is_refused_by_the_library_too(tmp_path):
 
 
 def test_benchmark_records(monkeypatch):
-    monkeypatch.setitem(__import__("hybridforce.sim.benchmark", fromlist=["PAIRS"]).PAIRS,
+    monkeypatch.setitem(__import__("hybridforce.bench.simulate", fromlist=["PAIRS"]).PAIRS,
                         16, 20)
     (rec,) = run_benchmark(sizes=[16], repeats=1)
     assert rec["name"] == "phantom" and rec["metric"] == "pairs_per_s" and rec["size"] == 16

@@ -1,4 +1,4 @@
-"""Realism checks of the simulator (SIMULATOR.md §8): speckle, attenuation, surfaces, tool
+"""Realism checks of the simulator: speckle, attenuation, surfaces, tool
 shadow, reference/deformed agreement, ground-truth consistency, determinism."""
 
 import numpy as np

@@ -6,11 +6,11 @@ import json
 import numpy as np
 import pytest
 
+from hybridforce.bench.stream import fit_flow_gp_kalman, simulate_sequences, split_sequences
 from hybridforce.cli import main
 from hybridforce.data import load_dataset
 from hybridforce.errors import InputError
 from hybridforce.stream import run_stream
-from hybridforce.stream.benchmark import fit_flow_gp_kalman, simulate_sequences, split_sequences
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +105,7 @@ def test_stream_from_a_folder_with_bad_frames(study, tmp_path):
 
 def test_cli_user_errors_are_one_line(tmp_path, capsys):
     assert main(["stream", "--model", str(tmp_path), "--source", "folder:."]) == 2
-    assert "no results.json" in capsys.readouterr().err
+    assert "results.json not found" in capsys.readouterr().err
 
 
 def test_cli_bad_source_spec(study, capsys):
@@ -137,15 +137,12 @@ def test_dataset_source_replays_at_the_recorded_rate(study):
 def test_cli_refuses_a_dataset_of_another_voxel_spacing(study, tmp_path, capsys):
     """The pipeline's features are in mm: a data set of another spacing is a user error."""
     from hybridforce.data.container import DatasetWriter
-    from hybridforce.stream.model import pipeline_spacing_mm
-    from hybridforce.stream.run import study_spacing_mm
-    from hybridforce.study import load_pipeline
+    from hybridforce.results import load_pipeline
 
     study_dir, data, sequence = study
     ds = load_dataset(data)
     trained = tuple(ds.spacing_mm)
-    assert pipeline_spacing_mm(load_pipeline(study_dir)) == pytest.approx(trained)
-    assert study_spacing_mm(study_dir) == pytest.approx(trained)   # what a CNN is given
+    assert load_pipeline(study_dir).contract.spacing_mm == pytest.approx(trained)
     idx = np.flatnonzero(ds.sequences == sequence)[:2]
     other = (2 * trained[0], trained[1], trained[2])
     path = tmp_path / "deeper.h5"

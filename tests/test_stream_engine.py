@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from hybridforce.estimators import KalmanForceSmoother
+from hybridforce.pipeline import InputContract
 from hybridforce.stream import StreamEngine, TcpSource, send_frames
 from hybridforce.stream.protocol import Frame
 
@@ -20,9 +21,9 @@ class VoxelForceModel:
     what std it reports, so that the engine's smoothing can be checked against the truth.
     """
 
-    shape = SHAPE
-
-    def __init__(self, std_N=0.01, delay_s=0.0):
+    def __init__(self, std_N=0.01, delay_s=0.0, spacing_mm=None):
+        self.contract = InputContract(shape=SHAPE, spacing_mm=spacing_mm)
+        self.last_timings_ms = {}
         self.std_N = std_N
         self.delay_s = delay_s
         self.prepared = 0
@@ -191,6 +192,7 @@ class _LinearPipeline:
     def __init__(self, offset=0.0):
         self.features = [_MeanFeatures()]
         self.offset = offset
+        self.contract = InputContract(shape=SHAPE)
 
     def predict_features(self, F, return_std=False):
         mean = np.hstack([0 * F, 0 * F, 2.0 * F])
@@ -220,9 +222,7 @@ SPACING = (0.04, 0.15, 0.15)
 
 
 def _spaced_model():
-    model = VoxelForceModel()
-    model.spacing_mm = SPACING
-    return model
+    return VoxelForceModel(spacing_mm=SPACING)
 
 
 def test_frames_of_another_voxel_spacing_are_flagged_and_the_run_goes_on():

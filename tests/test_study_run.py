@@ -9,9 +9,10 @@ import yaml
 
 from hybridforce.cli import main
 from hybridforce.data import load_dataset
-from hybridforce.study import cells, load_pipeline, run_study, runner
+from hybridforce.metrics import force_metrics
+from hybridforce.results import format_results, load_pipeline, load_study_results
+from hybridforce.study import cells, run_study, runner
 from hybridforce.study.data import dataset_cache_path
-from hybridforce.study.metrics import force_metrics
 from hybridforce.study.schema import SimulateSpec
 from hybridforce.study.validation import load_study_config
 
@@ -64,7 +65,7 @@ def finished(tmp_path_factory, cache_dir):
 def test_results_list_every_pipeline_with_the_paper_metrics(finished):
     _, out = finished
     doc = json.loads((out / "results.json").read_text())
-    assert doc["schema"] == "hybridforce.results" and doc["schema_version"] == 1
+    assert doc["schema"] == "hybridforce.results" and doc["schema_version"] == 2
     assert doc["study"]["finished"] and doc["study"]["status"] == "complete"
     assert doc["dataset"]["n_samples"] == SIM["n_pairs"]
     assert doc["dataset"]["shape"] == SIM["shape"]
@@ -153,7 +154,7 @@ def test_loaded_pipelines_reproduce_their_predictions(finished):
 
 def _count_calls(monkeypatch):
     calls = {"feature": 0, "pipeline": 0}
-    feature_cell, pipeline_body = runner.feature_cell, cells._pipeline_cell
+    feature_cell, pipeline_body = runner.feature_cell, cells._run_pipeline
 
     def counted_feature(spec):
         calls["feature"] += 1
@@ -164,7 +165,7 @@ def _count_calls(monkeypatch):
         return pipeline_body(spec)
 
     monkeypatch.setattr(runner, "feature_cell", counted_feature)
-    monkeypatch.setattr(cells, "_pipeline_cell", counted_pipeline)
+    monkeypatch.setattr(cells, "_run_pipeline", counted_pipeline)
     return calls
 
 
@@ -239,7 +240,7 @@ def test_interrupted_study_resumes_where_it_stopped(tmp_path, cache_dir, monkeyp
                                               "estimator": "ridge"}]
     path = _study(tmp_path, cache_dir, pipelines=pipelines, name="killed")
     out = tmp_path / "out"
-    body = cells._pipeline_cell
+    body = cells._run_pipeline
     seen = []
 
     def interrupted_after_one(spec):
@@ -248,7 +249,7 @@ def test_interrupted_study_resumes_where_it_stopped(tmp_path, cache_dir, monkeyp
         seen.append(spec["run"])
         return body(spec)
 
-    monkeypatch.setattr(cells, "_pipeline_cell", interrupted_after_one)
+    monkeypatch.setattr(cells, "_run_pipeline", interrupted_after_one)
     with pytest.raises(KeyboardInterrupt):
         run_study(path, out=out)
     doc = json.loads((out / "results.json").read_text())
@@ -257,7 +258,7 @@ def test_interrupted_study_resumes_where_it_stopped(tmp_path, cache_dir, monkeyp
     assert not any(p.name.endswith(".tmp") for p in out.rglob("*"))
 
     calls = _count_calls(monkeypatch)
-    monkeypatch.setattr(cells, "_pipeline_cell", lambda spec: (calls.__setitem__(
+    monkeypatch.setattr(cells, "_run_pipeline", lambda spec: (calls.__setitem__(
         "pipeline", calls["pipeline"] + 1), body(spec))[1])
     run_study(path, out=out, resume=True)
     assert calls["pipeline"] == 2 and calls["feature"] == 0
@@ -353,5 +354,5 @@ def test_simulated_data_set_is_cached_by_configuration(finished, cache_dir):
 def test_results_table_names_the_label_noise_floor(finished):
     _, out = finished
     doc = json.loads((out / "results.json").read_text())
-    table = runner.format_results_table(out / "results.json")
+    table = format_results(load_study_results(out))
     assert f"MAE {doc['dataset']['label_noise_mae_mN']:.2f} mN" in table.splitlines()[-1]

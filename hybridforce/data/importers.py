@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from hybridforce.data.container import DatasetWriter, check_output_path
-from hybridforce.data.preprocess import check_grid_shape, resample_volume
+from hybridforce.data.preprocess import resample_volume
+from hybridforce.grid import check_grid_shape, check_spacing
 from hybridforce.data.readers import read_volume, to_unit_intensity, volume_suffixes
 from hybridforce.errors import InputError, look_up_option
 from hybridforce.progress import progress
@@ -205,11 +206,7 @@ def _write_dataset(output, *, kind: str, references: list, reference_names: list
 
 def _spacing_or_error(spacing_mm, found, what: str):
     if spacing_mm is not None:
-        spacing = tuple(float(s) for s in spacing_mm)
-        if len(spacing) != 3 or not all(np.isfinite(s) and s > 0 for s in spacing):
-            raise InputError(f"spacing must be three positive numbers (dz, dy, dx) in mm, "
-                             f"got {list(spacing_mm)}")
-        return spacing
+        return check_spacing(tuple(spacing_mm), what="spacing")
     if found is not None:
         return tuple(found)
     raise InputError(f"{what} carries no voxel spacing; pass --spacing DZ DY DX (mm)")
@@ -574,7 +571,7 @@ def import_dataset(kind: str, sources, output, *, forces_csv=None, spacing_mm=No
         The reference volume's file name (``folder``, ``thorlabs``, ``needle_poses``).
     shape : sequence of 3 int, optional
         Resample to this working grid (Z, Y, X), at least
-        :data:`~hybridforce.data.preprocess.MIN_GRID_EDGE` voxels along every axis.
+        :data:`~hybridforce.grid.MIN_GRID_EDGE` voxels along every axis.
     overwrite : bool
         Replace an existing ``output`` (otherwise an existing file is an InputError).
 

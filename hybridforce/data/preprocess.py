@@ -3,9 +3,7 @@
 The paper downsamples its raw 128 × 128 × 512 volumes (Y, X, Z) to a 64³ working grid; the
 simulator renders at raw resolution and block-averages the same way.
 
-A working grid has at least :data:`MIN_GRID_EDGE` voxels along every axis
-(:func:`check_grid_shape`): the optical flow's single-level Lucas–Kanade window
-(:mod:`hybridforce.features.flow`) and the simulator's grid need four.
+The checks of a working grid's shape live in :mod:`hybridforce.grid`.
 """
 
 from __future__ import annotations
@@ -14,35 +12,7 @@ import numpy as np
 
 from hybridforce.errors import InputError
 
-__all__ = ["MIN_GRID_EDGE", "check_grid_shape", "block_average", "resample_volume"]
-
-#: Fewest voxels along any axis of a working grid.
-MIN_GRID_EDGE = 4
-
-
-def check_grid_shape(shape, *, what: str = "working grid") -> tuple[int, int, int]:
-    """Return ``shape`` as three ints (Z, Y, X) of at least :data:`MIN_GRID_EDGE` voxels.
-
-    Raises
-    ------
-    InputError
-        Not three integer sizes, or one below :data:`MIN_GRID_EDGE`.
-    """
-    try:
-        sizes = tuple(shape)
-        ok = len(sizes) == 3 and all(
-            isinstance(s, (int, float, np.integer, np.floating)) and not isinstance(s, bool)
-            and float(s).is_integer() for s in sizes)
-    except TypeError:
-        ok = False
-    if not ok:
-        raise InputError(f"{what} must be three integer sizes (Z, Y, X), got {shape!r}")
-    sizes = tuple(int(s) for s in sizes)
-    if min(sizes) < MIN_GRID_EDGE:
-        raise InputError(f"{what} {sizes} is too small: need at least {MIN_GRID_EDGE} voxels "
-                         "along every axis (Z, Y, X) for the optical flow and the features")
-    return sizes
-
+__all__ = ["block_average", "resample_volume"]
 
 def block_average(volume: np.ndarray, factors) -> np.ndarray:
     """Average non-overlapping blocks of ``factors`` voxels.

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridforce.errors import HybridforceError, InputError, nearest_name
+from hybridforce.grid import check_spacing
 
 __all__ = ["READERS", "MissingBackendError", "register_reader", "reader_for", "read_volume",
            "to_unit_intensity", "volume_suffixes"]
@@ -123,13 +124,10 @@ def _as_volume(array, path: Path) -> np.ndarray:
 
 def _spacing(values, path: Path, what: str):
     try:
-        spacing = tuple(float(v) for v in np.asarray(values, dtype=np.float64).reshape(-1))
+        spacing = np.asarray(values, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
         raise InputError(f"{path}: {what} must be three numbers, got {values!r}") from None
-    if len(spacing) != 3 or not all(np.isfinite(s) and s > 0 for s in spacing):
-        raise InputError(f"{path}: {what} must be three positive numbers (dz, dy, dx) in mm, "
-                         f"got {list(spacing)}")
-    return spacing
+    return check_spacing(spacing, what=f"{path}: {what}")
 
 
 @register_reader(".npy")

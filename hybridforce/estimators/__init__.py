@@ -3,9 +3,11 @@
 - :class:`LinearForceEstimator` — standardised ridge, readable coefficients.
 - :class:`GaussianProcessForceEstimator` — ARD GP per force component with predictive std;
   subset-of-data hyperparameters and a DTC posterior for large training sets.
-- :class:`KalmanForceSmoother` — Kalman filter / RTS smoother / live ``step`` on sequences of
-  force estimates; ``calibrate`` tunes it and a model-error std against ground truth
-  (:mod:`~hybridforce.estimators.kalman_calibration`), ``fit`` by innovation likelihood.
+- :class:`KalmanForceSmoother` — Kalman filter / RTS smoother / ``live()`` filter on
+  sequences of force estimates (one vectorised core,
+  :mod:`~hybridforce.estimators.kalman_core`); ``calibrate`` tunes it and a model-error std
+  against ground truth (:mod:`~hybridforce.estimators.kalman_calibration`), ``fit`` by
+  innovation likelihood.
 - :func:`~hybridforce.estimators.out_of_fold.out_of_fold_estimates` — every row estimated by
   a clone fitted without its group (sequence), with std: what a smoother calibrates on.
 - :func:`save_estimator` / :func:`load_estimator` — pickle-free persistence
@@ -32,22 +34,10 @@ __all__ = [
     "save_estimator",
     "load_estimator",
     "register_model_class",
-    "ESTIMATORS",
-    "SMOOTHERS",
 ]
 
 for _cls in (LinearForceEstimator, GaussianProcessForceEstimator, KalmanForceSmoother):
     register_model_class(_cls)
-
-#: Estimators on feature matrices, by the name a study YAML uses.
-ESTIMATORS = {
-    "ridge": LinearForceEstimator,
-    "linear": LinearForceEstimator,
-    "gaussian_process": GaussianProcessForceEstimator,
-}
-
-#: Sequence smoothers, by name.
-SMOOTHERS = {"kalman": KalmanForceSmoother}
 
 
 def __getattr__(name):

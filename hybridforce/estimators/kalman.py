@@ -11,8 +11,11 @@ or, in the ``"random_walk"`` model, ``x = f``, ``F = I``, ``Q(dt) = q dt I`` (q 
 ``F`` and ``Q`` are rebuilt from the time stamps for every step, so frames may arrive
 irregularly or be missing. A measurement ``z`` (N) is the estimator's force, ``H = [I, 0]``,
 with its own noise ``R = r * diag(var)``: the per-sample variance (e.g. the square of the
-Gaussian process's predictive std), scaled by ``r``. The filter runs on
-:class:`filterpy.kalman.KalmanFilter`; the offline smoother is filterpy's ``rts_smoother``.
+Gaussian process's predictive std), scaled by ``r``. Every filter here — batch, RTS smoother,
+likelihood, calibration grid and the live filter (:meth:`KalmanForceSmoother.live`) — runs
+on the one vectorised core :mod:`hybridforce.estimators.kalman_core` (the components
+decouple); filterpy's ``KalmanFilter`` and ``rts_smoother`` are the reference it is tested
+against.
 
 ``fit`` chooses ``q`` and ``r`` per component by maximising the innovation log likelihood
 of training sequences,
@@ -38,7 +41,6 @@ import logging
 from numbers import Real
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from scipy.optimize import minimize
 from sklearn.base import BaseEstimator, TransformerMixin, _fit_context
 from sklearn.utils._param_validation import Interval, StrOptions
@@ -50,95 +52,24 @@ from hybridforce.estimators.kalman_calibration import (
     scale_for_coverage,
     tune_noise_levels,
 )
+from hybridforce.estimators.kalman_core import (
+    KalmanModel,
+    LiveFilter,
+    rts_smooth,
+    run_filter,
+)
+from hybridforce.metrics import coverage as interval_coverage
+from hybridforce.metrics import mean_absolute_error
 
-__all__ = ["KalmanForceSmoother", "transition_matrix", "process_noise_matrix"]
+__all__ = ["KalmanForceSmoother"]
 
 logger = logging.getLogger(__name__)
 
 # The fit searches q within 1e+-10 and r within 1e+-6 of their starting values.
 _LOG_RANGE_Q = 10 * np.log(10.0)
 _LOG_RANGE_R = 6 * np.log(10.0)
-
-
-def transition_matrix(dt: float, n_components: int, model: str = "constant_velocity"):
-    """State transition ``F(dt)`` of the force model.
-
-    Parameters
-    ----------
-    dt : float
-        Time step (s), ``>= 0``.
-    n_components : int
-        Force components ``d`` (3 for Fx, Fy, Fz).
-    model : {"constant_velocity", "random_walk"}
-
-    Returns
-    -------
-    F : ndarray of shape (2d, 2d) or (d, d)
-    """
-    d = n_components
-    if model == "random_walk":
-        return np.eye(d)
-    F = np.eye(2 * d)
-    F[:d, d:] = dt * np.eye(d)          # f <- f + dt f'
-    return F
-
-
-def process_noise_matrix(dt: float, q, model: str = "constant_velocity"):
-    """Process noise ``Q(dt)`` of continuous white noise acceleration (or force, random walk).
-
-    Parameters
-    ----------
-    dt : float
-        Time step (s).
-    q : array-like of shape (d,)
-        Spectral density per component: N²/s³ (constant velocity) or N²/s (random walk).
-    model : {"constant_velocity", "random_walk"}
-
-    Returns
-    -------
-    Q : ndarray of shape (2d, 2d) or (d, d)
-    """
-    q = np.diag(np.asarray(q, dtype=float))
-    if model == "random_walk":
-        return dt * q                    # Q = q dt
-    return np.block([[dt**3 / 3 * q, dt**2 / 2 * q],
-                     [dt**2 / 2 * q, dt * q]])
-
-
-def _innovation_log_likelihood(z, var, dt, q, r, p0_force, p0_rate, constant_velocity):
-    """Innovation log likelihood of one component's sequence (scalar filter, pure Python).
-
-    ``z`` may hold NaN for missing measurements; ``dt[0]`` is ignored.
-    """
-    x0 = x1 = 0.0
-    P00, P01, P11 = p0_force, 0.0, p0_rate
-    total = 0.0
-    log2pi = np.log(2.0 * np.pi)
-    for k in range(len(z)):
-        h = dt[k] if k else 0.0
-        # predict: x = F x, P = F P F^T + Q
-        if constant_velocity:
-            x0 += h * x1
-            P00 += 2 * h * P01 + h * h * P11 + q * h**3 / 3
-            P01 += h * P11 + q * h * h / 2
-            P11 += q * h
-        else:
-            P00 += q * h
-        zk = z[k]
-        if zk != zk:                      # NaN: missing, predict only
-            continue
-        Rk = r * var[k]
-        S = P00 + Rk                      # S = H P H^T + R
-        if not S > 0.0:
-            return -np.inf
-        nu = zk - x0                      # nu = z - H x
-        total -= 0.5 * (log2pi + np.log(S) + nu * nu / S)
-        K0, K1 = P00 / S, P01 / S         # K = P H^T S^-1
-        x0 += K0 * nu                     # x = x + K nu
-        x1 += K1 * nu
-        # P = (I - K H) P, in forms without cancellation: P00 R / S, P01 R / S, P11 - K1 P01
-        P00, P01, P11 = P00 * Rk / S, P01 * Rk / S, max(P11 - K1 * P01, 0.0)
-    return total
+# Forward-difference step of the likelihood gradient, in log q and log r.
+_FD_STEP = 1e-8
 
 
 class KalmanForceSmoother(TransformerMixin, BaseEstimator):
@@ -249,16 +180,10 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
     def _constant_velocity(self):
         return self.model == "constant_velocity"
 
-    def _new_filter(self, d):
-        """A filterpy filter at the prior: ``x = 0``, ``P = diag(force var, rate var)``."""
-        dim_x = 2 * d if self._constant_velocity else d
-        kf = KalmanFilter(dim_x=dim_x, dim_z=d)
-        kf.x = np.zeros((dim_x, 1))
-        p0 = np.full(dim_x, self.initial_rate_std**2)
-        p0[:d] = self.initial_force_std**2
-        kf.P = np.diag(p0)
-        kf.H = np.eye(d, dim_x)             # z = H x: the force part of the state
-        return kf
+    def _kalman_model(self) -> KalmanModel:
+        return KalmanModel(constant_velocity=self._constant_velocity,
+                           initial_force_var=float(self.initial_force_std) ** 2,
+                           initial_rate_var=float(self.initial_rate_std) ** 2)
 
     # --- input checking ------------------------------------------------------------------
     def _check_sequences(self, Z, Rs, ts, groups, *, reset=False):
@@ -328,25 +253,10 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
         d = Z.shape[1]
         q0 = self._per_component(self.process_noise, d, "process_noise")
         r0 = self._per_component(self.measurement_noise_scale, d, "measurement_noise_scale")
-        pieces = self._pieces(Z, R, t, sequences)
+        series = self._series(Z, R, t, sequences)
         q_fit, r_fit, ll_fit = np.empty(d), np.empty(d), np.empty(d)
         for j in range(d):
-
-            def negative_log_likelihood(log_params, j=j):
-                q = np.exp(log_params[0])
-                r = np.exp(log_params[1]) if self.fit_measurement_scale else r0[j]
-                value = -self._log_likelihood(pieces, j, q, r)
-                return value if np.isfinite(value) else 1e300
-
-            start = np.log([q0[j], r0[j]])[: 2 if self.fit_measurement_scale else 1]
-            bounds = [(start[0] - _LOG_RANGE_Q, start[0] + _LOG_RANGE_Q),
-                      (start[-1] - _LOG_RANGE_R, start[-1] + _LOG_RANGE_R)][: len(start)]
-            # log q and log r: smooth, low-dimensional; finite-difference gradients suffice
-            result = minimize(negative_log_likelihood, start, method="L-BFGS-B",
-                              bounds=bounds)
-            q_fit[j] = np.exp(result.x[0])
-            r_fit[j] = np.exp(result.x[1]) if self.fit_measurement_scale else r0[j]
-            ll_fit[j] = -result.fun
+            q_fit[j], r_fit[j], ll_fit[j] = self._maximise_likelihood(series, j, q0[j], r0[j])
         self.process_noise_, self.measurement_noise_scale_ = q_fit, r_fit
         self.log_likelihood_ = ll_fit
         self.model_error_std_ = np.zeros(d)
@@ -354,19 +264,53 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
         logger.debug("Kalman fit: q %s, r %s, log L %s", q_fit, r_fit, ll_fit)
         return self
 
-    @staticmethod
-    def _pieces(Z, R, t, sequences):
-        """Per sequence (time order): measurements with NaN for missing rows, R, dt."""
-        missing = np.isnan(Z).any(axis=1)
-        return [(np.where(missing[idx, None], np.nan, Z[idx]), R[idx],
-                 np.diff(t[idx], prepend=t[idx[0]])) for idx in sequences]
+    def _maximise_likelihood(self, series, j: int, q0: float, r0: float):
+        """``(q, r, log L)`` of component ``j`` maximising the innovation likelihood.
 
-    def _log_likelihood(self, pieces, j, q, r):
-        """Innovation log likelihood of component ``j`` over all sequences."""
-        return sum(_innovation_log_likelihood(
-            z[:, j].tolist(), v[:, j].tolist(), dt.tolist(), q, r,
-            self.initial_force_std**2, self.initial_rate_std**2, self._constant_velocity)
-            for z, v, dt in pieces)
+        L-BFGS-B on ``log q`` (and ``log r``); the objective and its forward-difference
+        gradient come from one pass of the vectorised filter (the point and its neighbours
+        as lanes).
+        """
+        fit_r = bool(self.fit_measurement_scale)
+        start = np.log([q0, r0])[: 2 if fit_r else 1]
+        steps = np.vstack([np.zeros(len(start)), _FD_STEP * np.eye(len(start))])
+
+        def objective(log_params):
+            lanes = log_params[None, :] + steps
+            q = np.exp(lanes[:, 0])
+            r = np.exp(lanes[:, 1]) if fit_r else np.full(len(lanes), r0)
+            value = -self._log_likelihood(series, j, q, r)
+            value = np.where(np.isfinite(value), value, 1e300)
+            return float(value[0]), (value[1:] - value[0]) / _FD_STEP
+
+        bounds = [(start[0] - _LOG_RANGE_Q, start[0] + _LOG_RANGE_Q),
+                  (start[-1] - _LOG_RANGE_R, start[-1] + _LOG_RANGE_R)][: len(start)]
+        result = minimize(objective, start, jac=True, method="L-BFGS-B", bounds=bounds)
+        return (float(np.exp(result.x[0])), float(np.exp(result.x[1])) if fit_r else r0,
+                float(-result.fun))
+
+    @staticmethod
+    def _series(Z, R, t, sequences):
+        """The sequences concatenated in time order for the core.
+
+        Returns ``(order, z, var, dt, starts)``: the original row of each step, the
+        measurements (NaN rows where any component is missing), their variances, the time
+        step into each step and where each sequence starts.
+        """
+        order = np.concatenate(sequences) if sequences else np.zeros(0, dtype=np.int64)
+        missing = np.isnan(Z[order]).any(axis=1)
+        z = np.where(missing[:, None], np.nan, Z[order])
+        dt = np.concatenate([np.diff(t[idx], prepend=t[idx[0]]) for idx in sequences]) \
+            if sequences else np.zeros(0)
+        starts = np.zeros(len(order), dtype=bool)
+        starts[np.cumsum([0] + [len(idx) for idx in sequences[:-1]])] = len(order) > 0
+        return order, z, R[order], dt, starts
+
+    def _log_likelihood(self, series, j, q, r):
+        """Innovation log likelihood of component ``j`` over all sequences, per lane."""
+        _, z, var, dt, starts = series
+        return run_filter(z[:, j:j + 1], var[:, j:j + 1], dt, q, r, self._kalman_model(),
+                          starts=starts).log_likelihood
 
     @_fit_context(prefer_skip_nested_validation=True)
     def calibrate(self, zs, y_true, *, Rs=None, ts=None, groups=None, coverage=0.9545):
@@ -403,6 +347,35 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
         self
         """
         Z, R, t, sequences = self._check_sequences(zs, Rs, ts, groups, reset=True)
+        y, scored = self._check_truth(Z, y_true, coverage)
+        q_fit, r_fit = self._tune_noise_levels(Z, R, t, sequences, y, coverage)
+        series = self._series(Z, R, t, sequences)
+        self.process_noise_, self.measurement_noise_scale_ = q_fit, r_fit
+        self.log_likelihood_ = np.array([self._log_likelihood(series, j, q_fit[j], r_fit[j])[0]
+                                         for j in range(len(q_fit))])
+        self.model_error_std_ = np.zeros(len(q_fit))
+        mean, std = self._run(Z, R, t, groups, smooth=not self.causal, return_cov=False)
+        known = np.isfinite(y)
+        err = mean - y
+        sigma = np.array([model_error_std_for_coverage(err[known[:, j], j],
+                                                       std[known[:, j], j], coverage)
+                          for j in range(len(q_fit))])
+        self.model_error_std_ = sigma
+        band = 2.0 * np.sqrt(std**2 + sigma**2)
+        self.calibration_ = {
+            "n_samples": int(scored.sum()),
+            "coverage_target": float(coverage),
+            "mae_raw_mN": 1e3 * mean_absolute_error(y[scored], Z[scored]),
+            "mae_mN": 1e3 * mean_absolute_error(y[known], mean[known]),
+            "coverage_2sigma": interval_coverage(y[known], mean[known], band[known] / 2.0),
+        }
+        logger.info("Kalman calibration: q %s, r %s, model error std %s N; %s", q_fit, r_fit,
+                    sigma, self.calibration_)
+        return self
+
+    @staticmethod
+    def _check_truth(Z, y_true, coverage):
+        """``y_true`` as an array like ``Z``, and the rows both know (InputError if < 10)."""
         n, d = Z.shape
         y = np.asarray(y_true, dtype=float)
         if y.shape != (n, d):
@@ -415,77 +388,42 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
         if scored.sum() < 10:
             raise InputError(f"KalmanForceSmoother.calibrate needs at least 10 estimates with "
                              f"ground truth, got {int(scored.sum())}")
-        pieces = self._pieces(Z, R, t, sequences)
-        truth = [y[idx] for idx in sequences]
-        q_fit, r_fit, ll_fit = np.empty(d), np.empty(d), np.empty(d)
+        return y, scored
+
+    def _tune_noise_levels(self, Z, R, t, sequences, y, coverage):
+        """``(q, r)`` per component by the filtered MAE, narrowed to the target coverage."""
+        d = Z.shape[1]
+        pieces = [(np.where(np.isnan(Z[idx]).any(axis=1)[:, None], np.nan, Z[idx]), R[idx],
+                   np.diff(t[idx], prepend=t[idx[0]]), y[idx]) for idx in sequences]
+        prior = {"initial_force_var": self.initial_force_std**2,
+                 "initial_rate_var": self.initial_rate_std**2,
+                 "constant_velocity": self._constant_velocity}
+        q_fit, r_fit = np.empty(d), np.empty(d)
         for j in range(d):
-            q_fit[j], r_fit[j], _ = tune_noise_levels(
-                [z[:, j] for z, _, _ in pieces], [v[:, j] for _, v, _ in pieces],
-                [f[:, j] for f in truth], [dt for _, _, dt in pieces],
-                initial_force_var=self.initial_force_std**2,
-                initial_rate_var=self.initial_rate_std**2,
-                constant_velocity=self._constant_velocity)
-            scale = scale_for_coverage(
-                [z[:, j] for z, _, _ in pieces], [v[:, j] for _, v, _ in pieces],
-                [f[:, j] for f in truth], [dt for _, _, dt in pieces], q_fit[j], r_fit[j],
-                coverage=coverage, initial_force_var=self.initial_force_std**2,
-                initial_rate_var=self.initial_rate_std**2,
-                constant_velocity=self._constant_velocity)
-            q_fit[j], r_fit[j] = scale * q_fit[j], scale * r_fit[j]
-            ll_fit[j] = self._log_likelihood(pieces, j, q_fit[j], r_fit[j])
-        self.process_noise_, self.measurement_noise_scale_ = q_fit, r_fit
-        self.log_likelihood_ = ll_fit
-        self.model_error_std_ = np.zeros(d)
-        mean, std = self._run(Z, R, t, groups, smooth=not self.causal, return_cov=False)
-        known = np.isfinite(y)
-        err = mean - y
-        sigma = np.array([model_error_std_for_coverage(err[known[:, j], j],
-                                                       std[known[:, j], j], coverage)
-                          for j in range(d)])
-        self.model_error_std_ = sigma
-        band = 2.0 * np.sqrt(std**2 + sigma**2)
-        self.calibration_ = {
-            "n_samples": int(scored.sum()),
-            "coverage_target": float(coverage),
-            "mae_raw_mN": float(np.abs(Z[scored] - y[scored]).mean() * 1e3),
-            "mae_mN": float(np.abs(err[known]).mean() * 1e3),
-            "coverage_2sigma": float(np.mean(np.abs(err[known]) <= band[known])),
-        }
-        logger.info("Kalman calibration: q %s, r %s, model error std %s N; %s", q_fit, r_fit,
-                    sigma, self.calibration_)
-        return self
+            columns = ([z[:, j] for z, _, _, _ in pieces], [v[:, j] for _, v, _, _ in pieces],
+                       [f[:, j] for _, _, _, f in pieces], [dt for _, _, dt, _ in pieces])
+            q, r, _ = tune_noise_levels(*columns, **prior)
+            scale = scale_for_coverage(*columns, q, r, coverage=coverage, **prior)
+            q_fit[j], r_fit[j] = scale * q, scale * r
+        return q_fit, r_fit
 
     # --- batch filtering -----------------------------------------------------------------
     def _run(self, Z, Rs, ts, groups, *, smooth, return_cov):
         Z, R, t, sequences = self._check_sequences(Z, Rs, ts, groups)
         n, d = Z.shape
         q, r = self._noise_levels(d)
-        means, covs = np.empty((n, d)), np.empty((n, d, d))
-        for idx in sequences:
-            kf = self._new_filter(d)
-            xs, Ps, Fs, Qs = [], [], [], []
-            previous = t[idx[0]]
-            for i in idx:
-                dt = t[i] - previous
-                previous = t[i]
-                F = transition_matrix(dt, d, self.model)
-                Q = process_noise_matrix(dt, q, self.model)
-                kf.predict(F=F, Q=Q)                    # x = F x;  P = F P F^T + Q
-                z = None if np.isnan(Z[i]).any() else Z[i]
-                kf.update(z, R=np.diag(r * R[i]))       # x = x + K (z - H x); P = (I-KH)P..
-                xs.append(kf.x.copy())
-                Ps.append(kf.P.copy())
-                Fs.append(F)
-                Qs.append(Q)
-            xs, Ps = np.asarray(xs), np.asarray(Ps)
-            if smooth and len(idx) > 1:
-                xs, Ps, _, _ = kf.rts_smoother(xs, Ps, Fs=np.asarray(Fs), Qs=np.asarray(Qs))
-            means[idx] = xs[:, :d, 0]
-            covs[idx] = Ps[:, :d, :d]
-        covs += np.diag(self._model_error_var(d))      # sqrt(P + sigma^2) on the diagonal
+        order, z, var, dt, starts = self._series(Z, R, t, sequences)
+        model = self._kalman_model()
+        run = run_filter(z, var, dt, q, r, model, starts=starts, keep_states=smooth)
+        mean, variance = rts_smooth(run, q, model) if smooth else (run.mean, run.var)
+        means, variances = np.empty((n, d)), np.empty((n, d))
+        means[order], variances[order] = mean, variance
+        variances += self._model_error_var(d)          # sqrt(P + sigma^2)
         if return_cov:
+            covs = np.zeros((n, d, d))
+            covs[:, np.arange(d), np.arange(d)] = variances   # the components decouple
             return means, covs
-        return means, np.sqrt(np.diagonal(covs, axis1=1, axis2=2))
+        return means, np.sqrt(variances)
 
     def filter(self, zs, Rs=None, ts=None, groups=None, *, return_cov=False):
         """Causal Kalman filter over one or more sequences.
@@ -528,82 +466,25 @@ class KalmanForceSmoother(TransformerMixin, BaseEstimator):
                                                                        groups=groups)
 
     # --- streaming -----------------------------------------------------------------------
-    def step(self, z, R=None, t=None):
-        """Advance the live filter by one frame.
+    def live(self, n_components: int | None = None) -> LiveFilter:
+        """A new live filter with this smoother's noise levels, stepped one frame at a time.
+
+        Its ``step(z, R, t)`` takes an estimate (N, or None for a missing or rejected
+        volume: predict only) with its variance (N², default ``measurement_noise``) at time
+        ``t`` (s) and returns the filtered force and std; ``forecast(h)`` predicts ``h``
+        seconds ahead (to hide latency); ``reset()`` starts a new sequence. Every std
+        includes ``model_error_std_`` in quadrature.
 
         Parameters
         ----------
-        z : array-like of shape (d,) or None
-            Force estimate (N); None (or NaN) for a missing or rejected volume: the state is
-            only predicted and its covariance widens.
-        R : array-like of shape (d,), default=None
-            Measurement variance (N²), e.g. the GP's ``std ** 2``; default ``measurement_noise``.
-        t : float, default=None
-            Time stamp (s); default one second after the previous frame.
-
-        Returns
-        -------
-        mean, std : ndarray of shape (d,)
-            Filtered force (N) and its std (N) at time ``t``, ``model_error_std_`` included
-            in quadrature.
+        n_components : int, optional
+            Force components (default: the fitted ``n_features_in_``, else 3).
         """
-        state = getattr(self, "_stream", None)
-        if z is not None:
-            z = np.asarray(z, dtype=float).ravel()
-            if np.isnan(z).any():
-                z = None
-        if state is None:
-            d = (len(z) if z is not None else getattr(self, "n_features_in_", None))
-            if d is None:
-                raise InputError("KalmanForceSmoother.step: the first frame of a stream needs a "
-                                 "measurement (or a fitted smoother) to know its components")
-            q, r = self._noise_levels(d)
-            state = self._stream = {"kf": self._new_filter(d), "t": None, "d": d, "q": q, "r": r}
-        d = state["d"]
-        if z is not None and z.shape != (d,):
-            raise InputError(f"KalmanForceSmoother.step: z has {z.size} components, the stream "
-                             f"has {d}")
-        previous = state["t"]
-        t = (0.0 if previous is None else previous + 1.0) if t is None else float(t)
-        if previous is not None and t < previous:
-            raise InputError(f"KalmanForceSmoother.step: time stamp {t} s is before the previous "
-                             f"frame's {previous} s")
-        dt = 0.0 if previous is None else t - previous
-        kf = state["kf"]
-        kf.predict(F=transition_matrix(dt, d, self.model),
-                   Q=process_noise_matrix(dt, state["q"], self.model))
-        if z is not None:
-            variance = (self._per_component(self.measurement_noise, d, "measurement_noise")
-                        if R is None else self._per_component(R, d, "R"))
-            kf.update(z, R=np.diag(state["r"] * variance))
-        else:
-            kf.update(None)
-        state["t"] = t
-        return kf.x[:d, 0].copy(), np.sqrt(np.diag(kf.P)[:d] + self._model_error_var(d))
-
-    def forecast(self, h):
-        """Force predicted ``h`` seconds after the last :meth:`step`, to hide latency.
-
-        Returns
-        -------
-        mean, std : ndarray of shape (d,)
-            Predicted force (N) and its std (N), ``model_error_std_`` included.
-        """
-        state = getattr(self, "_stream", None)
-        if state is None or state["t"] is None:
-            raise InputError("KalmanForceSmoother.forecast: no frame streamed yet; call step()")
-        if not h >= 0:
-            raise InputError(f"KalmanForceSmoother.forecast: h must be >= 0 seconds, got {h}")
-        d, kf = state["d"], state["kf"]
-        F = transition_matrix(h, d, self.model)
-        x = F @ kf.x                                                        # x = F x
-        P = F @ kf.P @ F.T + process_noise_matrix(h, state["q"], self.model)  # F P F^T + Q
-        return x[:d, 0], np.sqrt(np.diag(P)[:d] + self._model_error_var(d))
-
-    def reset(self):
-        """Forget the live stream (the next :meth:`step` starts a new sequence)."""
-        self.__dict__.pop("_stream", None)
-        return self
+        d = int(n_components or getattr(self, "n_features_in_", 3))
+        q, r = self._noise_levels(d)
+        return LiveFilter(q, r, self._kalman_model(),
+                          self._per_component(self.measurement_noise, d, "measurement_noise"),
+                          self._model_error_var(d))
 
     # --- persistence (hybridforce.estimators.persistence) ---------------------------------
     def _get_state(self):

@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hybridforce.estimators.kalman_core import KalmanModel, run_filter
+
 __all__ = ["filter_grid", "tune_noise_levels", "scale_for_coverage",
            "model_error_std_for_coverage", "PROCESS_NOISE_GRID", "MEASUREMENT_SCALE_GRID",
            "SCALE_GRID"]
@@ -44,8 +46,9 @@ def filter_grid(z, var, dt, q, r, *, initial_force_var: float, initial_rate_var:
     """One component's causal Kalman filter, run for many ``(q, r)`` at once.
 
     The same model as :class:`~hybridforce.estimators.KalmanForceSmoother` (prior
-    ``x = 0``, ``P = diag(initial_force_var, initial_rate_var)``), vectorised over the
-    noise levels, so that a grid search costs one pass over the sequence.
+    ``x = 0``, ``P = diag(initial_force_var, initial_rate_var)``), run by the core
+    (:func:`~hybridforce.estimators.kalman_core.run_filter`) with one lane per noise
+    level, so that a grid search costs one pass over the sequence.
 
     Parameters
     ----------
@@ -67,31 +70,13 @@ def filter_grid(z, var, dt, q, r, *, initial_force_var: float, initial_rate_var:
     means, variances : ndarray of shape (n, m)
         Filtered force (N) and its variance (N²) after each measurement.
     """
-    q = np.asarray(q, dtype=float)
-    r = np.asarray(r, dtype=float)
-    m = np.broadcast(q, r).shape
-    x0, x1 = np.zeros(m), np.zeros(m)
-    P00, P01, P11 = np.full(m, initial_force_var), np.zeros(m), np.full(m, initial_rate_var)
-    means, variances = np.empty((len(z), *m)), np.empty((len(z), *m))
-    for k in range(len(z)):
-        h = dt[k] if k else 0.0
-        if constant_velocity:                       # x = F x;  P = F P F^T + Q
-            x0 = x0 + h * x1
-            P00 = P00 + 2 * h * P01 + h * h * P11 + q * h**3 / 3
-            P01 = P01 + h * P11 + q * h * h / 2
-            P11 = P11 + q * h
-        else:
-            P00 = P00 + q * h
-        if z[k] == z[k]:                            # present: update
-            Rk = r * var[k]
-            S = P00 + Rk                            # S = H P H^T + R
-            nu = z[k] - x0                          # nu = z - H x
-            K1 = P01 / S
-            x0 = x0 + P00 / S * nu                  # x = x + K nu
-            x1 = x1 + K1 * nu
-            P00, P01, P11 = P00 * Rk / S, P01 * Rk / S, np.maximum(P11 - K1 * P01, 0.0)
-        means[k], variances[k] = x0, P00
-    return means, variances
+    q, r = np.broadcast_arrays(np.atleast_1d(np.asarray(q, float)),
+                               np.atleast_1d(np.asarray(r, float)))
+    model = KalmanModel(constant_velocity=constant_velocity,
+                        initial_force_var=initial_force_var, initial_rate_var=initial_rate_var)
+    run = run_filter(np.asarray(z, float)[:, None], np.asarray(var, float)[:, None],
+                     np.asarray(dt, float), q, r, model)
+    return run.mean, run.var
 
 
 def tune_noise_levels(z, var, y_true, dts, *, initial_force_var: float,

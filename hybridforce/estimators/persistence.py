@@ -19,19 +19,20 @@ classmethod ``_from_state(config, arrays)``.
 from __future__ import annotations
 
 import hashlib
-import importlib
 import json
 import logging
-import os
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 import safetensors.numpy
 
+from hybridforce.atomic import atomic_write_bytes, atomic_write_json
 from hybridforce.errors import InputError, nearest_name
 
-__all__ = ["save_estimator", "load_estimator", "register_model_class", "MODEL_FORMAT"]
+__all__ = ["save_estimator", "load_estimator", "register_model_class",
+           "register_lazy_model_class", "MODEL_FORMAT"]
 
 logger = logging.getLogger(__name__)
 
@@ -41,8 +42,9 @@ MODEL_FILE = "model.json"
 TENSOR_FILE = "model.safetensors"
 
 _MODEL_CLASSES: dict[str, type] = {}
-#: Classes whose module registers them on import; imported only when a file names them.
-_LAZY_MODULES = {"CNNForceEstimator": "hybridforce.estimators.nets"}
+#: Class name -> loader, for classes whose module is heavy to import (torch) and registers
+#: them on import; filled by :func:`register_lazy_model_class`.
+_LAZY_CLASSES: dict[str, Callable[[], object]] = {}
 
 
 def register_model_class(cls: type) -> type:
@@ -62,24 +64,22 @@ def register_model_class(cls: type) -> type:
     return cls
 
 
+def register_lazy_model_class(name: str, load: Callable[[], object]) -> None:
+    """Allow class ``name`` to be loaded by calling ``load()`` first, which imports the
+    module that registers it (:func:`register_model_class`)."""
+    _LAZY_CLASSES[str(name)] = load
+
+
 def _model_class(name, path: Path) -> type:
-    if name not in _MODEL_CLASSES and name in _LAZY_MODULES:
-        importlib.import_module(_LAZY_MODULES[name])
+    if name not in _MODEL_CLASSES and name in _LAZY_CLASSES:
+        _LAZY_CLASSES[name]()
     if name not in _MODEL_CLASSES:
-        known = sorted(set(_MODEL_CLASSES) | set(_LAZY_MODULES))
+        known = sorted(set(_MODEL_CLASSES) | set(_LAZY_CLASSES))
         hint = nearest_name(str(name), known)
         raise InputError(f"{path}: unknown model class {name!r}"
                          f"{f'; did you mean {hint!r}?' if hint else ''} "
                          f"(loadable: {', '.join(known)})")
     return _MODEL_CLASSES[name]
-
-
-def _json_default(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(f"{type(value).__name__} is not JSON-serialisable")
 
 
 def save_estimator(estimator, directory) -> Path:
@@ -120,11 +120,8 @@ def save_estimator(estimator, directory) -> Path:
                     "arrays": {key: {"dtype": str(value.dtype), "shape": list(value.shape)}
                                for key, value in arrays.items()}},
     }
-    text = json.dumps(document, indent=1, allow_nan=False, default=_json_default)
-    (directory / TENSOR_FILE).write_bytes(payload)
-    partial = directory / (MODEL_FILE + ".partial")
-    partial.write_text(text + "\n")
-    os.replace(partial, directory / MODEL_FILE)
+    atomic_write_bytes(directory / TENSOR_FILE, payload)
+    atomic_write_json(directory / MODEL_FILE, document, indent=1)
     logger.debug("saved %s to %s (%d arrays)", name, directory, len(arrays))
     return directory
 

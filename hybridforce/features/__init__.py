@@ -6,8 +6,9 @@
   the indentation map;
 - :mod:`~hybridforce.features.descriptors` and :mod:`~hybridforce.features.inversion` — named
   flow / surface descriptors and the Boussinesq–Cerruti load inversion;
-- transformers taking ``X`` of shape ``(n, 2, Z, Y, X)``: ``FEATURES[name]``, and a
-  :class:`FeatureCache` so that a study computes each pair's features once.
+- transformers taking ``X`` of shape ``(n, 2, Z, Y, X)`` (a study names them through
+  :mod:`hybridforce.pipeline.registry`), and a :class:`FeatureCache` so that a study
+  computes each pair's features once.
 """
 
 from hybridforce.features.cache import FeatureCache, feature_config_hash, pair_keys
@@ -38,16 +39,8 @@ from hybridforce.features.transformers import (
     SurfaceFeatures,
 )
 
-#: Feature transformers by the name a pipeline YAML uses.
-FEATURES = {
-    "flow": FlowFeatures,
-    "surface": SurfaceFeatures,
-    "inversion": InversionFeatures,
-    "hybrid": HybridFeatures,
-}
-
 __all__ = [
-    "FEATURES", "FLOW_METHODS", "FLOW_FEATURE_NAMES", "SURFACE_FEATURE_NAMES",
+    "FLOW_METHODS", "FLOW_FEATURE_NAMES", "SURFACE_FEATURE_NAMES",
     "INVERSION_FEATURE_NAMES", "FeatureCache", "FlowFeatures", "HybridFeatures",
     "InversionFeatures", "LoadEstimate", "SurfaceFeatures", "analyse_surfaces",
     "boussinesq_inversion", "feature_config_hash", "flow_confidence", "flow_descriptors",

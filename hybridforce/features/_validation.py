@@ -6,6 +6,8 @@ import numpy as np
 
 from hybridforce.errors import InputError
 
+__all__ = ["check_volume", "check_pair", "check_pairs_input"]
+
 
 def check_volume(volume, *, name: str = "volume", min_size: int = 1) -> np.ndarray:
     """Return ``volume`` as a finite float32 array of shape (Z, Y, X), else raise InputError."""
@@ -48,15 +50,3 @@ def check_pairs_input(X) -> tuple[int, tuple[int, int, int]]:
         raise InputError(f"X must have shape (n_pairs, 2, Z, Y, X) with channel 0 the "
                          f"reference and 1 the deformed volume, got shape {shape}")
     return int(shape[0]), (int(shape[2]), int(shape[3]), int(shape[4]))
-
-
-def check_spacing(spacing_mm) -> tuple[float, float, float]:
-    """Return ``(dz, dy, dx)`` as positive floats, else raise InputError."""
-    try:
-        values = tuple(float(s) for s in spacing_mm)
-    except TypeError as exc:
-        raise InputError(f"spacing_mm must be (dz, dy, dx) in mm, got {spacing_mm!r}") from exc
-    if len(values) != 3 or not all(np.isfinite(v) and v > 0 for v in values):
-        raise InputError(f"spacing_mm must be three positive numbers (dz, dy, dx) in mm, got "
-                         f"{spacing_mm!r}")
-    return values

@@ -9,14 +9,14 @@ concurrent workers may share a cache.
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
-import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+
+from hybridforce.atomic import atomic_savez
+from hybridforce.serialization import config_hash, json_safe
 
 __all__ = ["FeatureCache", "feature_config_hash", "pair_keys"]
 
@@ -36,19 +36,8 @@ def feature_config_hash(transformer, **extra) -> str:
     params = {k: v for k, v in transformer.get_params(deep=False).items()
               if k not in _NOT_CONFIG}
     payload = {"class": type(transformer).__name__, "version": FEATURES_VERSION,
-               "params": params, **extra}
-    text = json.dumps(payload, sort_keys=True, default=_json_default)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def _json_default(value):
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, (set, frozenset)):
-        return sorted(value)
-    return repr(value)
+               "params": json_safe(params), **json_safe(extra)}
+    return config_hash(payload, length=16)
 
 
 def pair_keys(X) -> list[str]:
@@ -102,14 +91,7 @@ class FeatureCache:
         """Store ``value`` under ``key`` atomically."""
         path = self.path(key)
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".partial-", suffix=".npz", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, key=np.asarray(key), value=np.asarray(value))
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_savez(path, key=np.asarray(key), value=np.asarray(value))
 
     def get_or_compute(self, key: str, fn: Callable[[], np.ndarray]) -> np.ndarray:
         """Return the cached value of ``key``, computing and storing ``fn()`` if missing."""

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from hybridforce.features._validation import check_spacing
 from hybridforce.features.inversion import boussinesq_inversion
 from hybridforce.features.surfaces import (
     indentation_map,
@@ -23,6 +22,7 @@ from hybridforce.features.surfaces import (
     surface_depth_map,
     tool_shadow_mask,
 )
+from hybridforce.grid import check_spacing
 
 __all__ = ["DEPTH_BANDS_MM", "FLOW_FEATURE_NAMES", "SURFACE_FEATURE_NAMES",
            "INVERSION_FEATURE_NAMES", "flow_descriptors", "surface_descriptors",

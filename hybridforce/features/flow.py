@@ -33,7 +33,7 @@ study executors) limit each worker to one thread.
 
 The defaults were chosen by measurement on simulator pairs (``hybridforce bench flow``).
 
-Convention (ARCHITECTURE.md): the result ``u`` of shape ``(3, Z, Y, X)``, components
+Convention (the README's): the result ``u`` of shape ``(3, Z, Y, X)``, components
 ``(uz, uy, ux)`` in voxels, satisfies ``reference(p) ≈ deformed(p + u(p))``. The scikit-image
 backends (``method="skimage_ilk"``, ``"skimage_tvl1"``) return the same convention: their
 flow warps the moving image onto the reference, components in array-axis order.

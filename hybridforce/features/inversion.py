@@ -2,7 +2,7 @@
 
 A tool pressing on a linear elastic half-space with a force (Qx, Qy, P) produces the
 closed-form displacement of Boussinesq (normal P) and Cerruti (tangential Qx, Qy) —
-:func:`hybridforce.sim.elasticity.point_load_displacement`. The field is linear in the load,
+:func:`hybridforce.halfspace.point_load_displacement`. The field is linear in the load,
 so with the load point fixed, the load that best explains a measured displacement field is a
 weighted linear least-squares problem with three unknowns (plus a rigid translation that
 absorbs global motion of the sample). Spreading the load over a Hertz contact disk of radius
@@ -21,7 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from hybridforce.errors import InputError
-from hybridforce.features._validation import check_spacing
+from hybridforce.grid import check_spacing
+from hybridforce.halfspace import point_load_displacement
 
 __all__ = ["LoadEstimate", "boussinesq_inversion", "load_basis"]
 
@@ -53,12 +54,6 @@ class LoadEstimate:
     n_points: int
 
 
-def _point_load_displacement():
-    from hybridforce.sim.elasticity import point_load_displacement
-
-    return point_load_displacement
-
-
 def load_basis(z, y, x, *, modulus_pa: float = 1.0e5, poisson: float = 0.45,
                contact_radius_mm: float = 0.0, n_rings: int = 2) -> np.ndarray:
     """Displacement (mm) per newton of Qx, Qy and P at points relative to the load point.
@@ -79,13 +74,12 @@ def load_basis(z, y, x, *, modulus_pa: float = 1.0e5, poisson: float = 0.45,
     ndarray of shape (3, 3, n)
         ``basis[k, c]``: component c (uz, uy, ux) of the field of unit load k (Qx, Qy, P).
     """
-    field = _point_load_displacement()
     offsets, weights = _hertz_quadrature(contact_radius_mm, n_rings)
     basis = np.zeros((3, 3, np.size(x)))
     for (oy, ox), w in zip(offsets, weights):
         xs, ys = x - ox, y - oy
         for k, (qx, qy, p) in enumerate(np.eye(3)):
-            ux, uy, uz = field(xs, ys, z, p, qx, qy, modulus_pa, poisson)
+            ux, uy, uz = point_load_displacement(xs, ys, z, p, qx, qy, modulus_pa, poisson)
             basis[k, 0] += w * uz
             basis[k, 1] += w * uy
             basis[k, 2] += w * ux
@@ -146,38 +140,12 @@ def boussinesq_inversion(flow, spacing_mm, *, center=None, surface_depth=None, w
     LoadEstimate
         A zero load with ``n_points=0`` (and a logged warning) when no voxel qualifies.
     """
-    flow = np.asarray(flow)
-    if flow.ndim != 4 or flow.shape[0] != 3:
-        raise InputError(f"flow must have shape (3, Z, Y, X), got {flow.shape}")
-    if not np.isfinite(flow).all():
-        raise InputError("flow holds NaN or infinite values")
-    spacing = np.asarray(check_spacing(spacing_mm))
-    shape = flow.shape[1:]
-    if surface_depth is not None:
-        surface_depth = np.asarray(surface_depth, dtype=np.float64)
-        if surface_depth.shape != shape[1:]:
-            raise InputError(f"surface_depth must have shape {shape[1:]}, got "
-                             f"{surface_depth.shape}")
+    flow, spacing, surface_depth = _check_inputs(flow, spacing_mm, surface_depth)
     if center is None:
         center = _default_center(flow, surface_depth)
     center = np.asarray(center, dtype=np.float64)
-
-    zz, yy, xx = np.indices(shape)
-    valid = np.ones(shape, bool)
-    if surface_depth is not None:
-        valid &= zz >= surface_depth[None]
-    w = np.ones(shape) if weights is None else np.asarray(weights, dtype=np.float64)
-    if w.shape != shape:
-        raise InputError(f"weights must have shape {shape}, got {w.shape}")
-    valid &= w > 0
-    index = np.flatnonzero(valid)
-    rng = np.random.default_rng(seed)
-    if index.size > max_points:
-        index = np.sort(rng.choice(index, max_points, replace=False))
-    pos = np.stack([zz.ravel()[index], yy.ravel()[index], xx.ravel()[index]], axis=1)
-    measured = (flow.reshape(3, -1)[:, index] * spacing[:, None])  # mm, (3, n)
-    sample_w = w.ravel()[index]
-
+    pos, measured, sample_w = _sample_voxels(flow, spacing, surface_depth, weights,
+                                             max_points, seed)
     candidates = [center]
     if refine_center:
         candidates += [center + (0.0, dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)
@@ -197,6 +165,43 @@ def boussinesq_inversion(flow, spacing_mm, *, center=None, surface_depth=None, w
         return LoadEstimate(force=np.zeros(3), translation_mm=np.zeros(3),
                             center_mm=center * spacing, r2=0.0, n_points=0)
     return best
+
+
+def _check_inputs(flow, spacing_mm, surface_depth):
+    """The flow, the spacing as an array and the surface depth, checked (InputError)."""
+    flow = np.asarray(flow)
+    if flow.ndim != 4 or flow.shape[0] != 3:
+        raise InputError(f"flow must have shape (3, Z, Y, X), got {flow.shape}")
+    if not np.isfinite(flow).all():
+        raise InputError("flow holds NaN or infinite values")
+    spacing = np.asarray(check_spacing(spacing_mm))
+    if surface_depth is not None:
+        surface_depth = np.asarray(surface_depth, dtype=np.float64)
+        if surface_depth.shape != flow.shape[2:]:
+            raise InputError(f"surface_depth must have shape {flow.shape[2:]}, got "
+                             f"{surface_depth.shape}")
+    return flow, spacing, surface_depth
+
+
+def _sample_voxels(flow, spacing, surface_depth, weights, max_points: int, seed: int):
+    """Positions (voxels), measured displacements (mm, (3, n)) and weights of the voxels
+    below the surface with positive weight (at most ``max_points``, drawn with ``seed``)."""
+    shape = flow.shape[1:]
+    zz, yy, xx = np.indices(shape)
+    valid = np.ones(shape, bool)
+    if surface_depth is not None:
+        valid &= zz >= surface_depth[None]
+    w = np.ones(shape) if weights is None else np.asarray(weights, dtype=np.float64)
+    if w.shape != shape:
+        raise InputError(f"weights must have shape {shape}, got {w.shape}")
+    valid &= w > 0
+    index = np.flatnonzero(valid)
+    rng = np.random.default_rng(seed)
+    if index.size > max_points:
+        index = np.sort(rng.choice(index, max_points, replace=False))
+    pos = np.stack([zz.ravel()[index], yy.ravel()[index], xx.ravel()[index]], axis=1)
+    measured = (flow.reshape(3, -1)[:, index] * spacing[:, None])  # mm, (3, n)
+    return pos, measured, w.ravel()[index]
 
 
 def _default_center(flow, surface_depth):

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from hybridforce.errors import InputError, look_up_option
-from hybridforce.features._validation import check_spacing, check_volume
+from hybridforce.features._validation import check_volume
+from hybridforce.grid import check_spacing
 
 __all__ = ["max_intensity_projection", "surface_depth_map", "surface_points",
            "surface_point_cloud", "tool_shadow_mask", "register_surfaces",
@@ -109,10 +110,8 @@ class SurfaceRegistration:
 
 
 def _open3d():
-    try:
-        import open3d
-    except ImportError as exc:  # pragma: no cover - open3d is a dependency
-        raise ImportError("surface registration needs open3d: pip install open3d") from exc
+    import open3d  # a dependency, imported on first use (it is slow to import)
+
     return open3d
 
 

@@ -26,7 +26,7 @@ import numpy as np
 from sklearn.base import BaseEstimator, TransformerMixin
 
 from hybridforce.errors import InputError, look_up_option
-from hybridforce.features._validation import check_pair, check_pairs_input, check_spacing
+from hybridforce.features._validation import check_pair, check_pairs_input
 from hybridforce.features.cache import FeatureCache, feature_config_hash, pair_keys
 from hybridforce.features.descriptors import (
     FLOW_FEATURE_NAMES,
@@ -39,6 +39,7 @@ from hybridforce.features.descriptors import (
 )
 from hybridforce.features.flow import optical_flow_3d
 from hybridforce.features.surfaces import surface_depth_map
+from hybridforce.grid import check_spacing
 from hybridforce.progress import progress
 
 __all__ = ["FlowFeatures", "SurfaceFeatures", "InversionFeatures", "HybridFeatures",

@@ -15,9 +15,9 @@ from pathlib import Path
 import matplotlib
 
 from hybridforce import __version__
+from hybridforce.atomic import atomic_path
 from hybridforce.errors import InputError
 from hybridforce.report.pages import PAGES
-from hybridforce.report.study_folder import StudyResults, load_study_results
 from hybridforce.report.tables import (
     Table,
     errors_table,
@@ -25,6 +25,7 @@ from hybridforce.report.tables import (
     results_table,
     runs_table,
 )
+from hybridforce.results.reader import StudyResults, load_study_results
 
 __all__ = ["build_report", "report_tables"]
 
@@ -92,22 +93,18 @@ def build_report(study_dir) -> Path:
     from matplotlib.backends.backend_pdf import PdfPages
 
     pdf_path = study.study_dir / "report.pdf"
-    partial = pdf_path.with_name(pdf_path.name + ".partial")
     metadata = {"Title": f"hybridforce study report: {study.name}",
                 "Creator": f"hybridforce {__version__}",
                 "CreationDate": datetime.now(UTC)}
     number = 0
-    try:
-        with matplotlib.rc_context(_STYLE), PdfPages(partial, metadata=metadata) as pdf:
-            for slug, page in PAGES:
-                for figure in page(study):
-                    number += 1
-                    figure.savefig(folder / f"fig_{number:02d}_{slug}.png", dpi=PNG_DPI)
-                    pdf.savefig(figure)
-                    logger.debug("report page %d: %s", number, slug)
-        partial.replace(pdf_path)
-    finally:
-        partial.unlink(missing_ok=True)
+    with atomic_path(pdf_path, suffix=".pdf") as partial, matplotlib.rc_context(_STYLE), \
+            PdfPages(partial, metadata=metadata) as pdf:
+        for slug, page in PAGES:
+            for figure in page(study):
+                number += 1
+                figure.savefig(folder / f"fig_{number:02d}_{slug}.png", dpi=PNG_DPI)
+                pdf.savefig(figure)
+                logger.debug("report page %d: %s", number, slug)
     logger.info("wrote %s (%d pages) and its figures and tables in %s", pdf_path, number,
                 folder)
     return pdf_path

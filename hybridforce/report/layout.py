@@ -12,8 +12,8 @@ import textwrap
 import numpy as np
 from matplotlib.figure import Figure
 
-from hybridforce.report.study_folder import StudyResults
-from hybridforce.report.tables import Table, format_number
+from hybridforce.results.reader import StudyResults
+from hybridforce.results.table import Table, format_number
 
 __all__ = [
     "PAGE_SIZE", "COMPONENTS", "COMPONENT_COLORS", "TRAIN_COLOR", "TEST_COLOR", "new_page",

@@ -1,6 +1,6 @@
 """The pages of the study report: one function per page, each a function of the study folder.
 
-Every page function takes a :class:`~hybridforce.report.study_folder.StudyResults` and returns
+Every page function takes a :class:`~hybridforce.results.reader.StudyResults` and returns
 a list of :class:`matplotlib.figure.Figure` (A4 landscape) — empty when the study lacks the
 data the page shows, so that no page is drawn empty. Forces are drawn in mN.
 """
@@ -33,7 +33,6 @@ from hybridforce.report.layout import (
     to_mN,
     write_key_values,
 )
-from hybridforce.report.study_folder import SPLIT_CODES, PipelineRun, StudyResults
 from hybridforce.report.tables import (
     PAPER_LABEL,
     PAPER_LATENCY,
@@ -46,6 +45,8 @@ from hybridforce.report.tables import (
     runs_table,
     test_errors,
 )
+from hybridforce.results.format import SPLIT_CODES
+from hybridforce.results.reader import PipelineRun, StudyResults
 
 __all__ = [
     "PAGES", "title_page", "results_page", "runs_page", "mae_distribution_page",
@@ -73,7 +74,7 @@ def _evaluation_split(run: PipelineRun) -> tuple[str, tuple[np.ndarray, np.ndarr
 # --- 1. title ---------------------------------------------------------------------------------
 def title_page(study: StudyResults) -> list[Figure]:
     """Study, data set, split and environment summary."""
-    info, data, split = study.section("study"), study.section("dataset"), study.section("split")
+    info, data, split = study.study, study.dataset, study.split
     fig = Figure(figsize=PAGE_SIZE)
     fig.text(0.05, 0.93, study.name, fontsize=24, fontweight="bold", va="top")
     description = info.get("description") or ""
@@ -100,7 +101,7 @@ def title_page(study: StudyResults) -> list[Figure]:
     ]
     if data.get("label_noise_mae_mN") is not None:
         dataset_items.append(("label noise (MAE vs noise-free) mN",
-                              f"{data['label_noise_mae_mN']:.2f}"))
+                              f"{data.get('label_noise_mae_mN'):.2f}"))
     y_left = write_key_values(fig, 0.05, top, "Data set", dataset_items)
     ratios = split.get("ratios")
     split_items = [
@@ -111,7 +112,7 @@ def title_page(study: StudyResults) -> list[Figure]:
          f"{split.get('n_train', '–')} / {split.get('n_val', '–')} / {split.get('n_test', '–')}"),
     ]
     if split.get("kind") == "subject" and split.get("test_subjects"):
-        split_items.append(("test subjects", ", ".join(map(str, split["test_subjects"]))))
+        split_items.append(("test subjects", ", ".join(map(str, split.get("test_subjects")))))
     write_key_values(fig, 0.05, y_left, "Split", split_items)
 
     study_items = [
@@ -123,7 +124,7 @@ def title_page(study: StudyResults) -> list[Figure]:
                       f"{len(study.runs) - len(study.done_runs)} failed)"),
     ]
     y_right = write_key_values(fig, 0.53, top, "Study", study_items, width=62)
-    environment = study.section("environment")
+    environment = study.environment
     env_items = []
     for key, value in environment.items():
         if isinstance(value, dict):
@@ -151,8 +152,8 @@ def results_page(study: StudyResults) -> list[Figure]:
     if repeated:
         notes.append("Pipelines with several runs: every value is mean ± std over the runs "
                      "(the per-run values follow on the next page).")
-    feature_times = [run.entry["feature_time_s_per_pair"] for run in study.done_runs
-                     if is_number(run.entry.get("feature_time_s_per_pair"))]
+    feature_times = [run.get("feature_time_s_per_pair") for run in study.done_runs
+                     if is_number(run.get("feature_time_s_per_pair"))]
     if feature_times:
         notes.append("Train time of hybrid pipelines: the estimator's fit; their feature "
                      f"extraction (mean {np.mean(feature_times):.3f} s per pair) is not in it, "
@@ -201,7 +202,7 @@ def mae_distribution_page(study: StudyResults) -> list[Figure]:
         names.append(name)
         train.append(np.concatenate(samples["train"]) if samples["train"] else np.array([]))
         test.append(np.concatenate(samples["test"]) if samples["test"] else np.array([]))
-        time = [run.entry.get("train_time_s") for run in runs]
+        time = [run.get("train_time_s") for run in runs]
         time = [t for t in time if t is not None]
         times.append((np.mean(time), np.std(time)) if time else (np.nan, 0.0))
     if not names:
@@ -429,7 +430,7 @@ def interpretability_pages(study: StudyResults) -> list[Figure]:
     figures = []
     for name, runs in ranked_pipelines(study):
         run = runs[0]
-        info = run.entry.get("interpretability") or {}
+        info = run.interpretability
         names = [str(n) for n in info.get("feature_names") or []]
         # standardised coefficients rank features of different units; raw ones do not
         standardized = info.get("linear_coef_standardized") is not None
@@ -585,7 +586,7 @@ def streaming_pages(study: StudyResults) -> list[Figure]:
                                                                        "mae_mN")
         summary = (f"test MAE raw {format_number(raw_mae, 2)} mN, smoothed "
                    f"{format_number(smooth_mae, 2)} mN")
-        smoothed = (run.entry.get("metrics") or {}).get("test_smoothed") or {}
+        smoothed = (run.get("metrics") or {}).get("test_smoothed") or {}
         for key, value in smoothed.items():  # e.g. coverage_2sigma, a fraction of samples
             if key.startswith("coverage_") and is_number(value):
                 band = key.removeprefix("coverage_").replace("sigma", "σ")

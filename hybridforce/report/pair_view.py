@@ -10,6 +10,7 @@ growing downwards.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -94,46 +95,72 @@ def plot_pair(pair: Pair, spacing_mm, *, title: str | None = None) -> Figure:
 
     fig = Figure(figsize=(17, 7), layout="constrained")
     axes = fig.subplots(2, 5)
-    depth_extent = [0, ny * dy, nz * dz, 0]
-    xz_extent = [0, nx * dx, nz * dz, 0]
-    en_face = [0, nx * dx, ny * dy, 0]
-    px, py, pz = (x0 + 0.5) * dx, (y0 + 0.5) * dy, (z0 + 0.5) * dz
+    view = _View(extent_yz=[0, ny * dy, nz * dz, 0], extent_xz=[0, nx * dx, nz * dz, 0],
+                 en_face=[0, nx * dx, ny * dy, 0], y0=y0, x0=x0,
+                 point=((x0 + 0.5) * dx, (y0 + 0.5) * dy, (z0 + 0.5) * dz))
     depths = [surface_depth_map(v) * dz for v in (ref, dfm)]
-    mips = [max_intensity_projection(v) for v in (ref, dfm)]
-    arrow_len = 0.3 * nz * dz
-    for row, (name, vol, depth, mip) in enumerate(zip(("reference", "deformed"), (ref, dfm),
-                                                      depths, mips)):
-        ax = axes[row, 0]
-        ax.imshow(vol[:, y0, :], cmap="gray", vmin=0, vmax=1, extent=xz_extent, aspect="auto",
-                  interpolation="nearest")
-        ax.axvline(px, color="tab:orange", lw=0.6, ls=":")
-        ax.set(xlabel="x (mm)", ylabel=f"{name.upper()}\nz (mm)")
-        ax.set_title(f"X–Z slice at y = {py:.2f} mm", fontsize=10)
-        ax = axes[row, 1]
-        ax.imshow(vol[:, :, x0], cmap="gray", vmin=0, vmax=1, extent=depth_extent,
-                  aspect="auto", interpolation="nearest")
-        ax.axvline(py, color="tab:orange", lw=0.6, ls=":")
-        ax.set(xlabel="y (mm)", ylabel="z (mm)")
-        ax.set_title(f"Y–Z slice at x = {px:.2f} mm", fontsize=10)
-        if row == 1 and np.all(np.isfinite(force)):
-            _arrow(axes[1, 0], (px, pz), (force[0], force[2]), arrow_len)
-            _arrow(axes[1, 1], (py, pz), (force[1], force[2]), arrow_len)
-        ax = axes[row, 2]
-        image = ax.imshow(mip, cmap="gray", vmin=0, vmax=1, extent=en_face,
-                          interpolation="nearest")
-        fig.colorbar(image, ax=ax, label="intensity", shrink=0.8)
-        ax.plot(px, py, "+", color="tab:orange", ms=10)
-        ax.set(xlabel="x (mm)", ylabel="y (mm)")
-        ax.set_title("max. intensity projection", fontsize=10)
-        ax = axes[row, 3]
-        image = ax.imshow(depth, cmap="viridis", extent=en_face, interpolation="nearest",
-                          vmin=float(min(d.min() for d in depths)),
-                          vmax=float(max(d.max() for d in depths)))
-        fig.colorbar(image, ax=ax, label="depth (mm)", shrink=0.8)
-        ax.set(xlabel="x (mm)", ylabel="y (mm)")
-        ax.set_title("argmax depth", fontsize=10)
+    limits = (float(min(d.min() for d in depths)), float(max(d.max() for d in depths)))
+    for row, (name, vol, depth) in enumerate(zip(("reference", "deformed"), (ref, dfm),
+                                                 depths)):
+        _draw_volume_row(fig, axes[row], name, vol, depth, limits, view)
+    if np.all(np.isfinite(force)):
+        px, py, pz = view.point
+        _arrow(axes[1, 0], (px, pz), (force[0], force[2]), 0.3 * nz * dz)
+        _arrow(axes[1, 1], (py, pz), (force[1], force[2]), 0.3 * nz * dz)
+    _draw_depth_change(fig, axes[0, 4], depths, dz, view.en_face)
+    ax = axes[1, 4]
+    ax.set_axis_off()
+    ax.text(0.02, 1.0, "\n".join(_info_lines(pair, force, (z0, y0, x0), ref.shape,
+                                              (dz, dy, dx))),
+            va="top", ha="left", family="monospace", fontsize=9, transform=ax.transAxes)
+    head = title or "OCT sample"
+    fig.suptitle(f"{head}   —   {_force_text(force)}", fontsize=13)
+    return fig
 
-    ax = axes[0, 4]
+
+@dataclass(frozen=True)
+class _View:
+    """Extents (mm) of the panels and the contact point they mark."""
+
+    extent_yz: list
+    extent_xz: list
+    en_face: list
+    y0: int
+    x0: int
+    point: tuple[float, float, float]     # (x, y, z) in mm
+
+
+def _draw_volume_row(fig, axes, name: str, vol, depth, depth_limits, view: _View) -> None:
+    """Slices X–Z and Y–Z through the contact, the MIP and the argmax depth of one volume."""
+    px, py, _ = view.point
+    ax = axes[0]
+    ax.imshow(vol[:, view.y0, :], cmap="gray", vmin=0, vmax=1, extent=view.extent_xz,
+              aspect="auto", interpolation="nearest")
+    ax.axvline(px, color="tab:orange", lw=0.6, ls=":")
+    ax.set(xlabel="x (mm)", ylabel=f"{name.upper()}\nz (mm)")
+    ax.set_title(f"X–Z slice at y = {py:.2f} mm", fontsize=10)
+    ax = axes[1]
+    ax.imshow(vol[:, :, view.x0], cmap="gray", vmin=0, vmax=1, extent=view.extent_yz,
+              aspect="auto", interpolation="nearest")
+    ax.axvline(py, color="tab:orange", lw=0.6, ls=":")
+    ax.set(xlabel="y (mm)", ylabel="z (mm)")
+    ax.set_title(f"Y–Z slice at x = {px:.2f} mm", fontsize=10)
+    ax = axes[2]
+    image = ax.imshow(max_intensity_projection(vol), cmap="gray", vmin=0, vmax=1,
+                      extent=view.en_face, interpolation="nearest")
+    fig.colorbar(image, ax=ax, label="intensity", shrink=0.8)
+    ax.plot(px, py, "+", color="tab:orange", ms=10)
+    ax.set(xlabel="x (mm)", ylabel="y (mm)")
+    ax.set_title("max. intensity projection", fontsize=10)
+    ax = axes[3]
+    image = ax.imshow(depth, cmap="viridis", extent=view.en_face, interpolation="nearest",
+                      vmin=depth_limits[0], vmax=depth_limits[1])
+    fig.colorbar(image, ax=ax, label="depth (mm)", shrink=0.8)
+    ax.set(xlabel="x (mm)", ylabel="y (mm)")
+    ax.set_title("argmax depth", fontsize=10)
+
+
+def _draw_depth_change(fig, ax, depths, dz: float, en_face) -> None:
     change_um = (depths[1] - depths[0]) * 1e3
     # the 98th percentile keeps the indentation visible next to argmax jumps in the shadow
     limit = max(float(np.percentile(np.abs(change_um), 98)), dz * 1e3)
@@ -143,8 +170,10 @@ def plot_pair(pair: Pair, spacing_mm, *, title: str | None = None) -> Figure:
     ax.set(xlabel="x (mm)", ylabel="y (mm)")
     ax.set_title("depth change, deformed − reference", fontsize=10)
 
-    ax = axes[1, 4]
-    ax.set_axis_off()
+
+def _info_lines(pair: Pair, force, contact, shape, spacing) -> list[str]:
+    """The text panel: force, contact voxel, grid, spacing, tool pose and ids."""
+    (z0, y0, x0), (nz, ny, nx), (dz, dy, dx) = contact, shape, spacing
     lines = ["force of the tool on the tissue", "(volume frame, z into the tissue;",
              "red arrows in the slices)"]
     if np.all(np.isfinite(force)):
@@ -162,11 +191,7 @@ def plot_pair(pair: Pair, spacing_mm, *, title: str | None = None) -> Figure:
     for key in ("subject", "reference_index", "sequence", "name"):
         if key in meta and meta[key] not in (-1, None):
             lines.append(f"{key}: {meta[key]}")
-    ax.text(0.02, 1.0, "\n".join(lines), va="top", ha="left", family="monospace",
-            fontsize=9, transform=ax.transAxes)
-    head = title or "OCT sample"
-    fig.suptitle(f"{head}   —   {_force_text(force)}", fontsize=13)
-    return fig
+    return lines
 
 
 def save_pair_view(dataset_path: str | os.PathLike, index: int,

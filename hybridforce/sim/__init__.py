@@ -1,4 +1,4 @@
-"""The physics-based OCT indentation simulator (see ``SIMULATOR.md`` in the design notes).
+"""The physics-based OCT indentation simulator: a silicone phantom or tissue, a tool, an OCT.
 
 Public API::
 
@@ -7,11 +7,11 @@ Public API::
     simulate_dataset("data/phantom.h5", preset="phantom", n_pairs=200, seed=0)
 
 Modules, one idea each: ``geometry`` (grids), ``material`` (the Lagrangian tissue
-model), ``tool``, ``contact`` (Sneddon / Dimitriadis / Mindlin–Coulomb), ``elasticity``
-(Boussinesq–Cerruti), ``deformation`` (apparent displacement), ``interpolate``
-(trilinear sampling), ``imaging`` (image formation), ``sensor``, ``protocols``,
-``presets``, ``render`` (a reference and its samples), ``pair``, ``dataset``,
-``benchmark``.
+model), ``tool``, ``contact`` (Sneddon / Dimitriadis / Mindlin–Coulomb), ``deformation``
+(apparent displacement from the Boussinesq–Cerruti fields of :mod:`hybridforce.halfspace`),
+``interpolate`` (trilinear sampling), ``imaging`` (image formation), ``sensor``,
+``protocols``, ``presets``, ``render`` (a reference and its samples), ``pair``,
+``dataset``; its throughput is measured by ``hybridforce bench simulate``.
 """
 
 #: Bumped whenever a change makes the simulator produce different data for the same

@@ -16,15 +16,15 @@ from pathlib import Path
 import numpy as np
 
 from hybridforce.data.container import DatasetWriter, check_output_path
-from hybridforce.data.preprocess import check_grid_shape
 from hybridforce.errors import InputError
+from hybridforce.grid import check_grid_shape
 from hybridforce.progress import progress
 from hybridforce.sim.geometry import Grid
 from hybridforce.sim.pair import check_seed, resolve_preset
 from hybridforce.sim.protocols import plan_pairs, plan_sequences
 from hybridforce.sim.render import render_reference_group
 
-__all__ = ["simulate_dataset", "plan_dataset"]
+__all__ = ["simulate_dataset", "plan_dataset", "render_workers"]
 
 logger = logging.getLogger(__name__)
 
@@ -72,7 +72,7 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
         Number of samples (default: the preset's).
     shape : tuple of 3 int, optional
         Working grid (Z, Y, X) (default: the preset's, 64³), at least
-        :data:`~hybridforce.data.preprocess.MIN_GRID_EDGE` voxels along every axis.
+        :data:`~hybridforce.grid.MIN_GRID_EDGE` voxels along every axis.
     seed : int
         Same seed, same data (for any number of workers).
     store_displacement : bool
@@ -108,41 +108,48 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
               preset.protocol, "n_pairs": n, "shape": list(grid.shape), "seed": seed,
               "raw": bool(raw), "store_displacement": bool(store_displacement),
               "description": preset.description}
-    by_reference: dict[int, list] = {}
-    for s in plan.samples:
-        by_reference.setdefault(s.reference, []).append(s)
     writer = DatasetWriter(path, shape=grid.shape, spacing_mm=grid.spacing_mm,
                            n_references=len(plan.references), n_samples=n, config=config,
                            source=f"simulator:{preset.name}",
                            store_displacement=store_displacement, resume=resume,
                            volume_dtype=volume_dtype)
     with writer:
-        done = writer.written
-        ref_done = writer.references_written
-        tasks = [(preset, ref, by_reference[ref.index], grid.shape, raw, store_displacement)
-                 for ref in plan.references
-                 if not (ref_done[ref.index] and all(done[s.index]
-                                                     for s in by_reference[ref.index]))]
-        if len(tasks) < len(plan.references):
-            logger.info("resuming: %d of %d references left", len(tasks), len(plan.references))
-        n_workers = _n_workers(workers, len(tasks))
-        logger.info("simulating %d %s samples (%d references) on %s with %d worker(s)", n,
-                    preset.name, len(plan.references), "x".join(map(str, grid.shape)),
-                    n_workers)
-        if n_workers > 1:
-            ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
-            with ctx.Pool(n_workers, initializer=_worker_init) as pool:
-                results = pool.imap(_render_task, tasks, chunksize=1)
-                _write_all(writer, plan, results, len(tasks))
-        else:
-            _write_all(writer, plan, map(_render_task, tasks), len(tasks))
+        _render_into(writer, plan, preset, grid, raw, store_displacement, workers)
     if not Path(path).exists():
         raise InputError(f"{path}: simulation did not complete")
     logger.info("wrote %s", path)
     return Path(path)
 
 
-def _n_workers(workers, n_tasks):
+def _render_into(writer, plan, preset, grid, raw: bool, store_displacement: bool,
+                 workers) -> None:
+    """Render every reference (and its samples) not written yet, in worker processes."""
+    by_reference: dict[int, list] = {}
+    for s in plan.samples:
+        by_reference.setdefault(s.reference, []).append(s)
+    done, ref_done = writer.written, writer.references_written
+    tasks = [(preset, ref, by_reference[ref.index], grid.shape, raw, store_displacement)
+             for ref in plan.references
+             if not (ref_done[ref.index] and all(done[s.index]
+                                                 for s in by_reference[ref.index]))]
+    if len(tasks) < len(plan.references):
+        logger.info("resuming: %d of %d references left", len(tasks), len(plan.references))
+    n_workers = render_workers(workers, len(tasks))
+    logger.info("simulating %d %s samples (%d references) on %s with %d worker(s)",
+                len(plan.samples), preset.name, len(plan.references),
+                "x".join(map(str, grid.shape)), n_workers)
+    if n_workers > 1:
+        ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
+        with ctx.Pool(n_workers, initializer=_worker_init) as pool:
+            results = pool.imap(_render_task, tasks, chunksize=1)
+            _write_all(writer, plan, results, len(tasks))
+    else:
+        _write_all(writer, plan, map(_render_task, tasks), len(tasks))
+
+
+def render_workers(workers, n_tasks: int) -> int:
+    """Rendering processes used for ``n_tasks`` references: ``workers``, or up to 2 by
+    default, never more than there are tasks or CPUs available."""
     if workers is None:
         available = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
             os.cpu_count() or 1)

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hybridforce.halfspace import bonded_base_taper, traction_displacement
 from hybridforce.sim.contact import Contact, contact_tractions
-from hybridforce.sim.elasticity import bonded_base_taper, traction_displacement
 from hybridforce.sim.interpolate import sample_surface, sample_volume
 from hybridforce.sim.material import MaterialRegion
 from hybridforce.sim.tool import Tool

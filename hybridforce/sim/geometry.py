@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hybridforce.data.preprocess import check_grid_shape
 from hybridforce.errors import InputError
+from hybridforce.grid import check_grid_shape
 
 __all__ = ["FOV_MM", "RAW_SHAPE", "WORKING_SHAPE", "Grid"]
 
@@ -36,7 +36,7 @@ class Grid:
     ----------
     shape : tuple of 3 int
         Voxels (Z, Y, X); every size at least
-        :data:`~hybridforce.data.preprocess.MIN_GRID_EDGE` (4).
+        :data:`~hybridforce.grid.MIN_GRID_EDGE` (4).
     fov_mm : tuple of 3 float
         Extent (Z in OPL, Y, X) in mm; default the scanner's :data:`FOV_MM`.
     """

@@ -12,8 +12,9 @@ with s the physical path below the surface (OPL / n), SD-OCT roll-off
 bulk, an opaque tool (bright where the beam meets it, shadow below, edge voxels weighted by
 the blocked fraction of the beam) and an additive noise floor with the voxel's own speckle
 statistics, independent per acquisition. The display is 10·log10(I) (= 20·log10|A|) in a
-fixed dB window scaled to [0, 1]. Levels are engineering estimates [E] in the ranges of
-the design notes: bulk 38 dB above the noise floor, surface sheet 16 dB above the bulk
+fixed dB window scaled to [0, 1]. Levels are engineering estimates [E] in the ranges an
+OCT engineer would call realistic (bulk 35–50 dB above the noise floor, surface 15–30 dB
+above the bulk): bulk 38 dB above the noise floor, surface sheet 16 dB above the bulk
 (its peak stays inside the window, so that argmax along Z lands on it), window 60 dB.
 """
 
@@ -100,21 +101,8 @@ def render_volume(region: MaterialRegion, optics: Optics, *, acquisition_seed: i
     dz = grid.spacing_mm[0]
     n = np.float32(mat.refractive_index)
     k = grid.speckle_cells_per_voxel
-    if material_coords is None:
-        pz = np.arange(nz, dtype=np.float32)[:, None, None]
-        cells = np.indices(grid.shape)
-        texture = region.texture_db
-        weight = None
-    else:
-        pz = material_coords[0]
-        cells = tuple(np.rint(c).astype(np.int64) for c in material_coords)
-        fields = [region.texture_db]
-        if strain is not None:
-            fields.append(np.minimum(strain / np.float32(optics.decorrelation_strain),
-                                     np.float32(1.0)))
-        sampled = sample_volume(np.stack(fields), material_coords)
-        texture = sampled[0]
-        weight = np.clip(sampled[1], 0.0, 1.0) if strain is not None else None
+    pz, cells, texture, weight = _material_behind_voxels(region, optics, material_coords,
+                                                         strain)
 
     # material depth below the undeformed surface (physical mm), layers
     depth = ((pz + np.float32(0.5)) * np.float32(dz) - np.float32(region.surface_mm)) / n
@@ -144,15 +132,8 @@ def render_volume(region: MaterialRegion, optics: Optics, *, acquisition_seed: i
 
     opl = ((np.arange(nz, dtype=np.float32) + np.float32(0.5)) * np.float32(dz))[:, None, None]
     if tool_coverage is not None and np.any(tool_coverage > 0):
-        cover = tool_coverage.astype(np.float32)[None]
-        hit = tool_depth_mm.astype(np.float32)[None]
-        visible = np.isfinite(hit) & (hit >= 0)
-        below = opl >= np.where(np.isfinite(hit), hit, np.float32(np.inf))
-        signal *= np.where(below, np.float32(1.0) - cover, np.float32(1.0))
-        tool_gain = level * np.float32(10.0 ** (optics.tool_db / 10.0))
-        with np.errstate(invalid="ignore"):
-            profile = np.exp(np.float32(-0.5) * ((opl - hit) / (sigma * np.float32(dz))) ** 2)
-        signal += np.where(visible, tool_gain * cover * profile, np.float32(0.0))
+        signal = _with_tool(signal, opl, tool_depth_mm, tool_coverage, level, sigma, dz,
+                            optics)
     if np.isfinite(optics.rolloff_z6db_mm):
         signal *= np.power(np.float32(10.0), np.float32(-0.6) * (
             opl / np.float32(optics.rolloff_z6db_mm)) ** 2)
@@ -162,3 +143,36 @@ def render_volume(region: MaterialRegion, optics: Optics, *, acquisition_seed: i
     db = np.float32(10.0) * np.log10(signal + noise)
     out = (db - np.float32(optics.display_floor_db)) / np.float32(optics.display_range_db)
     return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+def _material_behind_voxels(region: MaterialRegion, optics: Optics, material_coords, strain):
+    """Axial material position (voxels), speckle cells, texture (dB) and the speckle
+    decorrelation weight (None without strain) behind every voxel."""
+    grid = region.grid
+    if material_coords is None:
+        pz = np.arange(grid.shape[0], dtype=np.float32)[:, None, None]
+        return pz, np.indices(grid.shape), region.texture_db, None
+    pz = material_coords[0]
+    cells = tuple(np.rint(c).astype(np.int64) for c in material_coords)
+    fields = [region.texture_db]
+    if strain is not None:
+        fields.append(np.minimum(strain / np.float32(optics.decorrelation_strain),
+                                 np.float32(1.0)))
+    sampled = sample_volume(np.stack(fields), material_coords)
+    weight = np.clip(sampled[1], 0.0, 1.0) if strain is not None else None
+    return pz, cells, sampled[0], weight
+
+
+def _with_tool(signal, opl, tool_depth_mm, tool_coverage, level, sigma, dz: float,
+               optics: Optics):
+    """The opaque tool: its bright surface where the beam meets it, a shadow below."""
+    cover = tool_coverage.astype(np.float32)[None]
+    hit = tool_depth_mm.astype(np.float32)[None]
+    visible = np.isfinite(hit) & (hit >= 0)
+    below = opl >= np.where(np.isfinite(hit), hit, np.float32(np.inf))
+    signal *= np.where(below, np.float32(1.0) - cover, np.float32(1.0))
+    tool_gain = level * np.float32(10.0 ** (optics.tool_db / 10.0))
+    with np.errstate(invalid="ignore"):
+        profile = np.exp(np.float32(-0.5) * ((opl - hit) / (sigma * np.float32(dz))) ** 2)
+    signal += np.where(visible, tool_gain * cover * profile, np.float32(0.0))
+    return signal

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from hybridforce.data.container import Pair
-from hybridforce.data.preprocess import check_grid_shape
 from hybridforce.errors import InputError
+from hybridforce.grid import check_grid_shape
 from hybridforce.sim.geometry import Grid
 from hybridforce.sim.presets import Preset, get_preset
 from hybridforce.sim.protocols import draw_pose, pair_sample, reference_plan
@@ -55,7 +55,7 @@ def simulate_pair(preset="phantom", *, shape=(64, 64, 64), seed: int = 0, pose=N
         material; every preset uses the quasi-static pairs protocol here).
     shape : tuple of 3 int
         Working grid (Z, Y, X); at least
-        :data:`~hybridforce.data.preprocess.MIN_GRID_EDGE` (4) voxels per axis (16³ and up
+        :data:`~hybridforce.grid.MIN_GRID_EDGE` (4) voxels per axis (16³ and up
         is realistic).
     seed : int
         Everything random follows from it: the same seed gives identical output.

@@ -3,7 +3,7 @@
 * ``phantom`` — the paper's silicone phantom (pairs protocol, ≈ 6,600 pairs, one
   material): Ecoflex/Dragon-Skin-like stiffness calibrated so that each force component
   has a standard deviation of roughly 50 mN, the spread implied by the paper's MAE and
-  correlation (SIMULATOR.md §3).
+  correlation (σ_err/σ_y = √(1 − r²) ≈ 0.18 and σ_err ≈ 1.25·MAE give ≈ 50 mN).
 * ``tissue`` — porcine-like layered tissue of 17 subjects with their own stiffness,
   optics and layers (pairs protocol, ≈ 8,500 pairs), wet and less tacky (low friction),
   strongly viscoelastic.

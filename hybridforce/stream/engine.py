@@ -8,16 +8,19 @@ used (NaN or inf, wrong shape, a voxel spacing other than the model's, timestamp
 the last) becomes a prediction-only step flagged ``valid: false`` with a ``reason``.
 
 Features are in millimetres, so a volume of another voxel spacing would silently give a
-wrong force: when the model knows the spacing it was trained on (``model.spacing_mm``),
-a source's fixed spacing (``source.spacing_mm``, e.g. a dataset) is checked once before the
-first frame (an :class:`~hybridforce.errors.InputError` naming both), and a frame's own
-(``Frame.spacing_mm``, e.g. a TCP header or an ``.npz`` key) on every frame. Spacings agree
-within a relative :data:`SPACING_RTOL`; a model without a spacing skips the check.
+wrong force: when the model's contract knows the spacing it was fitted on
+(``model.contract.spacing_mm``), a source's fixed spacing (``source.spacing_mm``, e.g. a
+dataset) is checked once before the first frame (an :class:`~hybridforce.errors.InputError`
+naming both), and a frame's own (``Frame.spacing_mm``, e.g. a TCP header or an ``.npz``
+key) on every frame. Spacings agree within a relative
+:data:`~hybridforce.grid.SPACING_RTOL`; a model without a spacing skips the check.
 
-The model is anything with ``estimate(reference, deformed) -> (force (3,), std (3,) or
-None)`` in newtons; if it also has ``prepare_reference(reference)``, the engine calls it
-once per reference so that the model can precompute what depends on the reference alone
-(:class:`~hybridforce.stream.model.PipelineModel` wraps a fitted study pipeline).
+The model is a :class:`~hybridforce.stream.types.ForceModel`: ``estimate(reference,
+deformed) -> (force (3,), std (3,) or None)`` in newtons and ``prepare_reference(reference)``,
+called once per reference so that it can precompute what depends on the reference alone
+(:class:`~hybridforce.stream.model.PipelineModel` wraps a fitted pipeline). The smoother
+runs as a live filter (:meth:`KalmanForceSmoother.live
+<hybridforce.estimators.KalmanForceSmoother.live>`).
 
 Estimates are dicts::
 
@@ -40,26 +43,15 @@ from collections.abc import Callable, Iterable
 import numpy as np
 
 from hybridforce.errors import InputError
+from hybridforce.grid import format_spacing, same_spacing
 from hybridforce.stream.protocol import Frame
+from hybridforce.stream.sources import as_source
 from hybridforce.stream.summary import StreamSummary
+from hybridforce.stream.types import EstimateSink, ForceModel, FrameSource
 
-__all__ = ["StreamEngine", "FrameQueue", "SPACING_RTOL", "same_spacing"]
+__all__ = ["StreamEngine", "FrameQueue"]
 
 logger = logging.getLogger(__name__)
-
-#: Relative tolerance within which two voxel spacings are the same.
-SPACING_RTOL = 1e-3
-
-
-def same_spacing(a, b, rtol: float = SPACING_RTOL) -> bool:
-    """Whether spacings ``a`` and ``b`` ``(dz, dy, dx)`` agree within ``rtol`` per axis."""
-    a = np.asarray(a, dtype=np.float64).reshape(3)
-    b = np.asarray(b, dtype=np.float64).reshape(3)
-    return bool(np.all(np.abs(a - b) <= rtol * np.abs(b)))
-
-
-def _format_spacing(spacing) -> str:
-    return "(" + ", ".join(f"{float(v):.5g}" for v in spacing) + ") mm"
 
 
 class FrameQueue:
@@ -118,20 +110,6 @@ class FrameQueue:
             return len(self._items)
 
 
-def _mean_std(result) -> tuple[np.ndarray, np.ndarray]:
-    """Normalise a smoother's step result to (mean (3,), std (3,))."""
-    if isinstance(result, dict):
-        mean = result.get("mean", result.get("x"))
-        std = result.get("std")
-        if std is None and "cov" in result:
-            std = np.sqrt(np.diag(np.asarray(result["cov"]).reshape(3, 3)))
-        return np.asarray(mean, float).reshape(3), np.asarray(std, float).reshape(3)
-    mean, second = result[0], np.asarray(result[1], float)
-    std = np.sqrt(np.clip(np.diagonal(second), 0, None)) if second.shape[-2:] == (3, 3) \
-        else second.reshape(3)
-    return np.asarray(mean, float).reshape(3), std
-
-
 def _as_list(x) -> list[float] | None:
     return None if x is None else [float(v) for v in np.asarray(x).reshape(-1)]
 
@@ -141,17 +119,14 @@ class StreamEngine:
 
     Parameters
     ----------
-    model : object
-        ``estimate(reference, deformed) -> (force (3,), std (3,) or None)``, newtons;
-        optionally ``prepare_reference(reference)``, a ``shape`` attribute (the grid it
-        was trained on; otherwise the first reference sets it) and a ``spacing_mm``
-        attribute (the voxel spacing (dz, dy, dx) in mm it was trained on; otherwise the
-        spacing is not checked).
-    smoother : object, optional
-        A Kalman smoother with ``step(z, R, t)`` (``z=None``: predict only; ``R`` the
-        measurement variances (3,) in N²; returns the filtered mean and std (3,)) and
-        ``reset()``, e.g. :class:`~hybridforce.estimators.KalmanForceSmoother`
-        (default: a new one with its default parameters).
+    model : ForceModel
+        Per-frame estimates (:class:`~hybridforce.stream.types.ForceModel`); its
+        ``contract`` gives the grid (otherwise the first reference sets it) and the voxel
+        spacing (otherwise the spacing is not checked).
+    smoother : KalmanForceSmoother, optional
+        Fitted or calibrated smoother; the engine steps its live filter
+        (:meth:`~hybridforce.estimators.KalmanForceSmoother.live`). Default: one with its
+        default parameters.
     measurement_std_N : float
         Measurement noise (per component, N) used when the model gives no std.
     rebaseline_after : int, optional
@@ -173,7 +148,7 @@ class StreamEngine:
     model-error std, so that the ±2σ band covers the true force.
     """
 
-    def __init__(self, model, smoother=None, *, measurement_std_N: float = 0.01,
+    def __init__(self, model: ForceModel, smoother=None, *, measurement_std_N: float = 0.01,
                  rebaseline_after: int | None = None, contact_threshold_N: float = 0.005,
                  queue_size: int = 2):
         self.model = model
@@ -182,13 +157,13 @@ class StreamEngine:
 
             smoother = KalmanForceSmoother()
         self.smoother = smoother
+        self.filter = smoother.live(model.contract.target.n_columns)
         self.measurement_std_N = float(measurement_std_N)
         self.rebaseline_after = rebaseline_after
         self.contact_threshold_N = float(contact_threshold_N)
         self.queue_size = int(queue_size)
-        self.shape = tuple(getattr(model, "shape", None) or ()) or None
-        spacing = getattr(model, "spacing_mm", None)
-        self.spacing_mm = None if spacing is None else tuple(float(v) for v in spacing)
+        self.shape = model.contract.shape
+        self.spacing_mm = model.contract.spacing_mm
         self.reference: np.ndarray | None = None
         self.summary = StreamSummary()
         self._reference_requested = False
@@ -212,13 +187,11 @@ class StreamEngine:
         if self.shape is None:
             self.shape = volume.shape
         self.reference = volume
-        prepare = getattr(self.model, "prepare_reference", None)
-        if prepare is not None:
-            prepare(volume)
+        self.model.prepare_reference(volume)
         self._no_contact = 0
         self.summary.references += 1
         if reset:
-            self.smoother.reset()
+            self.filter.reset()
             self._state = None
             self._last_t = None
         logger.debug("new reference (%s)", "smoother reset" if reset else "smoother kept")
@@ -236,8 +209,8 @@ class StreamEngine:
             return f"shape {volume.shape} != model grid {self.shape}"
         if (spacing_mm is not None and self.spacing_mm is not None
                 and not same_spacing(spacing_mm, self.spacing_mm)):
-            return (f"voxel spacing {_format_spacing(spacing_mm)} != model spacing "
-                    f"{_format_spacing(self.spacing_mm)}")
+            return (f"voxel spacing {format_spacing(spacing_mm)} != model spacing "
+                    f"{format_spacing(self.spacing_mm)}")
         if not np.isfinite(volume).all():
             return "volume holds NaN or inf"
         return None
@@ -302,7 +275,7 @@ class StreamEngine:
         }
         if frame.force_N is not None:
             estimate["true_force_N"] = _as_list(frame.force_N)
-        timings = {**(getattr(self.model, "last_timings_ms", None) or {}), "filter": filter_ms,
+        timings = {**self.model.last_timings_ms, "filter": filter_ms,
                    "cpu": (time.process_time() - cpu0) * 1e3}
         self.summary.add(estimate, timings=timings)
         if reason is not None:
@@ -315,12 +288,11 @@ class StreamEngine:
         if z is None:
             if self._state is None:  # nothing measured yet: nothing to predict from
                 return None, None
-            result = self.smoother.step(None, None, t)
+            self._state = self.filter.step(None, None, t)
         else:
-            std = z_std if z_std is not None else np.full(3, self.measurement_std_N)
+            std = z_std if z_std is not None else np.full(len(z), self.measurement_std_N)
             variance = np.maximum(std, 1e-6) ** 2             # R = diag(std²), per component
-            result = self.smoother.step(z, variance, t)
-        self._state = _mean_std(result)
+            self._state = self.filter.step(z, variance, t)
         return self._state
 
     def _apply_reference_policy(self, raw: np.ndarray, volume: np.ndarray) -> None:
@@ -333,18 +305,18 @@ class StreamEngine:
             self.set_reference(volume.copy(), reset=False)
 
     # -- a whole stream -----------------------------------------------------------------------
-    def check_source(self, source) -> None:
+    def check_source(self, source: FrameSource) -> None:
         """Raise InputError when ``source.spacing_mm`` (if any) is not the model's spacing."""
-        spacing = getattr(source, "spacing_mm", None)
+        spacing = source.spacing_mm
         if spacing is None or self.spacing_mm is None or same_spacing(spacing, self.spacing_mm):
             return
-        label = getattr(source, "path", None) or f"source {type(source).__name__}"
-        raise InputError(f"{label}: volumes of voxel spacing {_format_spacing(spacing)} "
+        raise InputError(f"{source}: volumes of voxel spacing {format_spacing(spacing)} "
                          f"(dz, dy, dx) but the model was trained on "
-                         f"{_format_spacing(self.spacing_mm)}; features are in mm, so resample "
+                         f"{format_spacing(self.spacing_mm)}; features are in mm, so resample "
                          "the volumes to the model's spacing or use a model trained on this one")
 
-    def run(self, source: Iterable[Frame], sink=None, *, max_frames: int | None = None,
+    def run(self, source: FrameSource | Iterable[Frame], sink: EstimateSink | None = None, *,
+            max_frames: int | None = None,
             on_estimate: Callable[[dict], None] | None = None) -> dict:
         """Process a source until it ends (or ``max_frames`` frames); returns the summary.
 
@@ -353,14 +325,13 @@ class StreamEngine:
         ``queue_size`` frames, so that the engine always works on the newest volumes and
         drops the oldest when it falls behind; other sources are read on demand.
         """
+        source = as_source(source)
         try:
             self.check_source(source)
         except InputError:
-            close = getattr(source, "close", None)
-            if close is not None:
-                close()
+            source.close()
             raise
-        live = bool(getattr(source, "live", False))
+        live = bool(source.live)
         started = time.perf_counter()
         queue = FrameQueue(self.queue_size) if live else None
         stop = threading.Event()
@@ -396,10 +367,8 @@ class StreamEngine:
                     break
         finally:
             stop.set()
-            close = getattr(source, "close", None)
-            if close is not None:
-                close()
+            source.close()
         self.summary.dropped = queue.dropped if queue is not None else 0
-        self.summary.rejected += int(getattr(source, "rejected", 0))
+        self.summary.rejected += int(source.rejected)
         self.summary.wall_s = time.perf_counter() - started
         return self.summary.as_dict()

@@ -23,7 +23,7 @@ Header keys:
 ``spacing_mm`` (list of 3 floats, optional)
     Voxel spacing ``(dz, dy, dx)`` in mm, each finite and positive. The engine compares it
     with the spacing the model was trained on (relative tolerance
-    :data:`~hybridforce.stream.engine.SPACING_RTOL`): a frame of another spacing becomes a
+    :data:`~hybridforce.grid.SPACING_RTOL`): a frame of another spacing becomes a
     prediction-only step flagged invalid, as a frame of the wrong shape does (features are
     in mm, so its force would be wrong). Without it the spacing is not checked.
 
@@ -43,9 +43,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hybridforce.grid import check_spacing
+
 __all__ = ["MAGIC", "ALLOWED_DTYPES", "MAX_HEADER_BYTES", "DEFAULT_MAX_FRAME_BYTES",
            "FrameError", "Frame", "encode_frame", "decode_header", "read_frame",
-           "send_frames", "volume_to_float32", "check_spacing_mm"]
+           "send_frames", "volume_to_float32"]
 
 MAGIC = b"HFV1"
 #: Volume element types accepted on the wire (always little-endian).
@@ -101,20 +103,6 @@ class Frame:
     spacing_mm: tuple[float, float, float] | None = None
 
 
-def check_spacing_mm(value, what: str = "spacing_mm") -> tuple[float, float, float]:
-    """Return ``value`` as ``(dz, dy, dx)`` floats in mm, else raise ValueError.
-
-    Three finite, positive real numbers are expected (a list, tuple or array of 3).
-    """
-    values = np.asarray(value).reshape(-1).tolist() if isinstance(value, np.ndarray) else value
-    if (not isinstance(values, (list, tuple)) or len(values) != 3
-            or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                       and math.isfinite(v) and v > 0 for v in values)):
-        raise ValueError(f"{what} must be three finite positive numbers (dz, dy, dx) in mm, "
-                         f"got {value!r}")
-    return tuple(float(v) for v in values)
-
-
 def volume_to_float32(volume: np.ndarray) -> np.ndarray:
     """Return ``volume`` as float32, integer types scaled to [0, 1] by their maximum."""
     volume = np.asarray(volume)
@@ -152,7 +140,7 @@ def encode_frame(volume: np.ndarray, t: float, *, reference: bool = False,
         header["force_N"] = [float(v) for v in np.asarray(force_N).reshape(3)]
     if spacing_mm is not None:
         try:
-            header["spacing_mm"] = list(check_spacing_mm(spacing_mm))
+            header["spacing_mm"] = list(check_spacing(spacing_mm))
         except ValueError as exc:
             raise FrameError(str(exc)) from None
     head = json.dumps(header).encode("utf-8")
@@ -197,7 +185,7 @@ def decode_header(raw: bytes, *, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES)
     spacing = header.get("spacing_mm")
     if spacing is not None:
         try:
-            header["spacing_mm"] = check_spacing_mm(spacing, "frame header 'spacing_mm'")
+            header["spacing_mm"] = check_spacing(spacing, what="frame header 'spacing_mm'")
         except ValueError as exc:
             raise FrameError(str(exc)) from None
     np_dtype = ALLOWED_DTYPES[dtype]

@@ -19,6 +19,7 @@ import threading
 from pathlib import Path
 
 from hybridforce.errors import InputError
+from hybridforce.serialization import json_safe
 
 __all__ = ["JsonLinesSink", "CsvSink", "TcpPublisher", "open_sink", "CSV_COLUMNS"]
 
@@ -29,19 +30,9 @@ CSV_COLUMNS = ("frame", "t", "valid", "force_N", "std_N", "raw_force_N", "raw_st
                "latency_ms", "reason")
 
 
-def _json_safe(value):
-    """NaN/inf -> None, recursively, so that every line is strict JSON."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    return value
-
-
 def _dumps(estimate: dict) -> str:
-    return json.dumps(_json_safe(estimate), separators=(",", ":"), default=float)
+    """One strict-JSON line (NaN and infinities as null)."""
+    return json.dumps(json_safe(estimate), separators=(",", ":"), allow_nan=False)
 
 
 class JsonLinesSink:

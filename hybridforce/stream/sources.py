@@ -35,20 +35,50 @@ from pathlib import Path
 import numpy as np
 
 from hybridforce.errors import InputError, look_up_option
+from hybridforce.grid import check_spacing
 from hybridforce.stream.protocol import (
     DEFAULT_MAX_FRAME_BYTES,
     Frame,
     FrameError,
-    check_spacing_mm,
     read_frame,
     volume_to_float32,
 )
 
-__all__ = ["DatasetSource", "FolderSource", "TcpSource", "open_source", "SOURCE_KINDS"]
+__all__ = ["DatasetSource", "FolderSource", "TcpSource", "FrameIterable", "as_source",
+           "open_source", "SOURCE_KINDS"]
 
 logger = logging.getLogger(__name__)
 
 SOURCE_KINDS = ("dataset", "folder", "tcp")
+
+
+class FrameIterable:
+    """Any iterable of :class:`~hybridforce.stream.protocol.Frame` as a source: pulled on
+    demand (not live), without a spacing or grid of its own."""
+
+    live = False
+    spacing_mm = None
+    shape = None
+
+    def __init__(self, frames):
+        self.frames = frames
+        self.rejected = 0
+
+    def __iter__(self) -> Iterator[Frame]:
+        return iter(self.frames)
+
+    def __str__(self) -> str:
+        return f"frames from {type(self.frames).__name__}"
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+def as_source(source):
+    """``source`` if it is a frame source, else the iterable of frames wrapped as one."""
+    from hybridforce.stream.types import FrameSource
+
+    return source if isinstance(source, FrameSource) else FrameIterable(source)
 
 
 class DatasetSource:
@@ -100,6 +130,10 @@ class DatasetSource:
         self.speed = float(speed)
         self.shape = ds.shape
         self.spacing_mm = tuple(float(s) for s in ds.spacing_mm)
+        self.rejected = 0
+
+    def __str__(self) -> str:
+        return str(self.path)
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -157,8 +191,8 @@ def _load_volume_file(path: Path) -> tuple[np.ndarray, dict]:
                 if spacing.dtype.kind not in "fiu":
                     raise InputError(f"{path}: 'spacing_mm' of dtype {spacing.dtype} (expected "
                                      "three positive numbers (dz, dy, dx) in mm)")
-                extras["spacing_mm"] = check_spacing_mm(spacing.astype(np.float64),
-                                                        f"{path}: 'spacing_mm'")
+                extras["spacing_mm"] = check_spacing(spacing.astype(np.float64),
+                                                     what=f"{path}: 'spacing_mm'")
     if volume.dtype.kind not in "fu":
         raise InputError(f"{path}: volume of dtype {volume.dtype} (expected float or uint)")
     return volume_to_float32(volume), extras
@@ -196,6 +230,9 @@ class FolderSource:
 
     live = False
     suffixes = (".npy", ".npz")
+    #: Each file carries its own spacing (if any); the folder has none of its own.
+    spacing_mm = None
+    shape = None
 
     def __init__(self, directory, *, poll_s: float = 0.05, idle_timeout_s: float | None = None):
         self.directory = Path(directory)
@@ -208,6 +245,9 @@ class FolderSource:
         self._pending: dict[str, tuple[int, int]] = {}
         self._failed: dict[str, tuple[int, int]] = {}
         self._closed = threading.Event()
+
+    def __str__(self) -> str:
+        return f"folder:{self.directory}"
 
     def _candidates(self) -> list[os.DirEntry]:
         out = []
@@ -290,6 +330,9 @@ class TcpSource:
     """
 
     live = True
+    #: Each frame header carries its own spacing (if any).
+    spacing_mm = None
+    shape = None
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, *,
                  max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES,
@@ -307,6 +350,10 @@ class TcpSource:
         self._server: socket.socket | None = None
         self._lock = threading.Lock()
         self._count = 0
+
+    def __str__(self) -> str:
+        host, port = self.address or (self.host, self.port)
+        return f"tcp:{host}:{port}"
 
     def start(self) -> TcpSource:
         """Bind and listen; idempotent."""

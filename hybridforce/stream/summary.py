@@ -29,6 +29,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hybridforce.metrics import coverage, force_metrics
+
 __all__ = ["StreamSummary", "format_summary", "error_whiteness"]
 
 
@@ -120,17 +122,17 @@ class StreamSummary:
             return {}
         smooth_std = np.stack(self._smooth_std)[ok]
         raw_std = np.stack(self._raw_std)[ok]
-        mae_raw = float(np.abs(raw - truth).mean() * 1e3)
-        mae_smooth = float(np.abs(smooth - truth).mean() * 1e3)
+        mae_raw = force_metrics(truth, raw)["mae_mN"]
+        mae_smooth = force_metrics(truth, smooth)["mae_mN"]
         out = {
             "n_truth": int(len(truth)),
             "mae_raw_mN": mae_raw,
             "mae_smoothed_mN": mae_smooth,
             "smoothing_ratio": mae_smooth / mae_raw if mae_raw > 0 else None,
-            "coverage_2sigma": float((np.abs(smooth - truth) <= 2 * smooth_std).mean()),
+            "coverage_2sigma": coverage(truth, smooth, smooth_std, 2.0),
         }
         if np.isfinite(raw_std).all():
-            out["coverage_2sigma_raw"] = float((np.abs(raw - truth) <= 2 * raw_std).mean())
+            out["coverage_2sigma_raw"] = coverage(truth, raw, raw_std, 2.0)
         out.update(error_whiteness(raw - truth))
         return out
 

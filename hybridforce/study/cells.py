@@ -7,68 +7,41 @@
   study), times single-pair inference, and writes ``predictions/<run>.npz``,
   ``models/<run>/`` and, last, the done marker ``cells/<run>.json``.
 
-Every file is written to a temporary name and renamed, so a killed cell leaves either its
-complete output or none; the done marker carries the hash of the cell's spec, so a resumed
-study recomputes a cell only when its configuration changed.
+Every file is written atomically (:mod:`hybridforce.atomic`), so a killed cell leaves either
+its complete output or none; the done marker carries the hash of the cell's spec, so a
+resumed study recomputes a cell only when its configuration changed.
 """
 
 from __future__ import annotations
 
-import json
 import logging
-import os
-import shutil
 import time
-import traceback
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["feature_cell", "pipeline_cell", "atomic_write_json", "atomic_savez",
-           "load_features"]
+from hybridforce.atomic import atomic_directory, atomic_savez, atomic_write_json
+from hybridforce.metrics import coverage, target_metrics
+from hybridforce.results import entries
+from hybridforce.results.format import SPLIT_CODES
+from hybridforce.timing import time_each
+
+__all__ = ["feature_cell", "pipeline_cell", "load_features", "target_values"]
 
 logger = logging.getLogger(__name__)
 
-
-def atomic_write_json(path: Path, obj) -> None:
-    """Write ``obj`` as JSON to ``path`` through a temporary file and ``os.replace``."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(_finite(obj), indent=2, default=_json_default, allow_nan=False))
-    os.replace(tmp, path)
+#: Columns of the Boussinesq–Cerruti load (N at the nominal modulus) among the features.
+_INVERSION_COLUMNS = ("inv_fx_N", "inv_fy_N", "inv_fz_N")
 
 
-def _finite(obj):
-    """Replace NaN and infinities by None (JSON has no such numbers)."""
-    if isinstance(obj, float):
-        return obj if np.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return _finite(obj.item())
-    if isinstance(obj, np.ndarray):
-        return _finite(obj.tolist())
-    return obj
-
-
-def _json_default(obj):
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON-serialisable")
-
-
-def atomic_savez(path: Path, **arrays) -> None:
-    """``numpy.savez`` to ``path`` through a temporary file and ``os.replace``."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+def target_values(ds, target) -> np.ndarray:
+    """The ``(n, m)`` values of ``target`` in dataset ``ds`` (forces in N for force)."""
+    if target.name == "force":
+        return ds.forces
+    values = ds.targets
+    target.check_columns(ds.target_names, getattr(ds, "target_units", None), where=str(ds.path))
+    return values
 
 
 # -- features ---------------------------------------------------------------------------------
@@ -79,19 +52,16 @@ def feature_cell(spec: dict) -> dict:
     ``spacing_mm``, ``file`` (output npz).
     """
     from hybridforce.data import load_dataset
-    from hybridforce.study import registry
+    from hybridforce.pipeline.registry import build_component
 
     ds = load_dataset(spec["dataset"])
     X = ds.pairs(np.asarray(spec["indices"], dtype=np.int64))
-    stage = registry.build_component("feature", spec["stage"]["name"], spec["stage"]["params"],
-                                     spacing_mm=tuple(spec["spacing_mm"]))
+    stage = build_component("feature", spec["stage"]["name"], spec["stage"]["params"],
+                            spacing_mm=spec["spacing_mm"])
     t0 = time.perf_counter()
     F = np.asarray(stage.fit(X[:1]).transform(X), dtype=np.float64).reshape(len(X), -1)
     elapsed = time.perf_counter() - t0
-    try:
-        names = [str(n) for n in stage.get_feature_names_out()]
-    except (AttributeError, ValueError, TypeError):
-        names = [f"x{j}" for j in range(F.shape[1])]
+    names = [str(n) for n in stage.get_feature_names_out()]
     path = Path(spec["file"])
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_savez(path, index=X.indices, features=F, names=np.asarray(names, dtype=str),
@@ -118,213 +88,226 @@ def load_features(files: list[str], n_samples: int) -> tuple[np.ndarray, list[st
 
 
 # -- pipelines --------------------------------------------------------------------------------
-def _time_single_predictions(pipe, X, indices, repeats_warmup: int = 1) -> list[float]:
-    """Milliseconds of ``pipe.predict`` on one pair at a time (features included)."""
-    times = []
-    for k, i in enumerate(indices):
-        x = X[int(i)][None]
-        if k < repeats_warmup:
-            pipe.predict(x)
-        t0 = time.perf_counter()
-        pipe.predict(x)
-        times.append((time.perf_counter() - t0) * 1e3)
-    return times
+@dataclass
+class _CellData:
+    """What one pipeline cell works on: the data set, its split and targets."""
+
+    ds: object
+    split: np.ndarray          # (n,) split code per sample, -1 unused
+    idx: dict                  # "train" / "val" / "test" -> sample indices
+    y: np.ndarray              # (n, m) targets
+    used: np.ndarray           # indices of the samples in some split
+
+    @property
+    def has_val(self) -> bool:
+        return self.idx["val"].size > 0
 
 
-def _coverage(y_true, mean, std, k: float) -> float | None:
-    if std is None or not np.all(np.isfinite(std)):
-        return None
-    return float(np.mean(np.abs(y_true - mean) <= k * std))
+@dataclass
+class _Fit:
+    """The outcome of fitting: time, and for a hybrid its features and their cost."""
+
+    train_time_s: float
+    features: np.ndarray | None = None
+    feature_time_s: float = 0.0
+    inversion: np.ndarray | None = None
 
 
 def pipeline_cell(spec: dict) -> dict:
     """Fit, evaluate and save one pipeline × seed; returns its ``results.json`` entry.
 
-    A failure is caught and returned as ``status: "failed"`` with the error, so one broken
-    pipeline does not stop a study.
+    A failure is caught and returned as ``status: "failed"`` with the error (the
+    traceback goes to the log), so one broken pipeline does not stop a study.
     """
     t_start = time.perf_counter()
     try:
-        entry = _pipeline_cell(spec)
+        entry = _run_pipeline(spec)
     except Exception as exc:  # noqa: BLE001 - a cell reports any failure in its entry
-        logger.error("pipeline %s failed: %s", spec["run"], exc)
-        entry = {**spec["entry"], "status": "failed",
-                 "error": f"{type(exc).__name__}: {exc}",
-                 "traceback": traceback.format_exc(limit=8)}
+        logger.error("pipeline %s failed: %s\n%s", spec["run"], exc,
+                     entries.failure_traceback(exc))
+        entry = entries.failed_entry(spec["entry"], exc)
     entry["cell_time_s"] = time.perf_counter() - t_start
     atomic_write_json(Path(spec["marker"]), {"key": spec["key"], "entry": entry})
     return entry
 
 
-def _pipeline_cell(spec: dict) -> dict:
+def _load_cell_data(spec: dict, target) -> _CellData:
     from hybridforce.data import load_dataset
-    from hybridforce.study.metrics import force_metrics
-    from hybridforce.study.pipeline import build_pipeline
-    from hybridforce.study.schema import PipelineSpec
 
-    out = Path(spec["out"])
     ds = load_dataset(spec["dataset"])
-    n = len(ds)
-    pspec = PipelineSpec.model_validate(spec["pipeline"])
-    pipe = build_pipeline(pspec, spacing_mm=ds.spacing_mm, seed=spec["seed"])
-    idx = {k: np.asarray(spec["split"][k], dtype=np.int64) for k in ("train", "val", "test")}
-    split = np.full(n, -1, dtype=np.int64)
-    for code, key in enumerate(("train", "val", "test")):
+    idx = {k: np.asarray(spec["split"][k], dtype=np.int64) for k in SPLIT_CODES}
+    split = np.full(len(ds), -1, dtype=np.int64)
+    for key, code in SPLIT_CODES.items():
         split[idx[key]] = code
-    used = np.flatnonzero(split >= 0)
-    y = ds.forces
-    has_val = idx["val"].size > 0
-    X_all = ds.pairs()
+    return _CellData(ds=ds, split=split, idx=idx, y=target_values(ds, target),
+                     used=np.flatnonzero(split >= 0))
 
-    feature_time = 0.0
-    inversion = None
-    if pipe.kind == "hybrid":
-        blocks, widths, names = [], [], []
-        for files in spec["feature_files"]:
-            F_stage, stage_names, t = load_features(files, n)
-            blocks.append(F_stage)
-            widths.append(F_stage.shape[1])
-            names.extend(stage_names)
-            feature_time += t
-        F = np.concatenate(blocks, axis=1)
-        if all(c in names for c in _INVERSION_COLUMNS):
-            inversion = F[:, [names.index(c) for c in _INVERSION_COLUMNS]]
-        t0 = time.perf_counter()
-        pipe.fit_features(F[idx["train"]], y[idx["train"]],
-                          F[idx["val"]] if has_val else None,
-                          y[idx["val"]] if has_val else None,
-                          widths=widths, X_fit=X_all.subset(idx["train"][:1]))
-        train_time = time.perf_counter() - t0
-        pred = pipe.predict_features(F[used], return_std=True)
-    else:
-        t0 = time.perf_counter()
-        pipe.fit(X_all.subset(idx["train"]), y[idx["train"]],
-                 X_all.subset(idx["val"]) if has_val else None,
-                 y[idx["val"]] if has_val else None)
-        train_time = time.perf_counter() - t0
-        pred = pipe.predict(X_all.subset(used), return_std=True)
 
-    y_pred = np.full((n, 3), np.nan)
-    y_pred[used] = pred[0]
-    y_std = None
-    if pred[1] is not None:
-        y_std = np.full((n, 3), np.nan)
-        y_std[used] = pred[1]
+def _run_pipeline(spec: dict) -> dict:
+    from hybridforce.pipeline import InputContract, build_pipeline
 
+    contract = InputContract.from_dict(spec["contract"])
+    data = _load_cell_data(spec, contract.target)
+    pipe = build_pipeline(spec["pipeline"], contract=contract, seed=spec["seed"])
+    fit = _fit(pipe, data, spec["feature_files"])
+    y_pred, y_std = _predict_used(pipe, data, fit)
     k_sigma = float(spec["coverage_sigma"])
-    cov_key = f"coverage_{k_sigma:g}sigma"
+    metrics = _split_metrics(data, y_pred, y_std, contract.target, k_sigma)
+    arrays = _prediction_arrays(data, y_pred, y_std, fit.inversion, spec["streaming"])
+    if spec["streaming"] and pipe.smoother is not None:
+        smoothed, test_metrics = _smooth_sequences(pipe, data, fit, y_pred, y_std, k_sigma,
+                                                   spec["run"])
+        arrays.update(smoothed)
+        if test_metrics is not None:
+            metrics["test_smoothed"] = test_metrics
+    latencies = _single_pair_latencies(pipe, data, spec["latency_pairs"])
+    _save_outputs(Path(spec["out"]), spec["run"], pipe, arrays)
+    info = entries.interpretability(pipe)
+    if fit.inversion is not None:
+        info["inversion"] = entries.inversion_summary(
+            fit.inversion[data.idx["train"]], data.y[data.idx["train"]],
+            _nominal_modulus(pipe))
+    data.ds.close()
+    return entries.done_entry(
+        spec["entry"], train_time_s=fit.train_time_s,
+        feature_time_s_per_pair=(fit.feature_time_s / len(data.split)
+                                 if pipe.kind == "hybrid" else None),
+        latencies_ms=list(latencies), metrics=metrics, interpretability=info)
+
+
+def _fit(pipe, data: _CellData, feature_files) -> _Fit:
+    train, val = data.idx["train"], data.idx["val"]
+    X_all = data.ds.pairs()
+    if pipe.kind == "cnn":
+        t0 = time.perf_counter()
+        pipe.fit(X_all.subset(train), data.y[train],
+                 X_all.subset(val) if data.has_val else None,
+                 data.y[val] if data.has_val else None)
+        return _Fit(train_time_s=time.perf_counter() - t0)
+    blocks, widths, names, feature_time = [], [], [], 0.0
+    for files in feature_files:
+        F_stage, stage_names, seconds = load_features(files, len(data.split))
+        blocks.append(F_stage)
+        widths.append(F_stage.shape[1])
+        names.extend(stage_names)
+        feature_time += seconds
+    F = np.concatenate(blocks, axis=1)
+    inversion = (F[:, [names.index(c) for c in _INVERSION_COLUMNS]]
+                 if all(c in names for c in _INVERSION_COLUMNS) else None)
+    t0 = time.perf_counter()
+    pipe.fit_features(F[train], data.y[train], F[val] if data.has_val else None,
+                      data.y[val] if data.has_val else None, widths=widths,
+                      X_fit=X_all.subset(train[:1]))
+    return _Fit(train_time_s=time.perf_counter() - t0, features=F,
+                feature_time_s=feature_time, inversion=inversion)
+
+
+def _predict_used(pipe, data: _CellData, fit: _Fit):
+    """Estimates ``(n, m)`` (NaN outside the splits) and their std (or None)."""
+    if fit.features is not None:
+        mean, std = pipe.predict_features(fit.features[data.used], return_std=True)
+    else:
+        mean, std = pipe.predict(data.ds.pairs().subset(data.used), return_std=True)
+    shape = (len(data.split), data.y.shape[1])
+    y_pred = np.full(shape, np.nan)
+    y_pred[data.used] = mean
+    y_std = None
+    if std is not None:
+        y_std = np.full(shape, np.nan)
+        y_std[data.used] = std
+    return y_pred, y_std
+
+
+def _split_metrics(data: _CellData, y_pred, y_std, target, k_sigma: float) -> dict:
     metrics = {}
-    for key in ("train", "val", "test"):
-        rows = idx[key]
+    for key, rows in data.idx.items():
         if rows.size == 0:
             metrics[key] = None
             continue
-        metrics[key] = force_metrics(y[rows], y_pred[rows])
+        metrics[key] = target_metrics(data.y[rows], y_pred[rows], target)
         if y_std is not None:
-            metrics[key][cov_key] = _coverage(y[rows], y_pred[rows], y_std[rows], k_sigma)
+            metrics[key][f"coverage_{k_sigma:g}sigma"] = coverage(data.y[rows], y_pred[rows],
+                                                                   y_std[rows], k_sigma)
+    return metrics
 
-    arrays = {"index": used, "split": split[used], "y_true": y[used], "y_pred": y_pred[used]}
+
+def _prediction_arrays(data: _CellData, y_pred, y_std, inversion, streaming: bool) -> dict:
+    used = data.used
+    arrays = {"index": used, "split": data.split[used], "y_true": data.y[used],
+              "y_pred": y_pred[used]}
     if y_std is not None:
         arrays["y_std"] = y_std[used]
     if inversion is not None:
         arrays["y_inversion"] = inversion[used]
-    if spec["streaming"]:
-        arrays["time_s"] = ds.times_s[used]
-        arrays["sequence"] = ds.sequences[used]
-    if spec["streaming"] and pipe.smoother is not None:
-        # calibrated against the truth of held-out estimates (the training estimates are
-        # overfit): a hybrid pipeline's estimator is refitted fold by fold on whole
-        # sequences of train + val, so every one of them is estimated unseen; a CNN uses
-        # the validation split; with neither, only the innovation likelihood is left.
-        # Then each (split, sequence) run is filtered on its own, in time order.
-        fit_rows = np.concatenate([idx["train"], idx["val"]])
-        folds = None
-        if pipe.kind == "hybrid":
-            from hybridforce.estimators.out_of_fold import out_of_fold_estimates
-
-            folds = out_of_fold_estimates(pipe.estimator, F[fit_rows], y[fit_rows],
-                                          ds.sequences[fit_rows],
-                                          return_std=y_std is not None)
-        if folds is not None:
-            tune, z_tune, s_tune, truth = fit_rows, folds[0], folds[1], y[fit_rows]
-            logger.info("pipeline %s: smoother calibrated on out-of-fold estimates of %d "
-                        "sequences", spec["run"], len(np.unique(ds.sequences[fit_rows])))
-        else:
-            tune = idx["val"] if has_val else idx["train"]
-            z_tune, truth = y_pred[tune], (y[tune] if has_val else None)
-            s_tune = None if y_std is None else y_std[tune]
-            if not has_val:
-                logger.warning("pipeline %s: no validation split to calibrate the smoother "
-                               "on; its noise levels are fitted on the training estimates by "
-                               "the innovation likelihood and its 2σ band is not calibrated",
-                               spec["run"])
-        pipe.fit_smoother(z_tune, s_tune, ds.times_s[tune], ds.sequences[tune],
-                          y_true=truth)
-        groups = split[used] * (int(ds.sequences.max()) + 1) + ds.sequences[used]
-        y_s, s_s = pipe.smooth(y_pred[used], None if y_std is None else y_std[used],
-                               ds.times_s[used], groups)
-        arrays["y_smooth"], arrays["y_smooth_std"] = y_s, s_s
-        test = split[used] == 2
-        if test.any():
-            m = force_metrics(y[used][test], y_s[test])
-            m[cov_key] = _coverage(y[used][test], y_s[test], s_s[test], k_sigma)
-            metrics["test_smoothed"] = m
-
-    latencies = _time_single_predictions(pipe, X_all, idx["test"][: spec["latency_pairs"]]) \
-        if idx["test"].size else []
-
-    (out / "predictions").mkdir(parents=True, exist_ok=True)
-    atomic_savez(out / spec["entry"]["predictions"], **arrays)
-    model_dir = out / spec["entry"]["model"]
-    tmp_dir = model_dir.with_name(f".{model_dir.name}.{os.getpid()}.tmp")
-    shutil.rmtree(tmp_dir, ignore_errors=True)
-    pipe.save(tmp_dir)
-    if model_dir.exists():
-        shutil.rmtree(model_dir)
-    os.replace(tmp_dir, model_dir)
-    ds.close()
-
-    entry = dict(spec["entry"])
-    entry.update({
-        "status": "done",
-        "error": None,
-        "train_time_s": train_time,
-        "feature_time_s_per_pair": feature_time / n if pipe.kind == "hybrid" else None,
-        "latency_ms_median": float(np.median(latencies)) if latencies else None,
-        "latency_ms_p95": float(np.percentile(latencies, 95)) if latencies else None,
-        "latency_pairs": len(latencies),
-        "metrics": metrics,
-        "interpretability": pipe.interpretability(),
-    })
-    if inversion is not None:
-        entry["interpretability"]["inversion"] = _inversion_summary(
-            inversion[idx["train"]], y[idx["train"]], pspec)
-    return entry
+    if streaming:
+        arrays["time_s"] = data.ds.times_s[used]
+        arrays["sequence"] = data.ds.sequences[used]
+    return arrays
 
 
-#: Columns of the Boussinesq–Cerruti load (N at the nominal modulus) among the features.
-_INVERSION_COLUMNS = ("inv_fx_N", "inv_fy_N", "inv_fz_N")
+def _calibrate_smoother(pipe, data: _CellData, fit: _Fit, y_pred, y_std, run: str) -> None:
+    """Calibrate the smoother against the truth of held-out estimates.
 
-
-def _inversion_summary(y_inv, y_true, pspec) -> dict:
-    """How the raw physics estimate relates to the true force on the training set.
-
-    ``calibration_slope`` is the least-squares factor from the inversion's force (at the
-    nominal modulus) to the true force, per component: about E_true / E_nominal for Fz.
+    The training estimates are overfit: a hybrid pipeline's estimator is refitted fold by
+    fold on whole sequences of train + val, so every one of them is estimated unseen; a
+    CNN uses the validation split; with neither, only the innovation likelihood is left.
     """
-    slopes, r = [], []
-    for k in range(3):
-        a, b = y_inv[:, k], y_true[:, k]
-        ok = np.isfinite(a) & np.isfinite(b)
-        denom = float(a[ok] @ a[ok])
-        slopes.append(float(a[ok] @ b[ok]) / denom if denom > 0 else None)
-        r.append(float(np.corrcoef(a[ok], b[ok])[0, 1]) if ok.sum() > 2 and a[ok].std() > 0
-                 and b[ok].std() > 0 else None)
-    from hybridforce.study import registry
+    from hybridforce.pipeline import calibrate_smoother_out_of_fold
 
-    params = next((s.params for s in pspec.features or [] if s.name == "inversion"), None)
-    modulus = None
-    if params is not None:
-        modulus = getattr(registry.build_component("feature", "inversion", params),
-                          "modulus_pa", None)
-    return {"calibration_slope": slopes, "r_per_component": r, "nominal_modulus_pa": modulus}
+    ds = data.ds
+    if fit.features is not None:
+        rows = np.concatenate([data.idx["train"], data.idx["val"]])
+        if calibrate_smoother_out_of_fold(pipe, fit.features[rows], data.y[rows],
+                                          ds.times_s[rows], ds.sequences[rows]) is not None:
+            return
+    rows = data.idx["val"] if data.has_val else data.idx["train"]
+    if not data.has_val:
+        logger.warning("pipeline %s: no validation split to calibrate the smoother on; its "
+                       "noise levels are fitted on the training estimates by the innovation "
+                       "likelihood and its 2σ band is not calibrated", run)
+    pipe.fit_smoother(y_pred[rows], None if y_std is None else y_std[rows], ds.times_s[rows],
+                      ds.sequences[rows], y_true=data.y[rows] if data.has_val else None)
+
+
+def _smooth_sequences(pipe, data: _CellData, fit: _Fit, y_pred, y_std, k_sigma: float,
+                      run: str):
+    """Calibrate, then filter each (split, sequence) run on its own, in time order.
+
+    Returns the smoothed arrays for the predictions file and the smoothed test metrics
+    (None without test samples).
+    """
+    _calibrate_smoother(pipe, data, fit, y_pred, y_std, run)
+    ds, used = data.ds, data.used
+    groups = data.split[used] * (int(ds.sequences.max()) + 1) + ds.sequences[used]
+    y_s, s_s = pipe.smooth(y_pred[used], None if y_std is None else y_std[used],
+                           ds.times_s[used], groups)
+    test = data.split[used] == SPLIT_CODES["test"]
+    metrics = None
+    if test.any():
+        truth = data.y[used][test]
+        metrics = target_metrics(truth, y_s[test], pipe.target)
+        metrics[f"coverage_{k_sigma:g}sigma"] = coverage(truth, y_s[test], s_s[test], k_sigma)
+    return {"y_smooth": y_s, "y_smooth_std": s_s}, metrics
+
+
+def _single_pair_latencies(pipe, data: _CellData, n_pairs: int):
+    """Milliseconds of ``pipe.predict`` on one test pair at a time (features included)."""
+    X = data.ds.pairs()
+    pairs = [X[int(i)][None] for i in data.idx["test"][:n_pairs]]
+    return time_each(pipe.predict, pairs, warmup=1)
+
+
+def _save_outputs(out: Path, run: str, pipe, arrays: dict) -> None:
+    from hybridforce.results.format import model_folder
+
+    entries.write_predictions(out, run, arrays)
+    with atomic_directory(out / model_folder(run)) as folder:
+        pipe.save(folder)
+
+
+def _nominal_modulus(pipe) -> float | None:
+    """The nominal modulus (Pa) of the pipeline's inversion stage, if it has one."""
+    from hybridforce.features import InversionFeatures
+
+    stage = next((t for t in pipe.features if isinstance(t, InversionFeatures)), None)
+    return None if stage is None else float(stage.modulus_pa)

@@ -7,29 +7,18 @@ file instead of simulating again.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 from pathlib import Path
 
 import numpy as np
 
 from hybridforce.errors import InputError
+from hybridforce.serialization import config_hash
 from hybridforce.study.schema import DatasetSpec, SimulateSpec, SplitSpec
 
-__all__ = ["dataset_cache_path", "prepare_dataset", "split_indices", "SPLIT_CODES"]
+__all__ = ["dataset_cache_path", "prepare_dataset", "split_indices"]
 
 logger = logging.getLogger(__name__)
-
-#: Codes of the ``split`` array in a predictions file.
-SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
-
-
-def config_hash(obj, length: int = 12) -> str:
-    """A short, stable hash of a JSON-serialisable object."""
-    text = json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:length]
-
 
 def dataset_cache_path(sim: SimulateSpec, cache_dir: str | Path) -> Path:
     """Where the data set simulated from ``sim`` is cached: ``<cache_dir>/<preset>-<hash>.h5``.
@@ -63,10 +52,8 @@ def prepare_dataset(spec: DatasetSpec) -> Path:
     if path.is_file():
         logger.info("reusing cached data set %s", path)
         return path
-    try:
-        from hybridforce.sim import simulate_dataset
-    except ImportError as exc:
-        raise InputError(f"dataset.simulate: the simulator is unavailable ({exc})") from None
+    from hybridforce.sim import simulate_dataset
+
     logger.info("simulating %s (%s pairs of preset %r) ...", path, sim.n_pairs or "default",
                 sim.preset)
     shape = list(sim.shape) if sim.shape is not None else None

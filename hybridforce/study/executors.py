@@ -34,29 +34,19 @@ logger = logging.getLogger(__name__)
 @contextmanager
 def limit_threads(threads: int):
     """Run a block with ``threads`` torch, open3d and BLAS/OpenMP threads, then restore them."""
+    import open3d  # parallelises with TBB, which no environment variable limits
+    import torch
     from threadpoolctl import threadpool_limits
 
-    try:
-        import torch
-    except ImportError:  # pragma: no cover - torch is a dependency
-        torch = None
-    try:  # open3d parallelises with TBB, which no environment variable limits
-        import open3d
-    except ImportError:  # pragma: no cover - open3d is a dependency
-        open3d = None
-    before = torch.get_num_threads() if torch is not None else None
-    if torch is not None:
-        torch.set_num_threads(int(threads))
-    if open3d is not None:
-        open3d.utility.set_max_threads(int(threads))
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(threads))
+    open3d.utility.set_max_threads(int(threads))
     try:
         with threadpool_limits(limits=int(threads)):
             yield
     finally:
-        if torch is not None:
-            torch.set_num_threads(before)
-        if open3d is not None:
-            open3d.utility.set_max_threads(0)
+        torch.set_num_threads(before)
+        open3d.utility.set_max_threads(0)
 
 
 class _Collector(logging.Handler):

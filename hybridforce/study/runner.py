@@ -1,58 +1,75 @@
 """``run_study``: a study YAML in, an output folder of results, models and a report out.
 
-Steps: validate the file; build or reuse the data set; split it; compute every distinct
-feature configuration once per sample, in chunk cells; fit every pipeline × seed in its own
-cell; gather the cells' entries into ``results.json``; build the report. Output folder::
+Steps (one function each): validate the file; build or reuse the data set; split it;
+compute every distinct feature configuration once per sample, in chunk cells; fit every
+pipeline × seed in its own cell; gather the cells' entries into ``results.json``; build the
+report. The folder layout is :mod:`hybridforce.results.format`'s.
 
-    results.json            schema "hybridforce.results", version 1
-    predictions/<run>.npz   index, split, y_true, y_pred [, y_std, time_s, sequence, y_smooth ...]
-    models/<run>/           ForcePipeline.save (pipeline.json + estimator/)
-    features/<stage>-<hash>/chunk-<k>.npz   the shared feature cache
-    cells/<run>.json        done marker of each pipeline cell (spec hash + entry)
-    config.yaml             the resolved configuration
-    environment.json        versions, CPU, GPU (hybridforce.benchmarks.environment)
-    study.log               the log of every run of this study
-    report.pdf              hybridforce.report.build_report
-
-``<run>`` is the pipeline name, suffixed ``.r<k>`` for repeat k > 0. Every file is written
-atomically; with ``resume=True`` finished cells are kept (their spec hash must match) and
-only the rest runs. Ctrl-C stops the cells, writes ``results.json`` of what finished
-(``study.status = "interrupted"``) and re-raises.
+Every file is written atomically; with ``resume=True`` finished cells are kept (their spec
+hash must match and their outputs must be there) and only the rest runs. Ctrl-C stops the
+cells, writes ``results.json`` of what finished (``study.status = "interrupted"``) and
+re-raises.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 import yaml
 
+from hybridforce.atomic import atomic_write_json, atomic_write_text
 from hybridforce.errors import InputError
-from hybridforce.study.cells import atomic_write_json, feature_cell, pipeline_cell
-from hybridforce.study.data import config_hash, prepare_dataset, split_indices
+from hybridforce.metrics import mean_absolute_error
+from hybridforce.results import entries
+from hybridforce.results.format import (
+    CELLS_DIR,
+    CONFIG_FILE,
+    ENVIRONMENT_FILE,
+    FEATURES_DIR,
+    LOG_FILE,
+    MODELS_DIR,
+    PREDICTIONS_DIR,
+    run_name,
+)
+from hybridforce.serialization import config_hash
+from hybridforce.study.cells import feature_cell, pipeline_cell, target_values
+from hybridforce.study.data import prepare_dataset, split_indices
 from hybridforce.study.executors import make_executor
 from hybridforce.study.schema import StudyConfig
 from hybridforce.study.validation import validate_study_file
 
-__all__ = ["run_study", "RESULTS_SCHEMA", "RESULTS_SCHEMA_VERSION", "run_name"]
+__all__ = ["run_study", "label_noise_mae_mN"]
 
 logger = logging.getLogger(__name__)
 
-RESULTS_SCHEMA = "hybridforce.results"
-RESULTS_SCHEMA_VERSION = 1
-_SUBDIRS = ("predictions", "models", "features", "cells")
+_SUBDIRS = (PREDICTIONS_DIR, MODELS_DIR, FEATURES_DIR, CELLS_DIR)
 
 
 def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
 
 
-def run_name(pipeline: str, repeat: int) -> str:
-    """File name of one run: the pipeline name, suffixed ``.r<k>`` for repeat k > 0."""
-    return pipeline if repeat == 0 else f"{pipeline}.r{repeat}"
+@dataclass
+class _Study:
+    """One study run in progress: configuration, data, split and the results so far."""
+
+    cfg: StudyConfig
+    file: Path
+    out: Path
+    started: str
+    ds_path: Path | None = None
+    ds: object = None
+    contract: object = None
+    split: dict = field(default_factory=dict)
+    sections: dict = field(default_factory=dict)
+    specs: list = field(default_factory=list)
+    entries: dict = field(default_factory=dict)
 
 
 def _attach_log(out: Path):
@@ -61,7 +78,7 @@ def _attach_log(out: Path):
     The file gets what the ``hybridforce`` logger lets through: INFO and up by default
     (also for library use with no logging configured), warnings only under ``-q``.
     """
-    handler = logging.FileHandler(out / "study.log", encoding="utf-8")
+    handler = logging.FileHandler(out / LOG_FILE, encoding="utf-8")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger("hybridforce")
     level = root.level
@@ -96,127 +113,188 @@ def label_noise_mae_mN(ds) -> float | None:
     The floor that no estimator scored against the labels can beat (sensor noise,
     quantisation, drift); None for data without noise-free forces (real recordings).
     """
-    clean = ds.forces_clean
-    known = np.isfinite(clean).all(axis=1) & np.isfinite(ds.forces).all(axis=1)
-    if not known.any():
-        return None
-    return float(np.abs(ds.forces[known] - clean[known]).mean() * 1e3)
+    mae = mean_absolute_error(ds.forces_clean, ds.forces)
+    return None if mae is None else 1e3 * mae
 
 
-def _dataset_summary(ds, path: Path, cfg: StudyConfig) -> dict:
+# -- step 1: data and split ------------------------------------------------------------------
+def _load_data(study: _Study) -> None:
+    from hybridforce.data import load_dataset
+    from hybridforce.pipeline import InputContract
+
+    cfg = study.cfg
+    study.ds_path = prepare_dataset(cfg.dataset)
+    ds = study.ds = load_dataset(study.ds_path)
+    study.contract = InputContract.of_dataset(ds, cfg.target)
+    y = target_values(ds, study.contract.target)
+    unlabelled = int(np.isnan(y).any(axis=1).sum())
+    if unlabelled:
+        raise InputError(f"{study.ds_path}: {unlabelled} of {len(ds)} samples have no "
+                         f"{cfg.target} label (NaN); a study needs every sample labelled")
+    train, val, test = split_indices(ds, cfg.split)
+    study.split = {"train": train, "val": val, "test": test}
+    study.sections["split"] = {
+        "kind": cfg.split.kind, "ratios": list(cfg.split.ratios), "seed": cfg.split.seed,
+        "n_train": int(train.size), "n_val": int(val.size), "n_test": int(test.size),
+        "test_subjects": sorted(int(s) for s in np.unique(ds.subjects[test])),
+    }
+    study.sections["dataset"] = _dataset_section(study, y)
+    study.sections["target"] = study.contract.target.describe()
+
+
+def _dataset_section(study: _Study, y: np.ndarray) -> dict:
+    ds, cfg, target = study.ds, study.cfg, study.contract.target
     f = ds.forces * 1e3
+    scales = np.array([target.report_scale(k) for k in range(target.n_columns)])
+    source = ds.source or ("simulator:" + cfg.dataset.simulate.preset
+                           if cfg.dataset.simulate else "file")
     return {
-        "source": ds.source or ("simulator:" + cfg.dataset.simulate.preset
-                                if cfg.dataset.simulate else "file"),
-        "path": str(path),
-        "n_samples": len(ds),
-        "n_references": ds.n_references,
+        "source": source, "path": str(study.ds_path), "fingerprint": ds.fingerprint,
+        "n_samples": len(ds), "n_references": ds.n_references,
         "n_subjects": int(len(np.unique(ds.subjects))),
-        "shape": list(ds.shape),
-        "spacing_mm": list(ds.spacing_mm),
-        "force_mean_mN": f.mean(axis=0).tolist(),
-        "force_std_mN": f.std(axis=0).tolist(),
-        "force_min_mN": f.min(axis=0).tolist(),
-        "force_max_mN": f.max(axis=0).tolist(),
+        "shape": list(ds.shape), "spacing_mm": list(ds.spacing_mm),
+        "force_mean_mN": np.nanmean(f, axis=0).tolist() if np.isfinite(f).any() else None,
+        "force_std_mN": np.nanstd(f, axis=0).tolist() if np.isfinite(f).any() else None,
+        "force_min_mN": np.nanmin(f, axis=0).tolist() if np.isfinite(f).any() else None,
+        "force_max_mN": np.nanmax(f, axis=0).tolist() if np.isfinite(f).any() else None,
+        "target_mean": (y.mean(axis=0) * scales).tolist(),
+        "target_std": (y.std(axis=0) * scales).tolist(),
         "has_sequences": bool(np.any(ds.sequences >= 0)),
         "label_noise_mae_mN": label_noise_mae_mN(ds),
     }
 
 
-def _feature_jobs(cfg, ds, ds_path, out, chunk):
-    """Chunk specs of every distinct feature stage, and each stage's chunk files."""
-    stages = {}
-    for p in cfg.pipelines:
-        for s in p.features or []:
-            stages[_stage_key(s, ds)] = {"name": s.name, "params": s.params}
+# -- step 2: features ------------------------------------------------------------------------
+def _stage_key(stage_spec, ds) -> str:
+    from hybridforce.features.cache import FEATURES_VERSION
+
+    stage = {"name": stage_spec.name, "params": stage_spec.params}
+    key = config_hash([stage, ds.fingerprint, list(ds.spacing_mm), FEATURES_VERSION])
+    return f"{stage_spec.name}-{key}"
+
+
+def _feature_jobs(study: _Study) -> tuple[list[dict], dict[str, list[str]]]:
+    """Chunk specs still to compute, and every stage's chunk files."""
+    cfg, ds, chunk = study.cfg, study.ds, study.cfg.executor.feature_chunk
+    stages = {_stage_key(s, ds): {"name": s.name, "params": s.params}
+              for p in cfg.pipelines for s in p.features or []}
     n = len(ds)
     jobs, files = [], {}
     for key, stage in stages.items():
         files[key] = []
         for c, start in enumerate(range(0, n, chunk)):
-            file = out / "features" / key / f"chunk-{c:04d}.npz"
+            file = study.out / FEATURES_DIR / key / f"chunk-{c:04d}.npz"
             files[key].append(str(file))
             if not file.is_file():
-                jobs.append({"dataset": str(ds_path), "indices": list(range(start,
-                             min(start + chunk, n))), "stage": stage,
-                             "spacing_mm": list(ds.spacing_mm), "file": str(file)})
-    return stages, jobs, files
+                jobs.append({"dataset": str(study.ds_path),
+                             "indices": list(range(start, min(start + chunk, n))),
+                             "stage": stage, "spacing_mm": list(ds.spacing_mm),
+                             "file": str(file)})
+    return jobs, files
 
 
-def _stage_key(stage_spec, ds) -> str:
-    stage = {"name": stage_spec.name, "params": stage_spec.params}
-    from hybridforce.features.cache import FEATURES_VERSION
+def _compute_features(study: _Study, pool) -> dict[str, list[str]]:
+    jobs, files = _feature_jobs(study)
+    logger.info("features: %d chunk cells to compute", len(jobs))
+    for _, result in pool.run(feature_cell, jobs, desc="features"):
+        logger.debug("feature chunk %s: %d pairs in %.2f s", result["file"], result["n"],
+                     result["time_s"])
+    return files
 
-    key = config_hash([stage, ds.fingerprint, list(ds.spacing_mm), FEATURES_VERSION])
-    return f"{stage_spec.name}-{key}"
+
+# -- step 3: pipeline cells ------------------------------------------------------------------
+def _cell_spec(study: _Study, p, repeat: int, seed: int, files) -> dict:
+    cfg, ds = study.cfg, study.ds
+    description = p.model_dump(mode="json")
+    run = run_name(p.name, repeat)
+    spec = {
+        "run": run, "out": str(study.out), "dataset": str(study.ds_path),
+        "pipeline": description, "seed": seed,
+        "contract": study.contract.to_dict(),
+        "split": {k: v.tolist() for k, v in study.split.items()},
+        "feature_files": [files[_stage_key(s, ds)] for s in p.features or []],
+        "latency_pairs": cfg.metrics.latency_pairs,
+        "coverage_sigma": cfg.metrics.coverage_sigma,
+        "streaming": bool(np.any(ds.sequences >= 0)),
+        "entry": entries.entry_head(description, repeat, seed),
+        "marker": str(study.out / CELLS_DIR / f"{run}.json"),
+    }
+    spec["key"] = config_hash({k: spec[k] for k in ("pipeline", "seed", "split", "contract",
+                                                    "latency_pairs", "coverage_sigma",
+                                                    "dataset")}
+                              | {"fingerprint": ds.fingerprint})
+    return spec
 
 
-def _pipeline_jobs(cfg, ds, ds_path, out, split, files, resume):
-    """Specs of every pipeline × seed, the ones still to run, and the finished entries."""
-    import json
+def _finished_entry(spec: dict, out: Path) -> dict | None:
+    """The entry of a cell finished earlier with this spec and outputs intact, else None."""
+    marker = Path(spec["marker"])
+    if not marker.is_file():
+        return None
+    try:
+        cell = json.loads(marker.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        cell = {}
+    cell = cell if isinstance(cell, dict) else {}
+    entry = cell.get("entry") if isinstance(cell, dict) else None
+    if cell.get("key") != spec["key"] or not isinstance(entry, dict) \
+            or entry.get("status") != "done":
+        logger.info("%s: configuration changed or run failed; refitting", spec["run"])
+        return None
+    missing = [rel for rel in (entry.get("predictions"), entry.get("model"))
+               if rel and not (out / rel).exists()]
+    if missing:
+        logger.warning("%s: finished earlier, but %s is missing; refitting", spec["run"],
+                       ", ".join(missing))
+        return None
+    return entry
 
-    streaming = bool(np.any(ds.sequences >= 0))
-    specs, todo, done = [], [], {}
-    for p in cfg.pipelines:
-        for repeat, seed in enumerate(cfg.run_seeds):
-            run = run_name(p.name, repeat)
-            entry = {
-                "name": p.name, "run": run, "kind": p.kind, "description": p.description,
-                "features": [s.name for s in p.features or []],
-                "estimator": (p.estimator.name if p.estimator is not None
-                              else f"cnn:{p.cnn.architecture}"),
-                "smoother": p.smoother.name if p.smoother is not None else None,
-                "repeat": repeat, "seed": seed,
-                "predictions": f"predictions/{run}.npz", "model": f"models/{run}",
-            }
-            spec = {
-                "run": run, "out": str(out), "dataset": str(ds_path),
-                "pipeline": p.model_dump(mode="json"), "seed": seed,
-                "split": {k: v.tolist() for k, v in split.items()},
-                "feature_files": [files[_stage_key(s, ds)] for s in p.features or []],
-                "latency_pairs": cfg.metrics.latency_pairs,
-                "coverage_sigma": cfg.metrics.coverage_sigma,
-                "streaming": streaming, "entry": entry,
-                "marker": str(out / "cells" / f"{run}.json"),
-            }
-            spec["key"] = config_hash({k: spec[k] for k in ("pipeline", "seed", "split",
-                                       "latency_pairs", "coverage_sigma", "dataset")}
-                                      | {"fingerprint": ds.fingerprint})
-            specs.append(spec)
-            marker = Path(spec["marker"])
-            if resume and marker.is_file():
-                try:
-                    cell = json.loads(marker.read_text())
-                except (OSError, json.JSONDecodeError):
-                    cell = {}
-                if cell.get("key") == spec["key"] and cell.get("entry", {}).get("status") \
-                        == "done":
-                    done[run] = cell["entry"]
-                    continue
-                logger.info("%s: configuration changed or run failed; refitting", run)
-            todo.append(spec)
+
+def _pipeline_jobs(study: _Study, files, resume: bool) -> list[dict]:
+    """Specs of every pipeline × seed (kept on ``study``); returns those still to run."""
+    todo = []
+    for p in study.cfg.pipelines:
+        for repeat, seed in enumerate(study.cfg.run_seeds):
+            spec = _cell_spec(study, p, repeat, seed, files)
+            study.specs.append(spec)
+            entry = _finished_entry(spec, study.out) if resume else None
+            if entry is not None:
+                study.entries[spec["run"]] = entry
+            else:
+                todo.append(spec)
     # the longest cells (CNN training) first, so the others fill the remaining workers
     todo.sort(key=lambda s: s["entry"]["kind"] != "cnn")
-    return specs, todo, done
+    return todo
 
 
-def _write_results(out, cfg, file, started, finished, status, dataset, split_info, env,
-                   specs, entries) -> Path:
-    pipelines = [entries[s["run"]] for s in specs if s["run"] in entries]
-    doc = {
-        "schema": RESULTS_SCHEMA,
-        "schema_version": RESULTS_SCHEMA_VERSION,
-        "study": {"name": cfg.name, "description": cfg.description,
-                  "config_file": str(file), "started": started, "finished": finished,
-                  "status": status, "metrics_table": list(cfg.metrics.table)},
-        "dataset": dataset,
-        "split": split_info,
-        "environment": env,
-        "pipelines": pipelines,
-    }
-    path = out / "results.json"
-    atomic_write_json(path, doc)
-    return path
+def _fit_pipelines(study: _Study, pool, files, resume: bool) -> None:
+    todo = _pipeline_jobs(study, files, resume)
+    logger.info("pipelines: %d cells to run, %d already finished", len(todo),
+                len(study.entries))
+    try:
+        for i, entry in pool.run(pipeline_cell, todo, desc="pipelines"):
+            study.entries[todo[i]["run"]] = entry
+            _log_entry(entry)
+    except KeyboardInterrupt:
+        logger.warning("interrupted: writing the results of %d finished runs",
+                       len(study.entries))
+        _write_results(study, None, "interrupted")
+        raise
+
+
+# -- step 4: results and report --------------------------------------------------------------
+def _write_results(study: _Study, finished: str | None, status: str) -> Path:
+    cfg = study.cfg
+    study_section = {"name": cfg.name, "description": cfg.description,
+                     "config_file": str(study.file), "started": study.started,
+                     "finished": finished, "status": status,
+                     "metrics_table": list(cfg.metrics.table)}
+    pipelines = [study.entries[s["run"]] for s in study.specs if s["run"] in study.entries]
+    document = entries.results_document(
+        study=study_section, dataset=study.sections["dataset"],
+        target=study.sections["target"], split=study.sections["split"],
+        environment=study.sections["environment"], pipelines=pipelines)
+    return entries.write_results(study.out, document)
 
 
 def _resolved_config(cfg: StudyConfig, file: Path, ds_path: Path, executor) -> str:
@@ -229,6 +307,21 @@ def _resolved_config(cfg: StudyConfig, file: Path, ds_path: Path, executor) -> s
     header = (f"# Resolved configuration of {file} ({_now()})\n"
               f"# data set file: {ds_path}\n")
     return header + yaml.safe_dump(doc, sort_keys=False)
+
+
+def _finish(study: _Study) -> Path:
+    from hybridforce.results import format_results, load_study_results
+
+    path = _write_results(study, _now(), "complete")
+    logger.info("wrote %s", path)
+    logger.info("\n%s", format_results(load_study_results(study.out)))
+    if study.cfg.report.enabled:
+        try:
+            _write_example_pair(study)
+        except Exception as exc:  # noqa: BLE001 - an illustration must not fail a study
+            logger.warning("no example pair for the report: %s: %s", type(exc).__name__, exc)
+        _build_report(study.out)
+    return path
 
 
 def run_study(file: str | os.PathLike, out: str | os.PathLike | None = None, resume: bool = False,
@@ -253,73 +346,30 @@ def run_study(file: str | os.PathLike, out: str | os.PathLike | None = None, res
     InputError
         Bad study file, missing data, or an existing output folder without ``resume``.
     """
-    from hybridforce.benchmarks import environment
-    from hybridforce.data import load_dataset
+    from hybridforce.environment import environment
 
     file = Path(file)
     cfg = validate_study_file(file)
     out = Path(out) if out is not None else Path("reports") / cfg.name
     _prepare_out(out, resume)
     detach_log = _attach_log(out)
-    started = _now()
+    study = _Study(cfg=cfg, file=file, out=out, started=_now())
     try:
         logger.info("study %s: %d pipelines x %d repeats -> %s", cfg.name, len(cfg.pipelines),
                     len(cfg.run_seeds), out)
-        ds_path = prepare_dataset(cfg.dataset)
-        ds = load_dataset(ds_path)
-        unlabelled = int(np.isnan(ds.forces).any(axis=1).sum())
-        if unlabelled:
-            raise InputError(f"{ds_path}: {unlabelled} of {len(ds)} samples have no force "
-                             "label (NaN); a study needs every sample labelled")
-        train, val, test = split_indices(ds, cfg.split)
-        split = {"train": train, "val": val, "test": test}
-        split_info = {
-            "kind": cfg.split.kind, "ratios": list(cfg.split.ratios), "seed": cfg.split.seed,
-            "n_train": int(train.size), "n_val": int(val.size), "n_test": int(test.size),
-            "test_subjects": sorted(int(s) for s in np.unique(ds.subjects[test])),
-        }
-        dataset = _dataset_summary(ds, ds_path, cfg)
-        env = environment()
-        atomic_write_json(out / "environment.json", env)
+        _load_data(study)
+        env = study.sections["environment"] = environment()
+        atomic_write_json(out / ENVIRONMENT_FILE, env)
         with make_executor(cfg.executor, kind=executor, scheduler=scheduler) as pool:
             env["executor"] = pool.describe()
-            tmp = out / ".config.yaml.tmp"
-            tmp.write_text(_resolved_config(cfg, file, ds_path, pool))
-            os.replace(tmp, out / "config.yaml")
-
-            _, feature_jobs, files = _feature_jobs(cfg, ds, ds_path, out,
-                                                   cfg.executor.feature_chunk)
-            logger.info("features: %d chunk cells to compute", len(feature_jobs))
-            for _, result in pool.run(feature_cell, feature_jobs, desc="features"):
-                logger.debug("feature chunk %s: %d pairs in %.2f s", result["file"],
-                             result["n"], result["time_s"])
-
-            specs, todo, entries = _pipeline_jobs(cfg, ds, ds_path, out, split, files,
-                                                  resume)
-            logger.info("pipelines: %d cells to run, %d already finished", len(todo),
-                        len(entries))
-            try:
-                for i, entry in pool.run(pipeline_cell, todo, desc="pipelines"):
-                    entries[todo[i]["run"]] = entry
-                    _log_entry(entry)
-            except KeyboardInterrupt:
-                logger.warning("interrupted: writing the results of %d finished runs",
-                               len(entries))
-                _write_results(out, cfg, file, started, None, "interrupted", dataset,
-                               split_info, env, specs, entries)
-                raise
-        path = _write_results(out, cfg, file, started, _now(), "complete", dataset,
-                              split_info, env, specs, entries)
-        logger.info("wrote %s", path)
-        logger.info("\n%s", format_results_table(path))
-        if cfg.report.enabled:
-            try:
-                _write_example_pair(out, ds, test, specs, entries)
-            except Exception as exc:  # noqa: BLE001 - an illustration must not fail a study
-                logger.warning("no example pair for the report: %s: %s",
-                               type(exc).__name__, exc)
-            _build_report(out)
+            atomic_write_text(out / CONFIG_FILE, _resolved_config(cfg, file, study.ds_path,
+                                                                  pool))
+            files = _compute_features(study, pool)
+            _fit_pipelines(study, pool, files, resume)
+        _finish(study)
     finally:
+        if study.ds is not None:
+            study.ds.close()
         detach_log()
     return out
 
@@ -329,60 +379,25 @@ def _log_entry(entry: dict) -> None:
         logger.error("%s failed: %s", entry["run"], entry.get("error"))
         return
     test = (entry.get("metrics") or {}).get("test") or {}
-    logger.info("%s: test MAE %s mN, aCC %s, trained in %.1f s", entry["run"],
-                _fmt(test.get("mae_mN")), _fmt(test.get("acc"), 3), entry["train_time_s"])
+    errors = [f"MAE {value:.2f} {key[4:]}" for key, value in test.items()
+              if key.startswith("mae_") and not key.startswith(("mae_std", "mae_per"))
+              and value is not None]
+    acc = test.get("acc")
+    logger.info("%s: test %s, aCC %s, trained in %.1f s", entry["run"],
+                ", ".join(errors) or "-", "-" if acc is None else f"{acc:.3f}",
+                entry["train_time_s"])
 
 
-def _fmt(value, digits: int = 2) -> str:
-    return "-" if value is None else f"{value:.{digits}f}"
-
-
-def format_results_table(results_path: str | os.PathLike) -> str:
-    """A plain-text table of a results.json: one row per run, test metrics."""
-    import json
-
-    doc = json.loads(Path(results_path).read_text())
-    header = (f"{'pipeline':<30} {'MAE (mN)':>16} {'aCC':>6} {'rMAE':>6} {'R2':>6} "
-              f"{'train s':>8} {'lat ms':>8}")
-    lines = [header, "-" * len(header)]
-    for p in doc["pipelines"]:
-        if p.get("status") != "done":
-            lines.append(f"{p['run']:<30} failed: {p.get('error')}")
-            continue
-        for key in ("test", "test_smoothed"):
-            m = (p.get("metrics") or {}).get(key)
-            if not m:
-                continue
-            label = p["run"] if key == "test" else f"  {p['run']} (smoothed)"
-            mae = f"{_fmt(m['mae_mN'])} ± {_fmt(m['mae_std_mN'])}"
-            lines.append(f"{label:<30} {mae:>16} {_fmt(m['acc'], 3):>6} "
-                         f"{_fmt(m['rmae'], 3):>6} {_fmt(m['r2'], 3):>6} "
-                         f"{_fmt(p['train_time_s'], 1):>8} "
-                         f"{_fmt(p.get('latency_ms_median'), 1):>8}")
-    floor = (doc.get("dataset") or {}).get("label_noise_mae_mN")
-    if floor is not None:
-        lines.append(f"label noise (labels vs noise-free forces): MAE {floor:.2f} mN, "
-                     "the floor of every MAE above")
-    return "\n".join(lines)
-
-
-def failed_runs(results_path: str | os.PathLike) -> list[str]:
-    """Names of the runs of a results.json that did not finish (``status != "done"``)."""
-    import json
-
-    doc = json.loads(Path(results_path).read_text())
-    return [p["run"] for p in doc["pipelines"] if p.get("status") != "done"]
-
-
-def _write_example_pair(out: Path, ds, test: np.ndarray, specs, entries) -> None:
+def _write_example_pair(study: _Study) -> None:
     """``example_pair.npz`` for the report: the first test pair, its flow and estimate."""
-    if test.size == 0 or (out / "example_pair.npz").is_file():
-        return
-    try:
-        from hybridforce.features import optical_flow_3d
-        from hybridforce.features.surfaces import surface_depth_map
-    except ImportError as exc:
-        logger.warning("no example pair for the report: %s", exc)
+    from hybridforce.atomic import atomic_savez
+    from hybridforce.features import optical_flow_3d
+    from hybridforce.features.surfaces import surface_depth_map
+    from hybridforce.results.format import EXAMPLE_PAIR_FILE
+
+    out, ds, test = study.out, study.ds, study.split["test"]
+    if test.size == 0 or (out / EXAMPLE_PAIR_FILE).is_file() or study.contract.target.name \
+            != "force":
         return
     i = int(test[0])
     pair = ds[i]
@@ -391,7 +406,8 @@ def _write_example_pair(out: Path, ds, test: np.ndarray, specs, entries) -> None
               "spacing_mm": np.asarray(ds.spacing_mm), "force_N": pair.force,
               "depth_reference": surface_depth_map(pair.reference),
               "depth_deformed": surface_depth_map(pair.deformed)}
-    done = [entries[s["run"]] for s in specs if entries.get(s["run"], {}).get("status") == "done"]
+    done = [study.entries[s["run"]] for s in study.specs
+            if study.entries.get(s["run"], {}).get("status") == "done"]
     if done:
         best = min(done, key=lambda e: e["metrics"]["test"]["mae_mN"])
         with np.load(out / best["predictions"]) as z:
@@ -399,9 +415,7 @@ def _write_example_pair(out: Path, ds, test: np.ndarray, specs, entries) -> None
             if row.size:
                 arrays["force_pred_N"] = z["y_pred"][row[0]]
                 arrays["pipeline"] = np.asarray(best["run"])
-    from hybridforce.study.cells import atomic_savez
-
-    atomic_savez(out / "example_pair.npz", **arrays)
+    atomic_savez(out / EXAMPLE_PAIR_FILE, **arrays)
 
 
 def _build_report(out: Path) -> None:

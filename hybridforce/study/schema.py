@@ -34,8 +34,6 @@ from pydantic import (
     model_validator,
 )
 
-from hybridforce.study.metrics import METRIC_NAMES
-
 __all__ = [
     "ComponentSpec", "SimulateSpec", "DatasetSpec", "SplitSpec", "CNNSpec", "PipelineSpec",
     "MetricsSpec", "ExecutorSpec", "ReportSpec", "StudyConfig",
@@ -105,7 +103,7 @@ class SimulateSpec(_Model):
     @field_validator("shape")
     @classmethod
     def _positive_shape(cls, shape):
-        from hybridforce.data.preprocess import check_grid_shape
+        from hybridforce.grid import check_grid_shape
 
         return None if shape is None else check_grid_shape(shape)
 
@@ -213,9 +211,9 @@ class PipelineSpec(_Model):
 class MetricsSpec(_Model):
     """What is measured besides the full set of force metrics (always computed)."""
 
-    table: list[Literal[METRIC_NAMES]] = Field(  # type: ignore[valid-type]
-        ["mae_mN", "mae_std_mN", "acc", "rmae", "r2"],
-        description="Metrics shown in the summary table and the report.")
+    table: list[str] | None = Field(
+        None, description="Metric keys shown in the summary table (default: the target's "
+        "per-sample MAE with its std, then acc, rmae, r2).")
     latency_pairs: int = Field(5, ge=1, description="Test pairs timed one at a time through "
                                "the whole pipeline for the inference latency.")
     coverage_sigma: float = Field(2.0, gt=0, description="Width (in predicted std) of the "
@@ -247,6 +245,9 @@ class StudyConfig(_Model):
     name: str = Field(description="Study name; default output folder reports/<name>.",
                       pattern=r"^[A-Za-z0-9_.+-]+$")
     description: str = Field("", description="What the study compares.")
+    target: Literal["force", "pose"] = Field(
+        "force", description="What the pipelines estimate: force (fx_N, fy_N, fz_N) or pose "
+        "(tx_mm, ty_mm, tz_mm, rx_deg, ry_deg, rz_deg).")
     dataset: DatasetSpec = Field(description="The samples.")
     split: SplitSpec = Field(default_factory=SplitSpec, description="Train/val/test split.")
     pipelines: list[PipelineSpec] = Field(min_length=1, description="The compared pipelines.")
@@ -267,6 +268,25 @@ class StudyConfig(_Model):
                 raise ValueError(f"pipeline name {p.name!r} is used twice")
             seen.add(p.name)
         return pipelines
+
+    @model_validator(mode="after")
+    def _table_metrics_of_the_target(self):
+        from hybridforce.errors import nearest_name
+        from hybridforce.metrics import metric_names
+        from hybridforce.targets import get_target
+
+        target = get_target(self.target)
+        valid = [k for k in metric_names(target) if k != "n"]
+        if self.metrics.table is None:
+            unit = target.groups[0].report_unit
+            self.metrics.table = [f"mae_{unit}", f"mae_std_{unit}", "acc", "rmae", "r2"]
+        for key in self.metrics.table:
+            if key not in valid:
+                hint = nearest_name(key, valid)
+                did = f"; did you mean {hint!r}?" if hint else ""
+                raise ValueError(f"metrics.table: {key!r} is not a metric of target "
+                                 f"{self.target!r}{did} (valid: {', '.join(valid)})")
+        return self
 
     @property
     def run_seeds(self) -> list[int]:

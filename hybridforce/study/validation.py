@@ -24,7 +24,7 @@ import yaml
 from pydantic import BaseModel, ValidationError
 
 from hybridforce.errors import InputError, nearest_name
-from hybridforce.study import registry
+from hybridforce.pipeline import registry
 from hybridforce.study.schema import StudyConfig
 
 __all__ = ["load_study_config", "validate_study_file", "check_components", "format_key"]
@@ -161,18 +161,19 @@ def load_study_config(path: str | os.PathLike) -> StudyConfig:
         raise _problem_block(path, problems) from None
 
 
-def _check_component(kind: str, spec, key: str, problems: list, lines: dict) -> None:
+def _check_component(kind: str, name: str, params: dict, key: str, problems: list,
+                     lines: dict) -> None:
     try:
-        cls = registry.component_class(kind, spec.name)
+        registry.entry(kind, name)
     except InputError as exc:
         problems.append((lines.get(key), key, str(exc)))
         return
-    for text in registry.check_params(cls, spec.params, f"{kind} {spec.name!r}"):
-        problems.append((lines.get(key), f"{key}.{spec.name}", text))
+    for text in registry.check_params(kind, name, params, f"{kind} {name!r}"):
+        problems.append((lines.get(key), f"{key}.{name}", text))
 
 
 def check_components(cfg: StudyConfig, *, lines: dict | None = None) -> list:
-    """Problems with the component names and parameters of ``cfg`` against the registries.
+    """Problems with the component names and parameters of ``cfg`` against the registry.
 
     Returns a list of ``(line or None, key path, message)``.
     """
@@ -182,26 +183,24 @@ def check_components(cfg: StudyConfig, *, lines: dict | None = None) -> list:
         base = f"pipelines[{i}]"
         if p.cnn is not None:
             key = f"{base}.cnn.architecture"
+            architecture = p.cnn.architecture
             try:
-                names = registry.cnn_architectures()
-                cls = registry.cnn_class()
+                registry.entry("architecture", architecture)
             except InputError as exc:
                 problems.append((lines.get(key), key, str(exc)))
-                continue
-            if p.cnn.architecture not in names:
-                hint = nearest_name(p.cnn.architecture, names)
-                did = f"; did you mean {hint!r}?" if hint else ""
-                problems.append((lines.get(key), key, f"unknown architecture "
-                                 f"{p.cnn.architecture!r}{did} (valid: "
-                                 f"{', '.join(map(repr, names))})"))
-            for text in registry.check_params(cls, p.cnn.params, "the CNN"):
+                architecture = registry.names("architecture")[0]  # one estimator class
+            for text in registry.check_params("architecture", architecture, p.cnn.params,
+                                              "the CNN"):
                 problems.append((lines.get(f"{base}.cnn"), f"{base}.cnn", text))
             continue
         for j, stage in enumerate(p.features or []):
-            _check_component("feature", stage, f"{base}.features[{j}]", problems, lines)
-        _check_component("estimator", p.estimator, f"{base}.estimator", problems, lines)
+            _check_component("feature", stage.name, stage.params, f"{base}.features[{j}]",
+                             problems, lines)
+        _check_component("estimator", p.estimator.name, p.estimator.params,
+                         f"{base}.estimator", problems, lines)
         if p.smoother is not None:
-            _check_component("smoother", p.smoother, f"{base}.smoother", problems, lines)
+            _check_component("smoother", p.smoother.name, p.smoother.params,
+                             f"{base}.smoother", problems, lines)
     return problems
 
 

@@ -1,6 +1,6 @@
 """Where and how the networks run: device choice, determinism, mixed precision, CPU tuning.
 
-CPU lessons applied here (see PERFORMANCE.md of the design documents):
+CPU lessons applied here (measured on a 2-core Xeon with AVX-512 and AMX):
 
 - glibc returns large activation buffers to the operating system on every pass, and the
   page faults on re-allocation cost about half the CPU time of a 64³ network.

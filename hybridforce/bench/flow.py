@@ -12,14 +12,14 @@ ground-truth |u| is at least a quarter of the largest one in the tissue).
 from __future__ import annotations
 
 import logging
-import time
 
 import numpy as np
 
-from hybridforce.benchmarks import record
+from hybridforce.bench.records import record
 from hybridforce.features.flow import FLOW_METHODS, optical_flow_3d
 from hybridforce.features.surfaces import surface_depth_map, tool_shadow_mask
 from hybridforce.progress import progress
+from hybridforce.timing import time_calls
 
 __all__ = ["run", "evaluation_masks", "endpoint_errors"]
 
@@ -50,6 +50,16 @@ def endpoint_errors(flow, displacement, tissue, contact) -> tuple[float, float]:
     return float(error[tissue].mean()), float(error[contact].mean())
 
 
+def _timed_flow(pair, method: str, repeats: int, *, warmup: int, **kwargs):
+    """Seconds of ``repeats`` flows of one pair, and the last flow."""
+    flows = []
+
+    def flow_once():
+        flows.append(optical_flow_3d(pair.reference, pair.deformed, method=method, **kwargs))
+
+    return time_calls(flow_once, repeats, warmup=warmup) / 1e3, flows[-1]
+
+
 def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
     """Benchmark records for every size and method (see the module docstring).
 
@@ -74,15 +84,14 @@ def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
             kwargs = {"device": device} if method == "hybridforce" else {}
             n_runs = repeats if method == "hybridforce" else 1
             times, tissue_epe, contact_epe = [], [], []
-            if method == "hybridforce":  # warm-up (allocations, lazy imports)
-                optical_flow_3d(pairs[0].reference, pairs[0].deformed, **kwargs)
-            for pair, (tissue, contact) in progress(list(zip(pairs, masks)), total=len(pairs),
-                                                    desc=f"flow {method} {size}"):
-                for _ in range(n_runs):
-                    start = time.perf_counter()
-                    flow = optical_flow_3d(pair.reference, pair.deformed, method=method,
-                                           **kwargs)
-                    times.append(time.perf_counter() - start)
+            for k, (pair, (tissue, contact)) in enumerate(
+                    progress(list(zip(pairs, masks)), total=len(pairs),
+                             desc=f"flow {method} {size}")):
+                # warm-up once (allocations, lazy imports) for our method only
+                seconds, flow = _timed_flow(pair, method, n_runs,
+                                            warmup=int(method == "hybridforce" and k == 0),
+                                            **kwargs)
+                times.extend(seconds)
                 t, c = endpoint_errors(flow, pair.displacement, tissue, contact)
                 tissue_epe.append(t)
                 contact_epe.append(c)

@@ -1,54 +1,91 @@
-"""Read a finished study folder: ``results.json``, per-sample predictions, the example pair.
+"""Read a finished study folder: ``results.json``, per-run predictions, the example pair.
 
-The report is a function of this folder alone; nothing here fits a model or computes a
-feature. The folder layout and the ``results.json`` schema (``"hybridforce.results"``,
-version 1) are those written by :func:`hybridforce.study.run_study`:
+The report, ``hybridforce stream`` and ``hybridforce predict`` read a study folder only
+through this module. Sections and entries are read by key through :class:`Section`, which
+accepts only the keys that :mod:`hybridforce.results.format` declares (and the study writes,
+which a contract test checks), so that a reader can never silently look for a key nobody
+writes.
 
-``results.json``
-    Study, dataset, split and environment summaries and one entry per pipeline run
-    (``pipelines``). Runs of one pipeline repeated with different seeds share ``name`` and
-    differ in ``repeat``; each run names its own predictions file.
-``predictions/<run>.npz``
-    ``index`` (n,) sample indices, ``split`` (n,) 0 train / 1 val / 2 test, ``y_true`` and
-    ``y_pred`` (n, 3) in newtons; optionally ``y_std`` (n, 3) N; for streaming studies
-    ``time_s`` (n,), ``sequence`` (n,), ``y_smooth`` and ``y_smooth_std`` (n, 3) N; for
-    pipelines with a Boussinesq–Cerruti inversion stage ``y_inversion`` (n, 3) N, the raw
-    physics estimate before the regression.
-``example_pair.npz`` (optional)
-    See :class:`ExamplePair`.
-
-The interpretability page reads, per pipeline entry, ``interpretability["feature_names"]``
-with ``"linear_coef_standardized"`` (3 × k, N per standard deviation of each feature; it
-ranks features of different units) or else ``"linear_coef"`` (3 × k, N per feature unit),
-``"gp_length_scales"`` (1 × k or 3 × k, in standard deviations of each feature) and
-``"inversion"`` (a summary of scalar parameters, printed).
+``results.json`` schema ``"hybridforce.results"``, versions 1 and 2 (see
+:mod:`~hybridforce.results.format`); predictions files hold ``index`` (n,) sample indices,
+``split`` (n,) 0 train / 1 val / 2 test, ``y_true`` and ``y_pred`` (n, m) in the target's
+storage units (newtons for force); optionally ``y_std`` (n, m); for streaming studies
+``time_s`` (n,), ``sequence`` (n,), ``y_smooth`` and ``y_smooth_std`` (n, m); for pipelines
+with a Boussinesq–Cerruti inversion stage ``y_inversion`` (n, 3) N, the raw physics estimate
+before the regression.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from hybridforce.errors import InputError
+from hybridforce.results.format import (
+    DATASET_KEYS,
+    ENTRY_KEYS,
+    EXAMPLE_PAIR_FILE,
+    INTERPRETABILITY_KEYS,
+    PREDICTION_KEYS,
+    READABLE_VERSIONS,
+    RESULTS_FILE,
+    RESULTS_SCHEMA,
+    SPLIT_CODES,
+    SPLIT_KEYS,
+    STUDY_KEYS,
+)
+from hybridforce.targets import FORCE, Target, get_target
 
-__all__ = [
-    "RESULTS_SCHEMA", "RESULTS_SCHEMA_VERSION", "SPLIT_CODES", "ExamplePair", "PipelineRun",
-    "StudyResults", "load_study_results",
-]
+__all__ = ["Section", "ExamplePair", "PipelineRun", "StudyResults", "load_study_results",
+           "read_results_document"]
 
 logger = logging.getLogger(__name__)
 
-RESULTS_SCHEMA = "hybridforce.results"
-RESULTS_SCHEMA_VERSION = 1
-#: Codes of the ``split`` array in a predictions file.
-SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
 
-_PREDICTION_KEYS = ("index", "split", "y_true", "y_pred")
+class Section:
+    """A mapping of ``results.json`` read by declared keys only.
+
+    Parameters
+    ----------
+    data : mapping
+        The section as written.
+    declared : mapping or set of str
+        The keys the format defines for it.
+    name : str
+        How errors name the section.
+    """
+
+    def __init__(self, data: Mapping | None, declared, name: str):
+        self._data = dict(data or {}) if isinstance(data, Mapping) else {}
+        self._declared = declared
+        self._name = name
+
+    def get(self, key: str, default: Any = None) -> Any:
+        """The value of ``key`` (``default`` when the study did not write it).
+
+        Raises
+        ------
+        KeyError
+            ``key`` is not a key of this section in the results format.
+        """
+        if key not in self._declared:
+            raise KeyError(f"{key!r} is not a key of {self._name} in the results format")
+        value = self._data.get(key)
+        return default if value is None else value
+
+    def __contains__(self, key: str) -> bool:
+        return self._data.get(key) is not None
+
+    def items(self):
+        """The written (key, value) pairs."""
+        return self._data.items()
 
 
 @dataclass(frozen=True)
@@ -60,32 +97,63 @@ class PipelineRun:
     entry : dict
         The entry as written by the study runner.
     study_dir : Path
-        The study folder, to resolve the relative ``predictions`` path.
+        The study folder, to resolve the relative ``predictions`` and ``model`` paths.
+    target : Target
+        What the run estimates.
     """
 
     entry: dict
     study_dir: Path
+    target: Target = FORCE
+
+    def get(self, key: str, default: Any = None) -> Any:
+        """An entry key declared in :data:`~hybridforce.results.format.ENTRY_KEYS`."""
+        return Section(self.entry, ENTRY_KEYS, "a pipeline entry").get(key, default)
 
     @property
     def name(self) -> str:
-        return str(self.entry.get("name", "?"))
+        return str(self.get("name", "?"))
+
+    @property
+    def run(self) -> str:
+        return str(self.get("run", self.name))
 
     @property
     def repeat(self) -> int:
-        return int(self.entry.get("repeat") or 0)
+        return int(self.get("repeat", 0))
+
+    @property
+    def kind(self) -> str:
+        return str(self.get("kind", ""))
 
     @property
     def done(self) -> bool:
-        return self.entry.get("status", "done") == "done"
+        return self.get("status", "done") == "done"
+
+    @property
+    def interpretability(self) -> Section:
+        """The entry's interpretability block (keys: ``INTERPRETABILITY_KEYS``)."""
+        return Section(self.get("interpretability"), INTERPRETABILITY_KEYS,
+                       "an interpretability block")
 
     def metric(self, split: str, key: str):
         """``metrics[split][key]``, or None when the study did not record it."""
-        return ((self.entry.get("metrics") or {}).get(split) or {}).get(key)
+        return ((self.get("metrics") or {}).get(split) or {}).get(key)
+
+    def has_metrics(self, split: str) -> bool:
+        """Whether the run has metrics for ``split`` (``test``, ``test_smoothed``, ...)."""
+        return bool((self.get("metrics") or {}).get(split))
+
+    @property
+    def model_dir(self) -> Path | None:
+        """Folder of the saved pipeline, or None when the run saved none."""
+        relative = self.get("model")
+        return self.study_dir / relative if relative and self.done else None
 
     @cached_property
     def predictions(self) -> dict[str, np.ndarray] | None:
         """The run's per-sample predictions (see the module docstring), or None if absent."""
-        relative = self.entry.get("predictions")
+        relative = self.get("predictions")
         if not relative or not self.done:
             return None
         path = self.study_dir / relative
@@ -94,15 +162,14 @@ class PipelineRun:
             return None
         with np.load(path, allow_pickle=False) as npz:
             arrays = {key: npz[key] for key in npz.files}
-        missing = [key for key in _PREDICTION_KEYS if key not in arrays]
+        missing = [key for key in PREDICTION_KEYS if key not in arrays]
         if missing:
             raise InputError(f"{path}: missing arrays {missing}; a predictions file holds "
-                             f"{list(_PREDICTION_KEYS)} (and optional streaming arrays)")
+                             f"{list(PREDICTION_KEYS)} (and optional streaming arrays)")
         return arrays
 
     def split_predictions(self, split: str) -> tuple[np.ndarray, np.ndarray] | None:
-        """``(y_true, y_pred)`` in newtons of one split's samples with finite estimates, or
-        None if there are none."""
+        """``(y_true, y_pred)`` of one split's samples with finite estimates, or None."""
         arrays = self.predictions
         if arrays is None:
             return None
@@ -190,12 +257,34 @@ class StudyResults:
     runs: list[PipelineRun] = field(default_factory=list)
 
     @property
-    def name(self) -> str:
-        return str(self.section("study").get("name") or self.study_dir.name)
+    def schema_version(self) -> int:
+        return int(self.results.get("schema_version", 1))
 
-    def section(self, key: str) -> dict:
-        """A top-level section of ``results.json`` (empty dict when absent)."""
-        return self.results.get(key) or {}
+    @property
+    def study(self) -> Section:
+        return Section(self.results.get("study"), STUDY_KEYS, "the study section")
+
+    @property
+    def dataset(self) -> Section:
+        return Section(self.results.get("dataset"), DATASET_KEYS, "the dataset section")
+
+    @property
+    def split(self) -> Section:
+        return Section(self.results.get("split"), SPLIT_KEYS, "the split section")
+
+    @property
+    def environment(self) -> dict:
+        """The environment record (free-form: versions, machine, executor)."""
+        return dict(self.results.get("environment") or {})
+
+    @property
+    def target(self) -> Target:
+        """The estimated target (force for version-1 folders)."""
+        return _target_of(self.results)
+
+    @property
+    def name(self) -> str:
+        return str(self.study.get("name") or self.study_dir.name)
 
     @property
     def done_runs(self) -> list[PipelineRun]:
@@ -210,26 +299,29 @@ class StudyResults:
 
     @cached_property
     def example_pair(self) -> ExamplePair | None:
-        path = self.study_dir / "example_pair.npz"
+        path = self.study_dir / EXAMPLE_PAIR_FILE
         return ExamplePair.from_file(path) if path.is_file() else None
 
 
-def load_study_results(study_dir) -> StudyResults:
-    """Read ``study_dir/results.json`` and check its schema.
+def _target_of(results: dict) -> Target:
+    block = results.get("target") or {"name": "force"}
+    target = get_target(block.get("name"))
+    if "columns" in block:
+        target.check_columns(block["columns"], block.get("units"), where=RESULTS_FILE)
+    return target
 
-    Parameters
-    ----------
-    study_dir : str or Path
-        A study output folder (``hybridforce study run`` writes one).
+
+def read_results_document(study_dir) -> tuple[Path, dict]:
+    """``(study_dir, results.json as a dict)`` after checking the folder and the schema.
 
     Raises
     ------
     InputError
-        When the folder or ``results.json`` is missing, is not JSON, or is not schema
-        ``"hybridforce.results"`` version 1.
+        The folder or ``results.json`` is missing, is not JSON, or is of another schema or
+        of a version this hybridforce cannot read (named in the message).
     """
     study_dir = Path(study_dir)
-    path = study_dir / "results.json"
+    path = study_dir / RESULTS_FILE
     if study_dir.is_file():
         raise InputError(f"{study_dir} is a file, not a study folder (give the --out folder "
                          "of 'hybridforce study run')")
@@ -246,11 +338,19 @@ def load_study_results(study_dir) -> StudyResults:
         found = results.get("schema") if isinstance(results, dict) else type(results).__name__
         raise InputError(f"{path}: schema {found!r} is not {RESULTS_SCHEMA!r}")
     version = results.get("schema_version")
-    if version != RESULTS_SCHEMA_VERSION:
+    if version not in READABLE_VERSIONS:
         raise InputError(f"{path}: schema_version {version!r} is not supported; this version "
-                         f"of hybridforce reads schema_version {RESULTS_SCHEMA_VERSION}")
-    pipelines = results.get("pipelines")
-    if not isinstance(pipelines, list):
+                         f"of hybridforce reads schema_version "
+                         f"{', '.join(map(str, READABLE_VERSIONS))}")
+    if not isinstance(results.get("pipelines"), list):
         raise InputError(f"{path}: key 'pipelines' must be a list of pipeline entries")
-    runs = [PipelineRun(entry, study_dir) for entry in pipelines if isinstance(entry, dict)]
+    return study_dir, results
+
+
+def load_study_results(study_dir) -> StudyResults:
+    """Read ``study_dir/results.json`` (see :func:`read_results_document`)."""
+    study_dir, results = read_results_document(study_dir)
+    target = _target_of(results)
+    runs = [PipelineRun(entry, study_dir, target) for entry in results["pipelines"]
+            if isinstance(entry, dict)]
     return StudyResults(study_dir=study_dir, results=results, runs=runs)

@@ -1,4 +1,4 @@
-"""Linear elastic half-space: displacement under surface loads (Boussinesq–Cerruti).
+"""Linear elastic half-space under surface loads: the Boussinesq–Cerruti Green's functions.
 
 Two forms of the same theory (Johnson, *Contact Mechanics*, §2.2–3.2):
 
@@ -8,8 +8,23 @@ Two forms of the same theory (Johnson, *Contact Mechanics*, §2.2–3.2):
   pressure and shear), computed per depth slice in lateral Fourier space, which is
   exact for the periodic extension of the zero-padded load.
 
+With f̃(k) = ∫ f e^{−ik·x} d²x, k = |k| and G the shear modulus, a pressure p gives::
+
+    ũz = p̃ e^{−kz} [2(1−ν) + kz] / (2Gk)
+    ũα = i kα p̃ e^{−kz} [(1−2ν) − kz] / (2Gk²)
+
+and a shear traction qx::
+
+    ũx = q̃ e^{−kz} [2 − (kx²/k²)(2ν + kz)] / (2Gk)
+    ũy = −q̃ kx ky e^{−kz} (2ν + kz) / (2Gk³)
+    ũz = −i kx q̃ e^{−kz} [(1−2ν) + kz] / (2Gk²)
+
+(qy: x and y swapped).
+
 Units everywhere: lengths in mm, forces in N, tractions and moduli in Pa, displacements in
-mm. z grows into the material, so a pressing load gives ``uz > 0``.
+mm. z grows into the material, so a pressing load gives ``uz > 0``. The simulator
+(:mod:`hybridforce.sim`) and the load inversion (:mod:`hybridforce.features.inversion`)
+share these functions.
 """
 
 from __future__ import annotations
@@ -103,29 +118,18 @@ def traction_displacement(pressure, shear_x, shear_y, spacing_yx_mm, depths_mm, 
                           dtype=np.float32) -> np.ndarray:
     """Displacement under distributed surface tractions, per depth in Fourier space.
 
-    With f̃(k) = ∫ f e^{−ik·x} d²x, k = |k| and G the shear modulus, the pressure p gives::
-
-        ũz = p̃ e^{−kz} [2(1−ν) + kz] / (2Gk)
-        ũα = i kα p̃ e^{−kz} [(1−2ν) − kz] / (2Gk²)
-
-    and the shear qx::
-
-        ũx = q̃ e^{−kz} [2 − (kx²/k²)(2ν + kz)] / (2Gk)
-        ũy = −q̃ kx ky e^{−kz} (2ν + kz) / (2Gk³)
-        ũz = −i kx q̃ e^{−kz} [(1−2ν) + kz] / (2Gk²)
-
-    (qy: x and y swapped). For a layer of finite ``thickness_mm`` bonded to a rigid base
-    every component is multiplied by :func:`layer_factor` (exact for the surface normal
-    response of an incompressible layer, an engineering estimate below the surface and
-    for the tangential response) — the field then has zero mean and no k = 0 term, and
-    decays beyond a few thicknesses. For a half-space (the default) the loads are
-    zero-padded ``pad`` times laterally, the k = 0
-    term, undefined for a half-space, is dropped; the constant it carries is restored by
-    matching, at each depth, the point of the padded period farthest from the load to the
-    even part of the point-load field of the total force (:func:`point_load_displacement`),
-    less the near-constant field that the periodic images add near the load (summed over
-    a few rings of images); what remains is below 1 % of the peak for a 1 mm contact in a
-    10 mm field of view at ``pad=2``.
+    The transforms are those of the module docstring. For a layer of finite
+    ``thickness_mm`` bonded to a rigid base every component is multiplied by
+    :func:`layer_factor` (exact for the surface normal response of an incompressible
+    layer, an engineering estimate below the surface and for the tangential response) —
+    the field then has zero mean and no k = 0 term, and decays beyond a few thicknesses.
+    For a half-space (the default) the loads are zero-padded ``pad`` times laterally and
+    the k = 0 term, undefined for a half-space, is dropped; the constant it carries is
+    restored by matching, at each depth, the point of the padded period farthest from the
+    load to the even part of the point-load field of the total force
+    (:func:`point_load_displacement`), less the near-constant field that the periodic
+    images add near the load (summed over a few rings of images); what remains is below
+    1 % of the peak for a 1 mm contact in a 10 mm field of view at ``pad=2``.
 
     Parameters
     ----------
@@ -136,10 +140,8 @@ def traction_displacement(pressure, shear_x, shear_y, spacing_yx_mm, depths_mm, 
         Lateral grid spacing (dy, dx) in mm.
     depths_mm : array_like of shape (D,)
         Depths below the surface (mm, >= 0) at which to evaluate the field.
-    E : float
-        Young's modulus in Pa.
-    nu : float
-        Poisson's ratio.
+    E, nu : float
+        Young's modulus in Pa and Poisson's ratio.
     thickness_mm : float
         Thickness of the layer above a bonded base (inf: half-space).
     pad : int
@@ -152,9 +154,7 @@ def traction_displacement(pressure, shear_x, shear_y, spacing_yx_mm, depths_mm, 
     ndarray of shape (3, D, Y, X)
         Displacement (uz, uy, ux) in mm on the input lateral grid at each depth.
     """
-    p = np.asarray(pressure, dtype=np.float64)
-    qx = np.asarray(shear_x, dtype=np.float64)
-    qy = np.asarray(shear_y, dtype=np.float64)
+    p, qx, qy = (np.asarray(v, dtype=np.float64) for v in (pressure, shear_x, shear_y))
     if p.ndim != 2 or p.shape != qx.shape or p.shape != qy.shape:
         raise ValueError("pressure and shear tractions must be 2D arrays of one shape")
     ny, nx = p.shape
@@ -171,25 +171,7 @@ def traction_displacement(pressure, shear_x, shear_y, spacing_yx_mm, depths_mm, 
     pt, qxt, qyt = ft(p), ft(qx), ft(qy)
     ky = (2.0 * np.pi * np.fft.fftfreq(my, d=dy))[:, None]
     kx = (2.0 * np.pi * np.fft.rfftfreq(mx, d=dx))[None, :]
-    k2 = ky * ky + kx * kx
-    k2[0, 0] = 1.0
-    k = np.sqrt(k2)
-    f32 = np.float32
-    ky, kx, k, k2 = (v.astype(f32) for v in (ky, kx, k, k2))
-    kz = k[None] * depths.astype(f32)[:, None, None]
-    ckz = np.exp(-kz) / (f32(2.0 * G) * k)                         # e^{−kz}/(2Gk)
-    a = f32(1.0 - 2.0 * nu)
-    i_kx_k, i_ky_k = 1j * (kx / k).astype(f32), 1j * (ky / k).astype(f32)
-
-    # pressure terms and shear terms, each line one of the formulas above
-    shear_z = i_kx_k * qxt + i_ky_k * qyt
-    uzt = ckz * (pt * (f32(2.0 * (1.0 - nu)) + kz) - shear_z * (a + kz))
-    common = (f32(2.0 * nu) + kz) / k2
-    lateral_p = pt * (a - kz)
-    uxt = ckz * (i_kx_k * lateral_p + qxt * (f32(2.0) - kx * kx * common)
-                 - qyt * (kx * ky) * common)
-    uyt = ckz * (i_ky_k * lateral_p + qyt * (f32(2.0) - ky * ky * common)
-                 - qxt * (kx * ky) * common)
+    uzt, uyt, uxt, k = _fourier_fields(pt, qxt, qyt, ky, kx, depths, G, nu)
     layered = np.isfinite(thickness_mm)
     if layered:
         lam = layer_factor(k * float(thickness_mm))
@@ -210,6 +192,30 @@ def traction_displacement(pressure, shear_x, shear_y, spacing_yx_mm, depths_mm, 
         images = _image_correction(loads, off_y, off_x, my * dy, mx * dx, depths, E, nu)[2 - c]
         out[c] += (even - field[:, iy, ix] - images)[:, None, None].astype(dtype)
     return out
+
+
+def _fourier_fields(pt, qxt, qyt, ky, kx, depths, G: float, nu: float):
+    """The transforms ``(ũz, ũy, ũx)`` of the pressure and shear fields at every depth, and
+    ``k`` (float32); each line of the arithmetic is one of the formulas of the module
+    docstring."""
+    k2 = ky * ky + kx * kx
+    k2[0, 0] = 1.0
+    k = np.sqrt(k2)
+    f32 = np.float32
+    ky, kx, k, k2 = (v.astype(f32) for v in (ky, kx, k, k2))
+    kz = k[None] * depths.astype(f32)[:, None, None]
+    ckz = np.exp(-kz) / (f32(2.0 * G) * k)                         # e^{−kz}/(2Gk)
+    a = f32(1.0 - 2.0 * nu)
+    i_kx_k, i_ky_k = 1j * (kx / k).astype(f32), 1j * (ky / k).astype(f32)
+    shear_z = i_kx_k * qxt + i_ky_k * qyt
+    uzt = ckz * (pt * (f32(2.0 * (1.0 - nu)) + kz) - shear_z * (a + kz))
+    common = (f32(2.0 * nu) + kz) / k2
+    lateral_p = pt * (a - kz)
+    uxt = ckz * (i_kx_k * lateral_p + qxt * (f32(2.0) - kx * kx * common)
+                 - qyt * (kx * ky) * common)
+    uyt = ckz * (i_ky_k * lateral_p + qyt * (f32(2.0) - ky * ky * common)
+                 - qxt * (kx * ky) * common)
+    return uzt, uyt, uxt, k
 
 
 def _image_correction(loads, off_y, off_x, period_y, period_x, depths, E, nu, rings=4):

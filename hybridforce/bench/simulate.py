@@ -13,8 +13,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from hybridforce.benchmarks import record
-from hybridforce.sim.dataset import _n_workers, simulate_dataset
+from hybridforce.bench.records import record
+from hybridforce.sim.dataset import render_workers, simulate_dataset
 
 __all__ = ["run"]
 
@@ -55,5 +55,5 @@ def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
                 path.unlink()
             records.append(record("phantom", size, "pairs_per_s", statistics.median(rates),
                                   "pairs/s", repeats=repeats, n_pairs=n,
-                                  workers=_n_workers(None, n), all_values=rates))
+                                  workers=render_workers(None, n), all_values=rates))
     return records

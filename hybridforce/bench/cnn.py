@@ -23,11 +23,12 @@ import time
 import numpy as np
 import torch
 
-from hybridforce.benchmarks import record
+from hybridforce.bench.records import record
 from hybridforce.estimators.nets import runtime
 from hybridforce.estimators.nets.architectures import ARCHITECTURES, prepare_input
 from hybridforce.estimators.nets.estimator import CNNForceEstimator, _train_batch
 from hybridforce.progress import progress
+from hybridforce.timing import time_calls
 
 __all__ = ["run"]
 
@@ -46,14 +47,8 @@ def _device_name(device: torch.device) -> str:
 
 
 def _latency_ms(est: CNNForceEstimator, pair: np.ndarray, repeats: int) -> np.ndarray:
-    for _ in range(3):  # warm-up: allocator, cuDNN autotuning, lazy initialisation
-        est.predict(pair, batch_size=1)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        est.predict(pair, batch_size=1)
-        times.append(time.perf_counter() - start)
-    return 1e3 * np.asarray(times)
+    # warm-up: allocator, cuDNN autotuning, lazy initialisation
+    return time_calls(lambda: est.predict(pair, batch_size=1), repeats, warmup=3)
 
 
 def _train_pairs_per_s(est: CNNForceEstimator, name: str, size: int, steps: int,

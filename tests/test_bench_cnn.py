@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from hybridforce.benchmarks import run_benchmark
+from hybridforce.bench import run_benchmark
 from hybridforce.estimators.nets import ARCHITECTURES, ForceResNet, count_parameters
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

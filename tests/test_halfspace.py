@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
+from hybridforce.halfspace import layer_factor, point_load_displacement, traction_displacement
 from hybridforce.sim.contact import (
     dimitriadis_factor,
     hertz_force,
@@ -12,7 +13,6 @@ from hybridforce.sim.contact import (
     sneddon_force,
     sphere_contact,
 )
-from hybridforce.sim.elasticity import layer_factor, point_load_displacement, traction_displacement
 
 E, NU = 100e3, 0.45
 

@@ -34,14 +34,14 @@ run): latencies measured on a shared machine are only comparable at similar load
 from __future__ import annotations
 
 import logging
-import os
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from hybridforce.benchmarks import record
+from hybridforce.bench.records import record
+from hybridforce.environment import load_average
 from hybridforce.stream.engine import StreamEngine
 from hybridforce.stream.model import PipelineModel
 from hybridforce.stream.sources import DatasetSource
@@ -106,25 +106,28 @@ def fit_flow_gp_kalman(ds, fit, *, flow_params=None, random_state: int = 0):
         The out-of-fold estimates (N) the calibration used.
     """
     from hybridforce.estimators import GaussianProcessForceEstimator, KalmanForceSmoother
-    from hybridforce.estimators.out_of_fold import out_of_fold_estimates
-    from hybridforce.features import FEATURES
-    from hybridforce.study import ForcePipeline
+    from hybridforce.features import FlowFeatures
+    from hybridforce.pipeline import (
+        ForcePipeline,
+        InputContract,
+        calibrate_smoother_out_of_fold,
+    )
 
     fit = np.asarray(fit)
-    flow = FEATURES["flow"](spacing_mm=ds.spacing_mm,
-                            flow_params=dict(STREAM_FLOW_PARAMS if flow_params is None
-                                             else flow_params))
+    flow = FlowFeatures(spacing_mm=ds.spacing_mm,
+                        flow_params=dict(STREAM_FLOW_PARAMS if flow_params is None
+                                         else flow_params))
     gp = GaussianProcessForceEstimator(random_state=random_state)
-    pipeline = ForcePipeline([flow], gp, KalmanForceSmoother(), name="flow_gp_kalman")
+    pipeline = ForcePipeline([flow], gp, KalmanForceSmoother(), name="flow_gp_kalman",
+                             contract=InputContract.of_dataset(ds))
     X = ds.pairs(fit)
     flow.fit(X)
     F = pipeline.transform(X)
     y, groups = ds.forces[fit], ds.sequences[fit]
-    mean, std = out_of_fold_estimates(gp, F, y, groups, n_folds=len(np.unique(groups)),
-                                      return_std=True)   # one sequence per fold
-    pipeline.fit_smoother(mean, std, ds.times_s[fit], groups, y_true=y)
+    folds = calibrate_smoother_out_of_fold(pipeline, F, y, ds.times_s[fit], groups,
+                                           n_folds=len(np.unique(groups)))  # a sequence each
     pipeline.fit_features(F, y, widths=[F.shape[1]])
-    return pipeline, (mean, std)
+    return pipeline, folds
 
 
 def _stream(engine: StreamEngine, ds, sequence: int, repeats: int) -> dict:
@@ -138,13 +141,6 @@ def _torch_threads() -> int:
     import torch
 
     return int(torch.get_num_threads())
-
-
-def _load_avg() -> float | None:
-    try:
-        return float(os.getloadavg()[0])
-    except OSError:  # pragma: no cover - not on every platform
-        return None
 
 
 def _flow_breakdown(ds, sequence, transformer, n: int = 20) -> tuple[float, float]:
@@ -184,7 +180,7 @@ def _latency_records(name, size, summary, **extra) -> list[dict]:
 def _flow_gp_kalman(ds, size, repeats) -> list[dict]:
     fit, sequence = split_sequences(ds)
     pipeline, _ = fit_flow_gp_kalman(ds, fit)
-    engine = StreamEngine(PipelineModel(pipeline, shape=ds.shape), pipeline.smoother)
+    engine = StreamEngine(PipelineModel(pipeline), pipeline.smoother)
     summary = _stream(engine, ds, sequence, repeats)
     extra = {"frames": summary["estimates"], "n_train": int(len(fit)),
              "flow_params": {k: list(v) if isinstance(v, tuple) else v
@@ -211,14 +207,15 @@ def _flow_gp_kalman(ds, size, repeats) -> list[dict]:
 
 def _siamcnn(ds, size, repeats, device) -> list[dict]:
     from hybridforce.estimators.nets import CNNForceEstimator
-    from hybridforce.study import ForcePipeline
+    from hybridforce.pipeline import ForcePipeline, InputContract
 
     train, sequence = split_sequences(ds)
     cnn = CNNForceEstimator("siamcnn", max_epochs=1, batch_size=2,
                             device=device or "cpu", random_state=0)
     cnn.fit(ds.pairs(train[:4]), ds.forces[train[:4]])
-    engine = StreamEngine(PipelineModel(ForcePipeline([], cnn, name="siamcnn"),
-                                        shape=ds.shape, check_first=False), None)
+    engine = StreamEngine(PipelineModel(ForcePipeline([], cnn, name="siamcnn",
+                                                      contract=InputContract.of_dataset(ds))),
+                          None)
     summary = _stream(engine, ds, sequence, repeats)
     return _latency_records("siamcnn", size, summary, frames=summary["estimates"],
                             device=str(device or "cpu"), width=cnn.width)
@@ -236,7 +233,7 @@ def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
             ds = simulate_sequences(Path(tmp) / f"sequence_{size}.h5", int(size))
             size_records = _flow_gp_kalman(ds, size, repeats)
             size_records += _siamcnn(ds, size, repeats, device)
-            load = _load_avg()
+            load = load_average()
             for r in size_records:
                 r["load_avg"] = load
             records += size_records

@@ -1,0 +1,106 @@
+"""Writes that are all or nothing: a file or folder appears complete under its name, or not.
+
+Every helper writes to a hidden temporary sibling (same folder, hence same file system) and
+renames it into place with ``os.replace``, which is atomic on POSIX and Windows. A process
+killed mid-write leaves at most a ``.*.tmp*`` file, never a truncated result; readers and
+resumed runs therefore trust any file they find under its final name.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hybridforce.serialization import dumps
+
+__all__ = ["atomic_path", "atomic_directory", "atomic_write_text", "atomic_write_bytes",
+           "atomic_write_json", "atomic_savez"]
+
+
+def _temporary_sibling(path: Path, suffix: str = "") -> Path:
+    """A hidden name beside ``path``, unique to this process and call (workers may write
+    the same file at the same time)."""
+    return path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp{suffix}")
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike, *, suffix: str = "") -> Iterator[Path]:
+    """A temporary path to write ``path`` through; renamed to ``path`` when the block ends.
+
+    Parameters
+    ----------
+    path : str or Path
+        The final file.
+    suffix : str
+        Ending of the temporary name, for writers that insist on one (``".npz"``).
+
+    Yields
+    ------
+    Path
+        Write the complete file here. If the block raises, it is removed and ``path`` is
+        left as it was.
+    """
+    path = Path(path)
+    tmp = _temporary_sibling(path, suffix)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+@contextmanager
+def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
+    """A temporary folder that replaces the folder ``path`` when the block ends.
+
+    An existing ``path`` is removed only after the new folder is complete; the two renames
+    leave, at any moment, either the old folder, the new one, or (for an instant) none.
+    """
+    path = Path(path)
+    tmp = _temporary_sibling(path)
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        yield tmp
+        if path.exists():
+            old = _temporary_sibling(path, ".old")
+            os.replace(path, old)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically; returns the path."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write UTF-8 ``text`` to ``path`` atomically; returns the path."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
+def atomic_write_json(path: str | os.PathLike, value: Any, *, indent: int | None = 2) -> Path:
+    """Write ``value`` as JSON (:func:`hybridforce.serialization.dumps`) atomically."""
+    return atomic_write_text(path, dumps(value, indent=indent) + "\n")
+
+
+def atomic_savez(path: str | os.PathLike, **arrays) -> Path:
+    """``numpy.savez`` of ``arrays`` to ``path`` atomically (no pickled objects)."""
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, **arrays)
+    return Path(path)

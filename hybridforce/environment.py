@@ -1,0 +1,52 @@
+"""The environment record: what machine and which versions produced a result.
+
+Benchmarks, studies and the report store it beside their figures, because timings are
+only comparable on the same machine under the same load.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from datetime import UTC, datetime
+
+__all__ = ["environment", "load_average"]
+
+
+def load_average() -> float | None:
+    """The machine's 1-minute load average (None where the platform has none)."""
+    try:
+        return float(os.getloadavg()[0])
+    except (OSError, AttributeError):  # pragma: no cover - not on every platform
+        return None
+
+
+def environment() -> dict:
+    """Versions, CPU count, load and accelerator of this machine (JSON-ready)."""
+    import numpy
+    import scipy
+    import sklearn
+
+    from hybridforce import __version__
+
+    env = {
+        "time": datetime.now(UTC).isoformat(timespec="seconds"),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+        else os.cpu_count(),
+        "load_avg": load_average(),
+        "numpy": numpy.__version__,
+        "scipy": scipy.__version__,
+        "scikit-learn": sklearn.__version__,
+    }
+    import torch
+
+    env["torch"] = torch.__version__
+    env["torch_threads"] = torch.get_num_threads()
+    env["cuda"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    env["hybridforce"] = __version__
+    return env

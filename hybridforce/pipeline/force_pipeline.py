@@ -1,0 +1,355 @@
+"""``ForcePipeline``: feature stages + an estimator (+ a smoother), or a CNN, with one face.
+
+A hybrid pipeline concatenates the outputs of its feature transformers (each maps pairs
+``(n, 2, Z, Y, X)`` to ``(n, k_i)``) and regresses the target on them; a CNN pipeline hands
+the pairs to :class:`~hybridforce.estimators.nets.CNNForceEstimator` directly. Either way::
+
+    pipe.fit(X_train, y_train, X_val, y_val)
+    mean, std = pipe.predict(X_test, return_std=True)      # (n, 3) N; std None if unknown
+    pipe.save("models/flow_gp"); ForcePipeline.load("models/flow_gp")
+
+Feature stages are per-sample: a pair's features do not depend on other pairs, which is
+what lets a study compute them once, in chunks, and share them between pipelines.
+
+Every pipeline carries its :class:`~hybridforce.pipeline.contract.InputContract` (grid,
+voxel spacing, target). Persistence writes ``pipeline.json`` (schema
+``hybridforce.pipeline`` version 2: the contract, the registry names and parameters of every
+stage, the feature names) and the estimator and smoother through
+:mod:`hybridforce.estimators.persistence`; no pickle. Version 1 files (before the contract
+was recorded) still load; their contract then comes from the caller (the study folder).
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hybridforce.atomic import atomic_write_json
+from hybridforce.errors import InputError
+from hybridforce.pipeline import registry
+from hybridforce.pipeline.contract import InputContract
+from hybridforce.serialization import json_safe
+
+__all__ = ["ForcePipeline", "PIPELINE_FILE", "PIPELINE_SCHEMA", "PIPELINE_SCHEMA_VERSION"]
+
+logger = logging.getLogger(__name__)
+
+PIPELINE_FILE = "pipeline.json"
+PIPELINE_SCHEMA = "hybridforce.pipeline"
+PIPELINE_SCHEMA_VERSION = 2
+
+
+def _ensure_fitted(transformer, X) -> None:
+    """Fit a per-sample feature stage that is not fitted yet (it learns nothing from X)."""
+    from sklearn.exceptions import NotFittedError
+    from sklearn.utils.validation import check_is_fitted
+
+    try:
+        check_is_fitted(transformer)
+    except NotFittedError:
+        transformer.fit(X)
+
+
+def _takes(method, name: str) -> bool:
+    """Whether ``method`` accepts keyword ``name`` (scikit-learn's optional arguments)."""
+    try:
+        params = inspect.signature(method).parameters
+    except (TypeError, ValueError):
+        return False
+    return name in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
+
+
+def _stage_names(transformer, width: int) -> list[str]:
+    try:
+        names = [str(n) for n in transformer.get_feature_names_out()]
+    except (AttributeError, ValueError, TypeError):
+        names = []
+    return names if len(names) == width else [f"x{j}" for j in range(width)]
+
+
+class ForcePipeline:
+    """Features + estimator (+ smoother), or a CNN, estimating a target from pairs.
+
+    Parameters
+    ----------
+    features : list of transformers, optional
+        Feature stages mapping X ``(n, 2, Z, Y, X)`` to ``(n, k_i)``; empty or None for a CNN.
+    estimator : regressor
+        Maps the concatenated features ``(n, sum k_i)`` (or, for a CNN, the pairs) to the
+        target ``(n, m)`` (forces ``(n, 3)`` in newtons).
+    smoother : KalmanForceSmoother, optional
+        Temporal smoother used on sequences (see :meth:`smooth`).
+    name : str, optional
+        Name of the pipeline in a study.
+    contract : InputContract, optional
+        Grid, voxel spacing and target of the data it is fitted on (default: unknown grid
+        and spacing, force).
+
+    Attributes
+    ----------
+    feature_names_ : list of str
+        Names of the concatenated features, after fitting.
+    """
+
+    def __init__(self, features=None, estimator=None, smoother=None, *, name: str | None = None,
+                 contract: InputContract | None = None):
+        self.features = list(features or [])
+        self.estimator = estimator
+        self.smoother = smoother
+        self.name = name
+        self.contract = contract if contract is not None else InputContract()
+
+    # -- structure -------------------------------------------------------------------------
+    @property
+    def kind(self) -> str:
+        """``"cnn"`` when the estimator takes pairs directly, else ``"hybrid"``."""
+        return "hybrid" if self.features else "cnn"
+
+    @property
+    def target(self):
+        """The :class:`~hybridforce.targets.Target` the pipeline estimates."""
+        return self.contract.target
+
+    def __repr__(self) -> str:
+        stages = [type(t).__name__ for t in self.features]
+        return (f"ForcePipeline(name={self.name!r}, features={stages}, "
+                f"estimator={type(self.estimator).__name__}, "
+                f"smoother={type(self.smoother).__name__ if self.smoother else None})")
+
+    # -- features ----------------------------------------------------------------------------
+    def transform(self, X) -> np.ndarray:
+        """Concatenated features of pairs X ``(n, 2, Z, Y, X)`` -> ``(n, k)`` float64."""
+        if not self.features:
+            raise InputError("a CNN pipeline has no feature stages to transform with")
+        blocks = []
+        for t in self.features:
+            _ensure_fitted(t, X)
+            blocks.append(np.asarray(t.transform(X), dtype=np.float64).reshape(len(X), -1))
+        return np.concatenate(blocks, axis=1)
+
+    # -- fitting -----------------------------------------------------------------------------
+    def fit(self, X, y, X_val=None, y_val=None) -> ForcePipeline:
+        """Fit on pairs X ``(n, 2, Z, Y, X)`` and targets y ``(n, m)``.
+
+        ``X_val, y_val`` are passed to estimators that use them (early stopping of CNNs).
+        """
+        y = np.asarray(y, dtype=np.float64)
+        if self.kind == "cnn":
+            self._fit_estimator(X, y, X_val, y_val)
+            self.feature_names_ = []
+            return self
+        blocks = [np.asarray(t.fit(X, y).transform(X), dtype=np.float64).reshape(len(X), -1)
+                  for t in self.features]
+        F_val = self.transform(X_val) if X_val is not None and y_val is not None else None
+        return self.fit_features(np.concatenate(blocks, axis=1), y, F_val, y_val,
+                                 widths=[b.shape[1] for b in blocks])
+
+    def fit_features(self, F, y, F_val=None, y_val=None, *, widths=None,
+                     X_fit=None) -> ForcePipeline:
+        """Fit the estimator on precomputed features F ``(n, k)`` (as from :meth:`transform`).
+
+        Parameters
+        ----------
+        F, F_val : ndarray of shape (n, k)
+            Features of the training (and validation) pairs.
+        y, y_val : ndarray of shape (n, m)
+            Targets (forces in newtons).
+        widths : list of int, optional
+            Width of each stage's block in F (default: from ``X_fit``).
+        X_fit : pairs, optional
+            A few training pairs to fit the (per-sample) feature stages on, so that
+            :meth:`predict` works on new pairs.
+        """
+        F = np.asarray(F, dtype=np.float64)
+        if X_fit is not None:
+            for t in self.features:
+                _ensure_fitted(t, X_fit)
+        if widths is None:
+            widths = ([np.asarray(t.transform(X_fit)).reshape(len(X_fit), -1).shape[1]
+                       for t in self.features] if X_fit is not None else [F.shape[1]])
+        if sum(widths) != F.shape[1]:
+            raise ValueError(f"feature widths {widths} do not add up to {F.shape[1]} columns")
+        if len(widths) == len(self.features):
+            self.feature_names_ = [name for t, width in zip(self.features, widths)
+                                   for name in _stage_names(t, width)]
+        else:
+            self.feature_names_ = [f"x{j}" for j in range(F.shape[1])]
+        params = self.estimator.get_params(deep=False)
+        if "feature_names" in params and params["feature_names"] is None:
+            self.estimator.set_params(feature_names=list(self.feature_names_))
+        self._fit_estimator(F, np.asarray(y, dtype=np.float64), F_val, y_val)
+        return self
+
+    def _fit_estimator(self, X, y, X_val, y_val) -> None:
+        if X_val is not None and y_val is not None and _takes(self.estimator.fit, "X_val"):
+            self.estimator.fit(X, y, X_val=X_val, y_val=np.asarray(y_val, dtype=np.float64))
+        else:
+            self.estimator.fit(X, y)
+
+    # -- prediction --------------------------------------------------------------------------
+    @property
+    def has_std(self) -> bool:
+        """Whether the estimator gives a predictive standard deviation."""
+        return _takes(getattr(self.estimator, "predict", None), "return_std")
+
+    def predict(self, X, return_std: bool = False):
+        """Targets ``(n, m)`` of pairs X; with ``return_std``, ``(mean, std or None)``."""
+        if self.kind == "cnn":
+            return self._predict_estimator(X, return_std)
+        return self.predict_features(self.transform(X), return_std=return_std)
+
+    def predict_features(self, F, return_std: bool = False):
+        """Targets from precomputed features F ``(n, k)``; see :meth:`predict`."""
+        return self._predict_estimator(np.asarray(F, dtype=np.float64), return_std)
+
+    def _predict_estimator(self, X, return_std: bool):
+        if return_std:
+            if self.has_std:
+                mean, std = self.estimator.predict(X, return_std=True)
+                return np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
+            return np.asarray(self.estimator.predict(X), dtype=np.float64), None
+        return np.asarray(self.estimator.predict(X), dtype=np.float64)
+
+    # -- smoothing ---------------------------------------------------------------------------
+    def _require_smoother(self):
+        if self.smoother is None:
+            raise InputError(f"pipeline {self.name!r} has no smoother")
+        return self.smoother
+
+    def fit_smoother(self, y_pred, y_std, times_s, groups, y_true=None) -> ForcePipeline:
+        """Fit the smoother on held-out estimates of whole sequences.
+
+        With the true values, the smoother is calibrated against them
+        (:meth:`KalmanForceSmoother.calibrate
+        <hybridforce.estimators.KalmanForceSmoother.calibrate>`: noise levels by the
+        filtered error, and a model-error std so that the ±2σ band covers 95 % of the
+        truth); without, its noise levels are fitted by the innovation likelihood
+        (``fit``), which assumes white estimation errors.
+
+        Parameters
+        ----------
+        y_pred, y_std : ndarray of shape (n, m)
+            Estimates and their std (or None) on pairs the estimator was not fit on.
+        times_s, groups : ndarray of shape (n,)
+            Acquisition times (s) and sequence labels.
+        y_true : ndarray of shape (n, m), optional
+            True values of the same pairs.
+        """
+        smoother = self._require_smoother()
+        Rs = None if y_std is None else np.asarray(y_std, dtype=np.float64) ** 2
+        zs, ts = np.asarray(y_pred, dtype=np.float64), np.asarray(times_s, dtype=np.float64)
+        if y_true is None:
+            smoother.fit(zs, Rs=Rs, ts=ts, groups=groups)
+        else:
+            smoother.calibrate(zs, np.asarray(y_true, dtype=np.float64), Rs=Rs, ts=ts,
+                               groups=groups)
+        return self
+
+    def smooth(self, y_pred, y_std, times_s, groups=None):
+        """Filter sequences of estimates, each in time order, with the smoother.
+
+        The estimator's variance ``y_std ** 2`` is the measurement noise when given; a
+        smoother with ``causal=False`` runs the offline RTS smoother instead of the filter.
+
+        Parameters
+        ----------
+        y_pred : ndarray of shape (n, m)
+            Raw estimates.
+        y_std : ndarray of shape (n, m) or None
+            Their standard deviations.
+        times_s : ndarray of shape (n,)
+            Acquisition times (s).
+        groups : ndarray of shape (n,), optional
+            Sequence label of each row (default: one sequence).
+
+        Returns
+        -------
+        mean, std : ndarray of shape (n, m)
+            Filtered values and their standard deviations, in the rows' order.
+        """
+        smoother = self._require_smoother()
+        Rs = None if y_std is None else np.asarray(y_std, dtype=np.float64) ** 2
+        run = smoother.filter if smoother.causal else smoother.smooth
+        mean, std = run(np.asarray(y_pred, dtype=np.float64), Rs=Rs,
+                        ts=np.asarray(times_s, dtype=np.float64), groups=groups)
+        return np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
+
+    # -- persistence -------------------------------------------------------------------------
+    def _stage_document(self, transformer) -> dict:
+        params = transformer.get_params(deep=False)
+        params.pop("spacing_mm", None)          # the contract carries the spacing
+        return {"name": registry.registered_name("feature", transformer),
+                "params": json_safe(params)}
+
+    def save(self, directory: str | os.PathLike) -> Path:
+        """Write ``pipeline.json``, ``estimator/`` (and ``smoother/``) into ``directory``."""
+        from hybridforce.estimators.persistence import save_estimator
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        save_estimator(self.estimator, directory / "estimator")
+        if self.smoother is not None:
+            save_estimator(self.smoother, directory / "smoother")
+        atomic_write_json(directory / PIPELINE_FILE, {
+            "schema": PIPELINE_SCHEMA,
+            "schema_version": PIPELINE_SCHEMA_VERSION,
+            "name": self.name,
+            "kind": self.kind,
+            "contract": self.contract.to_dict(),
+            "features": [self._stage_document(t) for t in self.features],
+            "feature_names": list(getattr(self, "feature_names_", [])),
+            "smoother": None if self.smoother is None else
+            registry.registered_name("smoother", self.smoother),
+        })
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | os.PathLike, *,
+             contract: InputContract | None = None) -> ForcePipeline:
+        """Read a pipeline written by :meth:`save`.
+
+        ``contract`` is used for a version-1 file, which did not record one (the study
+        folder knows it); a version-2 file's own contract wins.
+        """
+        from hybridforce.estimators.persistence import load_estimator
+
+        directory = Path(directory)
+        doc = _read_document(directory)
+        if doc["schema_version"] >= 2:
+            contract = InputContract.from_dict(doc.get("contract"),
+                                               where=f"{directory / PIPELINE_FILE}: contract")
+        contract = contract if contract is not None else InputContract()
+        features = []
+        for stage in doc.get("features", []):
+            params = dict(stage.get("params") or {})
+            spacing = contract.spacing_mm or params.get("spacing_mm")
+            features.append(registry.build_component("feature", stage["name"], params,
+                                                     spacing_mm=spacing))
+        smoother = load_estimator(directory / "smoother") if doc.get("smoother") else None
+        pipe = cls(features, load_estimator(directory / "estimator"), smoother,
+                   name=doc.get("name"), contract=contract)
+        pipe.feature_names_ = list(doc.get("feature_names", []))
+        return pipe
+
+
+def _read_document(directory: Path) -> dict[str, Any]:
+    path = directory / PIPELINE_FILE
+    if not path.is_file():
+        raise InputError(f"{directory}: not a saved pipeline (no {PIPELINE_FILE})")
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not valid JSON ({exc})") from None
+    version = doc.get("schema_version") if isinstance(doc, dict) else None
+    if (not isinstance(doc, dict) or doc.get("schema") != PIPELINE_SCHEMA
+            or version not in (1, PIPELINE_SCHEMA_VERSION)):
+        found = (doc.get("schema"), version) if isinstance(doc, dict) else (None, None)
+        raise InputError(f"{path}: expected schema {PIPELINE_SCHEMA!r} version 1 or "
+                         f"{PIPELINE_SCHEMA_VERSION}, got {found[0]!r} version {found[1]!r}")
+    return doc

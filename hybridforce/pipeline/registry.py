@@ -1,0 +1,227 @@
+"""The one registry of pipeline components: features, estimators, smoothers, CNN architectures.
+
+A study YAML names its components, never import paths; this module is the table from
+``(kind, name)`` to a class, written out explicitly:
+
+============  ====================================  ==================================
+kind          names                                 class
+============  ====================================  ==================================
+feature       flow, surface, inversion, hybrid      transformers of ``features``
+estimator     ridge, linear, gaussian_process       regressors of ``estimators``
+smoother      kalman                                ``estimators.KalmanForceSmoother``
+architecture  siamcnn, diffcnn_minus, diffcnn_plus, ``estimators.nets.CNNForceEstimator``
+              surfcnn_mip, surfcnn_depth            with ``architecture=<name>``
+============  ====================================  ==================================
+
+Every entry says what the builder gives it besides the YAML's parameters, so that nothing
+is injected because a constructor happens to accept it: feature stages receive the data
+set's voxel spacing (``spacing_mm``, which a YAML may not set: features are in mm and must
+match the data), seeded components receive the study seed as ``random_state`` unless the
+YAML sets one. The CNN estimator is loaded on first use (it imports torch).
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from hybridforce.errors import InputError, look_up_option, nearest_name
+from hybridforce.estimators.persistence import register_lazy_model_class
+
+__all__ = ["ComponentEntry", "KINDS", "entry", "names", "component_class", "build_component",
+           "check_params", "registered_name"]
+
+#: The kinds of component, in the order a pipeline uses them.
+KINDS = ("feature", "estimator", "smoother", "architecture")
+
+
+@dataclass(frozen=True)
+class ComponentEntry:
+    """One registered component.
+
+    Attributes
+    ----------
+    kind, name : str
+        Its kind (:data:`KINDS`) and the name a YAML uses.
+    load : callable
+        Returns the class (imports it on first use).
+    fixed : mapping
+        Constructor arguments the name itself implies (a CNN's ``architecture``).
+    spacing : bool
+        The builder passes the data set's ``spacing_mm``.
+    seeded : bool
+        The builder passes the study seed as ``random_state`` (unless the YAML sets it).
+    """
+
+    kind: str
+    name: str
+    load: Callable[[], type]
+    fixed: Mapping[str, Any] = field(default_factory=dict)
+    spacing: bool = False
+    seeded: bool = False
+
+
+def _features():
+    from hybridforce import features
+
+    return features
+
+
+def _estimators():
+    from hybridforce import estimators
+
+    return estimators
+
+
+def _cnn_estimator() -> type:
+    from hybridforce.estimators.nets import CNNForceEstimator
+
+    return CNNForceEstimator
+
+
+def _feature(name: str, attribute: str) -> ComponentEntry:
+    return ComponentEntry("feature", name, lambda: getattr(_features(), attribute),
+                          spacing=True)
+
+
+def _architecture(name: str) -> ComponentEntry:
+    return ComponentEntry("architecture", name, _cnn_estimator, fixed={"architecture": name},
+                          seeded=True)
+
+
+_ENTRIES: tuple[ComponentEntry, ...] = (
+    _feature("flow", "FlowFeatures"),
+    _feature("surface", "SurfaceFeatures"),
+    _feature("inversion", "InversionFeatures"),
+    _feature("hybrid", "HybridFeatures"),
+    ComponentEntry("estimator", "ridge", lambda: _estimators().LinearForceEstimator),
+    ComponentEntry("estimator", "linear", lambda: _estimators().LinearForceEstimator),
+    ComponentEntry("estimator", "gaussian_process",
+                   lambda: _estimators().GaussianProcessForceEstimator, seeded=True),
+    ComponentEntry("smoother", "kalman", lambda: _estimators().KalmanForceSmoother),
+    *(_architecture(name) for name in ("siamcnn", "diffcnn_minus", "diffcnn_plus",
+                                       "surfcnn_mip", "surfcnn_depth")),
+)
+
+_TABLE: dict[str, dict[str, ComponentEntry]] = {kind: {} for kind in KINDS}
+for _entry in _ENTRIES:
+    _TABLE[_entry.kind][_entry.name] = _entry
+# saved CNN models load without importing torch before one is needed
+register_lazy_model_class("CNNForceEstimator", _cnn_estimator)
+
+
+def names(kind: str) -> list[str]:
+    """The registered names of ``kind``, sorted."""
+    return sorted(_TABLE[look_up_option(kind, KINDS, what="component kind")])
+
+
+def entry(kind: str, name: str) -> ComponentEntry:
+    """The entry of ``name``; InputError with the nearest valid name if there is none."""
+    table = _TABLE[look_up_option(kind, KINDS, what="component kind")]
+    look_up_option(str(name), table, what=kind)
+    return table[name]
+
+
+def component_class(kind: str, name: str) -> type:
+    """The class registered as ``name`` of ``kind``."""
+    return entry(kind, name).load()
+
+
+def registered_name(kind: str, component) -> str:
+    """The name under which the class of ``component`` is registered (first match).
+
+    Raises
+    ------
+    InputError
+        Its class is not registered for ``kind`` (only registered components can be saved).
+    """
+    for item in _TABLE[kind].values():
+        if not item.fixed and type(component) is item.load():
+            return item.name
+    raise InputError(f"{type(component).__name__} is not a registered {kind}; only registered "
+                     "components can be saved")
+
+
+def _parameter_names(cls) -> set[str] | None:
+    """Constructor keyword names of ``cls`` (None when it accepts ``**kwargs``)."""
+    parameters = list(inspect.signature(cls.__init__).parameters.values())[1:]
+    if any(p.kind is p.VAR_KEYWORD for p in parameters):
+        return None
+    return {p.name for p in parameters if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+
+
+def _restore_tuples(cls, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """YAML and JSON have no tuples: give back a tuple where the default is one."""
+    signature = inspect.signature(cls.__init__).parameters
+    out = {}
+    for key, value in kwargs.items():
+        default = signature[key].default if key in signature else None
+        out[key] = tuple(value) if isinstance(value, list) and isinstance(default, tuple) \
+            else value
+    return out
+
+
+def check_params(kind: str, name: str, params: Mapping[str, Any], what: str) -> list[str]:
+    """Problems with ``params`` for component ``name`` (empty list when fine).
+
+    Unknown keys (with the nearest valid one), keys the builder sets itself, and the
+    component's own declarative checks (scikit-learn ``_parameter_constraints``) that would
+    otherwise fail only in ``fit``.
+    """
+    item = entry(kind, name)
+    cls = item.load()
+    valid = _parameter_names(cls)
+    reserved = set(item.fixed) | ({"spacing_mm"} if item.spacing else set())
+    problems = []
+    for key in params:
+        if key in reserved:
+            problems.append(f"{what}: parameter {key!r} is set by the study (from the data set "
+                            "or the component's name), remove it")
+        elif valid is not None and key not in valid:
+            hint = nearest_name(key, valid - reserved)
+            did = f"; did you mean {hint!r}?" if hint else ""
+            problems.append(f"unknown parameter {key!r} of {what}{did} "
+                            f"(valid: {', '.join(sorted(valid - reserved))})")
+    if not problems and params and hasattr(cls, "_parameter_constraints"):
+        try:
+            cls(**_restore_tuples(cls, {**item.fixed, **params}))._validate_params()
+        except (TypeError, ValueError) as exc:
+            problems.append(f"{what}: {exc}")
+    return problems
+
+
+def build_component(kind: str, name: str, params: Mapping[str, Any] | None = None, *,
+                    spacing_mm=None, seed: int | None = None):
+    """A new, unfitted component ``name`` of ``kind``.
+
+    Parameters
+    ----------
+    kind, name : str
+        Registry kind and name.
+    params : mapping, optional
+        Constructor parameters from the YAML (or a saved ``pipeline.json``).
+    spacing_mm : tuple of 3 float, optional
+        The data set's voxel spacing (dz, dy, dx) in mm; required by feature stages.
+    seed : int, optional
+        Passed as ``random_state`` to seeded components that ``params`` does not seed.
+
+    Raises
+    ------
+    InputError
+        Unknown name, or a feature stage built without a spacing.
+    """
+    item = entry(kind, name)
+    cls = item.load()
+    reserved = set(item.fixed) | ({"spacing_mm"} if item.spacing else set())
+    kwargs = {k: v for k, v in (params or {}).items() if k not in reserved}
+    kwargs.update(item.fixed)
+    if item.spacing:
+        if spacing_mm is None:
+            raise InputError(f"{kind} {name!r} needs the voxel spacing of the data "
+                             "(spacing_mm)")
+        kwargs["spacing_mm"] = tuple(float(v) for v in spacing_mm)
+    if item.seeded and seed is not None:
+        kwargs.setdefault("random_state", int(seed))
+    return cls(**_restore_tuples(cls, kwargs))

@@ -1,0 +1,201 @@
+"""The results table of a study: one implementation for the terminal, the PDF and the CSV.
+
+A :class:`Table` holds the strings exactly as printed (so the CSV beside the PDF and the
+table a study prints show the same numbers) plus the cells that are best in their column.
+Rows are pipelines, best first by the target's headline test metric (the lowest test MAE for
+force); repeats of a pipeline are aggregated as mean ± std over the repeats, and a pipeline
+smoothed on sequences gets a second row ``<name> (smoothed)``. Printed precision: errors
+with 2 decimals (mN for force), aCC / rMAE / R² with 3, times in s and ms with 2.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hybridforce.results.reader import PipelineRun, StudyResults
+from hybridforce.targets import Target
+
+__all__ = ["Table", "format_number", "mean_std", "plus_minus", "ranked_pipelines",
+           "results_table", "format_table", "format_results", "failed_runs", "mark_best",
+           "error_columns"]
+
+_MISSING = "–"
+
+
+@dataclass
+class Table:
+    """A printed table: header, rows of strings, and the best cells ``(row, column)``."""
+
+    header: list[str]
+    rows: list[list[str]]
+    best: set[tuple[int, int]] = field(default_factory=set)
+
+    def to_csv(self, path) -> Path:
+        path = Path(path)
+        with path.open("w", newline="", encoding="utf-8") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(self.header)
+            writer.writerows(self.rows)
+        return path
+
+
+def format_number(value, digits: int) -> str:
+    """``value`` with ``digits`` decimals, or an en dash when it is missing or not finite."""
+    if value is None:
+        return _MISSING
+    value = float(value)
+    return f"{value:.{digits}f}" if math.isfinite(value) else _MISSING
+
+
+def mean_std(values) -> tuple[float | None, float | None]:
+    """Mean and sample std over repeats of the values that are present."""
+    present = [float(v) for v in values if v is not None and math.isfinite(float(v))]
+    if not present:
+        return None, None
+    std = float(np.std(present, ddof=1)) if len(present) > 1 else None
+    return float(np.mean(present)), std
+
+
+def plus_minus(mean, std, digits: int) -> str:
+    """``mean ± std`` (just the mean when there is no std)."""
+    if mean is None:
+        return _MISSING
+    if std is None:
+        return format_number(mean, digits)
+    return f"{format_number(mean, digits)} ± {format_number(std, digits)}"
+
+
+def ranked_pipelines(study: StudyResults) -> list[tuple[str, list[PipelineRun]]]:
+    """Pipelines with at least one finished run, best (lowest headline test metric) first."""
+    headline = study.target.headline
+    ranked = []
+    for name, runs in study.groups().items():
+        done = [run for run in runs if run.done]
+        if done:
+            score, _ = mean_std(run.metric("test", headline) for run in done)
+            ranked.append((math.inf if score is None else score, name, done))
+    ranked.sort(key=lambda item: item[0])
+    return [(name, runs) for _, name, runs in ranked]
+
+
+def error_columns(target: Target) -> list[tuple[str, str, int]]:
+    """``(header, metric key, decimals)`` of the target's per-sample MAE columns."""
+    if len(target.groups) == 1:
+        unit = target.groups[0].report_unit
+        return [(f"MAE ({_unit_label(unit)})", f"mae_{unit}", 2)]
+    return [(f"MAE {g.name} ({_unit_label(g.report_unit)})", f"mae_{g.report_unit}", 2)
+            for g in target.groups]
+
+
+def _unit_label(unit: str) -> str:
+    return {"um": "µm", "deg": "°"}.get(unit, unit)
+
+
+def _columns(target: Target):
+    """(header, split, key, decimals, lower is better or None) of the numeric columns."""
+    columns = [(f"Test {header}", "test", key, digits, True)
+               for header, key, digits in error_columns(target)]
+    columns += [("aCC", "test", "acc", 3, False), ("rMAE", "test", "rmae", 3, True),
+                ("R²", "test", "r2", 3, False)]
+    header, key, digits = error_columns(target)[0]
+    columns += [(f"Train {header}", "train", key, digits, None),
+                ("Train time (s)", None, "train_time_s", 2, True),
+                ("Latency median / p95 (ms)", None, "latency_ms_median", 2, True)]
+    return columns
+
+
+def _run_value(run: PipelineRun, split, key):
+    return run.metric(split, key) if split else run.get(key)
+
+
+def _cell(runs: list[PipelineRun], split, key, digits) -> tuple[str, float | None]:
+    """The printed cell and the value it is ranked by."""
+    mean, std = mean_std(_run_value(run, split, key) for run in runs)
+    if len(runs) == 1 and split and key.startswith("mae_"):
+        std = runs[0].metric(split, key.replace("mae_", "mae_std_", 1))
+    if key == "latency_ms_median":
+        p95, p95_std = mean_std(run.get("latency_ms_p95") for run in runs)
+        return f"{plus_minus(mean, std, digits)} / {plus_minus(p95, p95_std, digits)}", mean
+    return plus_minus(mean, std, digits), mean
+
+
+def mark_best(table: Table, ranking: dict[int, list[float | None]],
+              lower: dict[int, bool]) -> None:
+    """Mark the best value of each ranked column (at least two values present)."""
+    for column, values in ranking.items():
+        finite = [v for v in values if v is not None and math.isfinite(v)]
+        if len(finite) < 2:
+            continue
+        target = min(finite) if lower[column] else max(finite)
+        table.best |= {(row, column) for row, v in enumerate(values) if v == target}
+
+
+def _smoothed(split: str | None) -> str | None:
+    return "test_smoothed" if split == "test" else split
+
+
+def results_table(study: StudyResults) -> Table:
+    """One row per pipeline, best first, and one per smoothed pipeline (see the module
+    docstring). ``Runs`` counts the finished runs; pipelines with no finished run follow,
+    marked ``failed``."""
+    columns = _columns(study.target)
+    table = Table(header=["Pipeline", "Kind", "Runs"] + [c[0] for c in columns], rows=[])
+    ranking: dict[int, list[float | None]] = {}
+    lower = {3 + i: c[4] for i, c in enumerate(columns) if c[4] is not None}
+    for name, runs in ranked_pipelines(study):
+        variants = [(name, lambda split: split)]
+        if any(run.has_metrics("test_smoothed") for run in runs):
+            variants.append((f"{name} (smoothed)", _smoothed))
+        for label, split_of in variants:
+            row = [label, runs[0].kind, str(len(runs))]
+            for i, (_, split, key, digits, lower_is_better) in enumerate(columns):
+                split = split_of(split) if split == "test" else split
+                text, value = _cell(runs, split, key, digits)
+                row.append(text)
+                if lower_is_better is not None:
+                    ranking.setdefault(3 + i, []).append(value)
+            table.rows.append(row)
+    mark_best(table, ranking, lower)
+    done = {name for name, _ in ranked_pipelines(study)}
+    for name, runs in study.groups().items():
+        if name not in done:
+            table.rows.append([name, runs[0].kind, str(len(runs)), "failed"]
+                              + [""] * (len(columns) - 1))
+    return table
+
+
+def format_table(table: Table) -> str:
+    """``table`` as aligned plain text (first column left, the others right)."""
+    widths = [max(len(str(cell)) for cell in column)
+              for column in zip(table.header, *table.rows)]
+    lines = []
+    for i, row in enumerate([table.header, *table.rows]):
+        cells = [str(cell).ljust(w) if j == 0 else str(cell).rjust(w)
+                 for j, (cell, w) in enumerate(zip(row, widths))]
+        lines.append("  ".join(cells).rstrip())
+        if i == 0:
+            lines.append("-" * len(lines[0]))
+    return "\n".join(lines)
+
+
+def failed_runs(study: StudyResults) -> list[str]:
+    """Run names of the runs that did not finish (``status != "done"``)."""
+    return [run.run for run in study.runs if not run.done]
+
+
+def format_results(study: StudyResults) -> str:
+    """The results table as text, with failures and the label-noise floor below it."""
+    lines = [format_table(results_table(study))]
+    for run in study.runs:
+        if not run.done:
+            lines.append(f"{run.run}: failed: {run.get('error')}")
+    floor = study.dataset.get("label_noise_mae_mN")
+    if floor is not None:
+        lines.append(f"label noise (labels vs noise-free forces): MAE {floor:.2f} mN, "
+                     "the floor of every MAE above")
+    return "\n".join(lines)
