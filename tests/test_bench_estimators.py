@@ -1,8 +1,10 @@
 """``hybridforce bench estimators`` records: names, metrics, units, and what they show."""
 
+import pytest
 from hybridforce.bench.estimators import run
 
 
+@pytest.mark.slow
 def test_benchmark_records_fit_latency_and_accuracy():
     result = run(samples=[200], repeats=1)
     records = {(r["name"], r["metric"]): r for r in result}

@@ -72,6 +72,7 @@ def test_std_shrinks_near_the_data_and_grows_away(max_exact_samples):
     np.testing.assert_allclose(std[-1], prior, rtol=1e-3)
 
 
+@pytest.mark.slow
 def test_dtc_approximation_tracks_the_exact_posterior():
     rng = np.random.default_rng(3)
     X = rng.normal(size=(400, 4))

@@ -49,6 +49,7 @@ def _same_weights(a, b):
     return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
+@pytest.mark.slow
 def test_tiny_siamcnn_overfits_16_pairs():
     X, y = _pairs(16)
     est = _tiny(batch_size=8, max_epochs=100, patience=100, lr_patience=100).fit(X, y)

@@ -1,5 +1,6 @@
 """A report built by a real (tiny) study run: simulated data, optical flow, ridge and GP."""
 
+import pytest
 import json
 
 import pypdf
@@ -22,6 +23,7 @@ report: {{enabled: true}}
 """
 
 
+@pytest.mark.slow
 def test_a_real_study_gets_its_report(tmp_path):
     config = tmp_path / "tiny.yaml"
     config.write_text(STUDY.format(cache=tmp_path / "cache"))

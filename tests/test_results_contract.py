@@ -26,6 +26,9 @@ from hybridforce.results.format import (
 )
 from hybridforce.study import run_study
 
+#: A real (tiny) study runs first: slow.
+pytestmark = pytest.mark.slow
+
 SIM = {"preset": "phantom", "n_pairs": 30, "shape": [16, 16, 16], "seed": 5}
 FLOW = {"flow": {"flow_params": {"levels": 2}}}
 PIPELINES = [

@@ -78,6 +78,7 @@ def test_tissue_preset_has_17_distinct_subjects():
     assert ref_subjects == sorted(ref_subjects)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["sequence", "sequence_fast"])
 def test_sequences_share_a_reference_and_relax_while_held(name):
     preset = get_preset(name)

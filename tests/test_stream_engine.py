@@ -162,6 +162,7 @@ def test_new_reference_on_request_and_by_no_contact_policy():
     assert model.prepared == 3
 
 
+@pytest.mark.network
 def test_live_source_drops_the_oldest_frames_when_behind():
     source = TcpSource("127.0.0.1", 0, idle_timeout_s=1.0).start()
     engine = StreamEngine(VoxelForceModel(delay_s=0.03), KalmanForceSmoother(), queue_size=2)
@@ -250,6 +251,7 @@ def test_frames_of_another_voxel_spacing_are_flagged_and_the_run_goes_on():
     assert all(e is None or e["valid"] for e in map(engine.process, frames))
 
 
+@pytest.mark.network
 def test_tcp_frames_of_another_voxel_spacing_are_flagged_and_the_run_goes_on():
     source = TcpSource("127.0.0.1", 0, idle_timeout_s=1.0).start()
     engine = StreamEngine(_spaced_model(), KalmanForceSmoother(), queue_size=50)

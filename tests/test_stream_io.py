@@ -53,6 +53,7 @@ def _wait_for(predicate, timeout=10.0):
     return False
 
 
+@pytest.mark.network
 # -- protocol ---------------------------------------------------------------------------------
 def test_frame_round_trip_through_a_socket_pair():
     vol = _volume()
@@ -104,6 +105,7 @@ def test_unsendable_dtype_is_refused():
         encode_frame(np.zeros((2, 2, 2), dtype=np.float32), 0.0, spacing_mm=(0.1, 0.1))
 
 
+@pytest.mark.network
 # -- TCP source ----------------------------------------------------------------------------
 def test_tcp_source_rejects_bad_clients_and_keeps_serving():
     source = TcpSource("127.0.0.1", 0, max_frame_bytes=4096).start()
@@ -136,6 +138,7 @@ def test_tcp_source_rejects_bad_clients_and_keeps_serving():
         source.close()
 
 
+@pytest.mark.network
 def test_tcp_source_drops_a_sender_stalled_mid_frame_but_not_an_idle_one():
     source = TcpSource("127.0.0.1", 0, connection_timeout_s=0.3).start()
     try:
@@ -254,6 +257,7 @@ def test_csv_and_json_lines_sinks(tmp_path):
         open_sink(str(tmp_path / "out.txt"))
 
 
+@pytest.mark.network
 def test_tcp_publisher_sends_json_lines():
     pub = TcpPublisher("127.0.0.1", 0)
     try:

@@ -198,6 +198,7 @@ def test_missing_study_file(tmp_path):
     assert "no such study file" in _error(tmp_path / "absent.yaml")
 
 
+@pytest.mark.slow
 def test_cli_reports_the_block_with_exit_2_and_no_traceback(tmp_path):
     def edit(doc):
         doc["pipelines"][1]["estimator"] = "gausian_process"

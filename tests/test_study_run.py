@@ -267,6 +267,7 @@ def test_interrupted_study_resumes_where_it_stopped(tmp_path, cache_dir, monkeyp
     assert [p["status"] for p in doc["pipelines"]] == ["done"] * 3
 
 
+@pytest.mark.slow
 def test_dask_cluster_gives_the_same_metrics_as_a_local_pool(tmp_path, cache_dir):
     pipelines = [PIPELINES[1], PIPELINES[3], PIPELINES[4]]
     local = run_study(_study(tmp_path, cache_dir, pipelines=pipelines, name="local",
