@@ -1,6 +1,7 @@
 """``hybridforce bench estimators`` records: names, metrics, units, and what they show."""
 
 import pytest
+
 from hybridforce.bench.estimators import run
 
 

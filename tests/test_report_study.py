@@ -1,9 +1,9 @@
 """A report built by a real (tiny) study run: simulated data, optical flow, ridge and GP."""
 
-import pytest
 import json
 
 import pypdf
+import pytest
 
 from hybridforce.study import run_study
 
