@@ -120,55 +120,83 @@ def flow_descriptors(flow, spacing_mm, *, surface_depth=None, confidence=None) -
     spacing = np.asarray(check_spacing(spacing_mm))
     flow = np.asarray(flow, dtype=np.float32)
     shape = flow.shape[1:]
-    voxel_mm3 = float(np.prod(spacing))
-    u = flow * spacing[:, None, None, None].astype(np.float32)  # mm
     tissue = tissue_mask(shape, surface_depth, confidence)
-    magnitude = np.sqrt((u * u).sum(axis=0))
-    out = []
+    # everything below is a sum over tissue voxels: crop to the tissue's depth range, with
+    # one row more on each side for the central differences of the strain
+    rows = np.flatnonzero(tissue.any(axis=(1, 2)))
+    z0, z1 = ((max(int(rows[0]) - 1, 0), min(int(rows[-1]) + 2, shape[0])) if rows.size
+              else (0, shape[0]))
+    u = flow[:, z0:z1] * spacing[:, None, None, None].astype(np.float32)  # mm
+    tissue = tissue[z0:z1]
+    depth_mm = _depth_below_surface(shape, surface_depth)[z0:z1] * spacing[0]
+    return np.asarray(_flow_statistics(u, tissue, depth_mm, spacing, z0), dtype=np.float64)
 
-    if tissue.any():
-        top = float(np.percentile(magnitude[tissue], 99.5))
+
+def _flow_statistics(u, tissue, depth_mm, spacing, z0: int) -> list[float]:
+    """The values of :data:`FLOW_FEATURE_NAMES` on the cropped field ``u`` (mm)."""
+    voxel_mm3 = float(np.prod(spacing))
+    magnitude = np.sqrt(np.einsum("c...,c...->...", u, u))
+    u_tissue = u[:, tissue]                                    # (3, n_tissue)
+    if u_tissue.size:
+        top = _percentile(magnitude[tissue], 99.5)
         contact = tissue & (magnitude >= 0.25 * top) if top > 0 else tissue
     else:
         contact = tissue
     uc = u[:, contact]
-    out += list(uc.mean(axis=1)) if uc.size else [0.0] * 3
+    out = list(uc.mean(axis=1)) if uc.size else [0.0] * 3
     out += list(uc.std(axis=1)) if uc.size else [0.0] * 3
-    out.append(contact.sum() * voxel_mm3)
-
-    depth_mm = _depth_below_surface(shape, surface_depth) * spacing[0]
-    band_masks = [tissue & (depth_mm >= lo) & (depth_mm < hi) for lo, hi in DEPTH_BANDS_MM]
-    for band in band_masks:
-        out += list(u[:, band].mean(axis=1)) if band.any() else [0.0] * 3
-
-    out.append(float(np.percentile(u[0][tissue], 99.5)) if tissue.any() else 0.0)
-    top_band = band_masks[0]
-    if top_band.any():
-        area_mm2 = spacing[1] * spacing[2]
-        per_slice = [(u[0][z][top_band[z]]).sum() * area_mm2
-                     for z in range(shape[0]) if top_band[z].any()]
-        out.append(float(np.mean(per_slice)))
+    out.append(int(np.count_nonzero(contact)) * voxel_mm3)
+    depth_tissue = depth_mm[tissue]
+    band = sum((depth_tissue >= lo).astype(np.intp) for lo, _ in DEPTH_BANDS_MM[1:])
+    n_bands = len(DEPTH_BANDS_MM)
+    counts = np.bincount(band, minlength=n_bands)
+    sums = np.stack([np.bincount(band, weights=u_tissue[c], minlength=n_bands)
+                     for c in range(3)], axis=1)                       # (band, component)
+    for b in range(n_bands):
+        out += list(sums[b] / counts[b]) if counts[b] else [0.0] * 3
+    out.append(_percentile(u_tissue[0], 99.5) if u_tissue.size else 0.0)
+    top_band = tissue & (depth_mm >= DEPTH_BANDS_MM[0][0]) & (depth_mm < DEPTH_BANDS_MM[0][1])
+    slices = np.flatnonzero(top_band.any(axis=(1, 2)))
+    if slices.size:
+        per_slice = np.where(top_band, u[0], 0.0).sum(axis=(1, 2))[slices]
+        out.append(float(per_slice.mean() * spacing[1] * spacing[2]))
     else:
         out.append(0.0)
-    out += list((u * tissue).reshape(3, -1).sum(axis=1) * voxel_mm3)
-
-    coords = [np.arange(n, dtype=np.float32) * s for n, s in zip(shape, spacing)]
-    weight = magnitude * contact
-    total = float(weight.sum())
-    if total > 0:
-        centroid = [float((weight.sum(axis=tuple(j for j in range(3) if j != a))
-                           * coords[a]).sum() / total) for a in range(3)]
-    else:
-        centroid = [0.0, 0.0, 0.0]
-    out += centroid
-    for c in range(3):
-        uci = u[c] * contact
-        for a in range(3):
-            marginal = uci.sum(axis=tuple(j for j in range(3) if j != a))
-            out.append(float((marginal * (coords[a] - centroid[a])).sum() * voxel_mm3))
-
+    out += list(u_tissue.sum(axis=1) * voxel_mm3)
+    out += _centroid_and_moments(u, magnitude, contact, spacing, z0, voxel_mm3)
     out += _strain_statistics(u, spacing, contact)
-    return np.asarray(out, dtype=np.float64)
+    return out
+
+
+def _percentile(values, q: float) -> float:
+    """``numpy.percentile(values, q)`` (linear interpolation) by one partial sort."""
+    values = np.asarray(values).reshape(-1)
+    position = q / 100.0 * (values.size - 1)
+    lo = int(np.floor(position))
+    hi = min(lo + 1, values.size - 1)
+    part = np.partition(values, [lo, hi])
+    return float(part[lo] + (position - lo) * (float(part[hi]) - float(part[lo])))
+
+
+def _marginals(volume) -> list[np.ndarray]:
+    """Sums of a (Z, Y, X) array over all axes but one, for each axis (two passes)."""
+    zy = volume.sum(axis=2)
+    return [zy.sum(axis=1), zy.sum(axis=0), volume.sum(axis=(0, 1))]
+
+
+def _centroid_and_moments(u, magnitude, contact, spacing, z0: int, voxel_mm3: float):
+    """Contact centroid (mm, weighted by |u|) and first moments of each component about it."""
+    coords = [(np.arange(n, dtype=np.float32) + (z0 if a == 0 else 0)) * s
+              for a, (n, s) in enumerate(zip(contact.shape, spacing))]
+    weight = np.where(contact, magnitude, np.float32(0.0))
+    total = float(weight.sum())
+    centroid = ([float((m * coords[a]).sum() / total) for a, m in enumerate(_marginals(weight))]
+                if total > 0 else [0.0, 0.0, 0.0])
+    out = list(centroid)
+    for c in range(3):
+        for a, marginal in enumerate(_marginals(np.where(contact, u[c], np.float32(0.0)))):
+            out.append(float((marginal * (coords[a] - centroid[a])).sum() * voxel_mm3))
+    return out
 
 
 def _depth_below_surface(shape, surface_depth) -> np.ndarray:
@@ -192,9 +220,9 @@ def _strain_statistics(u, spacing, region) -> list[float]:
     e_zx = 0.5 * (grads[0][2] + grads[2][0])[region]
     e_yx = 0.5 * (grads[1][2] + grads[2][1])[region]
     shear = np.sqrt(e_zy ** 2 + e_zx ** 2 + e_yx ** 2)
-    return [float(divergence.mean()), float(np.percentile(divergence, 1)),
+    return [float(divergence.mean()), _percentile(divergence, 1),
             float(e_zy.mean()), float(e_zx.mean()), float(e_yx.mean()),
-            float(shear.mean()), float(np.percentile(shear, 99))]
+            float(shear.mean()), _percentile(shear, 99)]
 
 
 class SurfaceAnalysis:
