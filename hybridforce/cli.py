@@ -239,6 +239,12 @@ def _add_stream(sub):
     p.add_argument("--queue-size", type=_positive_int, default=2,
                    help="tcp and --realtime sources: frames that may wait before the oldest "
                    "are dropped (default: 2; a folder never drops a file)")
+    p.add_argument("--predict-to", default=None, metavar="delivery|SECONDS",
+                   help="latency compensation: also give each estimate predicted for the "
+                   "moment it is delivered, or SECONDS ahead")
+    p.add_argument("--rate", type=float, default=None, metavar="HZ",
+                   help="publish estimates at this fixed rate (e.g. 1000 for a haptic loop), "
+                   "predicted between volumes and flagged measured/predicted")
     p.set_defaults(func=_cmd_stream)
 
 
@@ -249,7 +255,8 @@ def _cmd_stream(args):
     summary = run_stream(model_dir=args.model, pipeline=args.pipeline, source=args.source,
                          realtime=args.realtime, out=args.out, max_frames=args.max_frames,
                          idle_timeout_s=args.idle_timeout,
-                         rebaseline_after=args.rebaseline_after, queue_size=args.queue_size)
+                         rebaseline_after=args.rebaseline_after, queue_size=args.queue_size,
+                         predict_to=args.predict_to, rate_hz=args.rate)
     print(format_summary(summary), file=sys.stderr)
     print(json.dumps({"summary": summary}, default=str), file=sys.stderr)
 

@@ -26,10 +26,18 @@ Estimates are dicts::
 
     {"t": s, "frame": int, "force_N": [3] smoothed, "std_N": [3] smoothed,
      "raw_force_N": [3] | None, "raw_std_N": [3] | None, "latency_ms": float,
-     "valid": bool, "reason": str | None, "true_force_N": [3] (when known)}
+     "valid": bool, "reason": str | None, "true_force_N": [3] (when known),
+     "predicted": {"t", "horizon_s", "force_N", "std_N"} (with predict_to)}
 
 ``latency_ms`` runs from the frame's arrival (``Frame.received``) to the estimate, so it
 includes any time the frame waited in the queue.
+
+Latency compensation: with ``predict_to="delivery"`` every estimate also carries the
+Kalman prediction for the moment it is delivered (``t`` + its latency), with
+``predict_to=H`` for ``t + H`` seconds — the constant-velocity model extrapolates the force
+along its rate, so a press or a release is not seen late. :meth:`StreamEngine.forecast_at`
+gives the prediction for any time of the source's clock (:meth:`source_time`), which is
+what a fixed-rate publisher (:mod:`hybridforce.stream.fixed_rate`) sends between volumes.
 """
 
 from __future__ import annotations
@@ -110,6 +118,20 @@ class FrameQueue:
             return len(self._items)
 
 
+def _check_predict_to(value):
+    """``None``, ``"delivery"`` or a horizon in seconds (>= 0), else InputError."""
+    if value is None or value == "delivery":
+        return value
+    try:
+        horizon = float(value)
+    except (TypeError, ValueError):
+        horizon = float("nan")
+    if not np.isfinite(horizon) or horizon < 0:
+        raise InputError(f"predict_to must be 'delivery' or a horizon in seconds >= 0, got "
+                         f"{value!r}")
+    return horizon
+
+
 def _as_list(x) -> list[float] | None:
     return None if x is None else [float(v) for v in np.asarray(x).reshape(-1)]
 
@@ -150,7 +172,7 @@ class StreamEngine:
 
     def __init__(self, model: ForceModel, smoother=None, *, measurement_std_N: float = 0.01,
                  rebaseline_after: int | None = None, contact_threshold_N: float = 0.005,
-                 queue_size: int = 2):
+                 queue_size: int = 2, predict_to: str | float | None = None):
         self.model = model
         if smoother is None:
             from hybridforce.estimators import KalmanForceSmoother
@@ -164,6 +186,9 @@ class StreamEngine:
         self.queue_size = int(queue_size)
         self.shape = model.contract.shape
         self.spacing_mm = model.contract.spacing_mm
+        self.predict_to = _check_predict_to(predict_to)
+        self._lock = threading.Lock()          # the live filter is read by other threads
+        self._clock: tuple[float, float] | None = None
         self.reference: np.ndarray | None = None
         self.summary = StreamSummary()
         self._reference_requested = False
@@ -191,9 +216,11 @@ class StreamEngine:
         self._no_contact = 0
         self.summary.references += 1
         if reset:
-            self.filter.reset()
-            self._state = None
-            self._last_t = None
+            with self._lock:
+                self.filter.reset()
+                self._state = None
+                self._last_t = None
+                self._clock = None
         logger.debug("new reference (%s)", "smoother reset" if reset else "smoother kept")
 
     def request_reference(self) -> None:
@@ -222,59 +249,23 @@ class StreamEngine:
         volume = np.asarray(frame.volume)
         if volume.dtype != np.float32:
             volume = volume.astype(np.float32)
-        spacing = frame.spacing_mm
-        take_reference = frame.reference or self.reference is None or (
-            self._reference_requested and self._check_volume(volume, spacing_mm=spacing) is None)
-        if take_reference:
-            try:
-                self.set_reference(volume, reset=frame.reference or self.reference is None,
-                                   spacing_mm=spacing)
-                self._reference_requested = False
-                return None
-            except InputError as exc:
-                logger.warning("frame %d: %s", frame.index, exc)
-                if self.reference is None:
-                    self.summary.rejected += 1
-                    return None
+        if self._take_reference(frame, volume):
+            return None
         t = float(frame.t)
-        reason = self._check_volume(volume, spacing_mm=spacing)
-        if reason is None and not np.isfinite(t):
-            reason = f"timestamp {t} is not finite"
-        if reason is None and self._last_t is not None and t <= self._last_t:
-            reason = f"timestamp {t:.6f} s not after the last one ({self._last_t:.6f} s)"
+        reason = self._frame_problem(volume, frame.spacing_mm, t)
         raw = raw_std = None
         if reason is None:
-            try:
-                raw, raw_std = self.model.estimate(self.reference, volume)
-                raw = np.asarray(raw, float).reshape(3)
-                raw_std = None if raw_std is None else np.asarray(raw_std, float).reshape(3)
-                if not np.isfinite(raw).all():
-                    reason, raw, raw_std = "model gave a non-finite force", None, None
-            except Exception as exc:  # noqa: BLE001 - a bad frame must never stop the stream
-                logger.warning("frame %d: model failed: %s", frame.index, exc)
-                reason = f"model failed: {type(exc).__name__}: {exc}"
-                raw = raw_std = None
+            raw, raw_std, reason = self._raw_estimate(frame, volume)
         t_filter = t if reason is None or (np.isfinite(t) and (
             self._last_t is None or t > self._last_t)) else self._last_t
         t0 = time.perf_counter()
-        mean, std = self._filter(raw, raw_std, t_filter)
+        with self._lock:
+            mean, std = self._filter(raw, raw_std, t_filter)
+            if t_filter is not None:
+                self._last_t = t_filter
+                self._clock = (t_filter, frame.received or time.perf_counter())
         filter_ms = (time.perf_counter() - t0) * 1e3
-        if t_filter is not None:
-            self._last_t = t_filter
-        estimate = {
-            "t": t,
-            "frame": int(frame.index),
-            "force_N": _as_list(mean),
-            "std_N": _as_list(std),
-            "raw_force_N": _as_list(raw),
-            "raw_std_N": _as_list(raw_std),
-            "latency_ms": (time.perf_counter() - frame.received) * 1e3 if frame.received
-            else None,
-            "valid": reason is None,
-            "reason": reason,
-        }
-        if frame.force_N is not None:
-            estimate["true_force_N"] = _as_list(frame.force_N)
+        estimate = self._record(frame, t, mean, std, raw, raw_std, reason)
         timings = {**self.model.last_timings_ms, "filter": filter_ms,
                    "cpu": (time.process_time() - cpu0) * 1e3}
         self.summary.add(estimate, timings=timings)
@@ -283,6 +274,94 @@ class StreamEngine:
         elif self.rebaseline_after is not None:
             self._apply_reference_policy(raw, volume)
         return estimate
+
+    def _take_reference(self, frame: Frame, volume: np.ndarray) -> bool:
+        """Make ``volume`` the reference when the frame asks or one is due; True if taken
+        (or refused without a reference to fall back on)."""
+        spacing = frame.spacing_mm
+        due = frame.reference or self.reference is None or (
+            self._reference_requested and self._check_volume(volume, spacing_mm=spacing) is None)
+        if not due:
+            return False
+        try:
+            self.set_reference(volume, reset=frame.reference or self.reference is None,
+                               spacing_mm=spacing)
+            self._reference_requested = False
+            return True
+        except InputError as exc:
+            logger.warning("frame %d: %s", frame.index, exc)
+            if self.reference is None:
+                self.summary.rejected += 1
+                return True
+        return False
+
+    def _frame_problem(self, volume: np.ndarray, spacing_mm, t: float) -> str | None:
+        """Why a frame cannot be estimated (volume, spacing, time stamp), or None."""
+        reason = self._check_volume(volume, spacing_mm=spacing_mm)
+        if reason is None and not np.isfinite(t):
+            reason = f"timestamp {t} is not finite"
+        if reason is None and self._last_t is not None and t <= self._last_t:
+            reason = f"timestamp {t:.6f} s not after the last one ({self._last_t:.6f} s)"
+        return reason
+
+    def _raw_estimate(self, frame: Frame, volume: np.ndarray):
+        """``(raw, raw_std, reason)`` from the model; a failure becomes the reason."""
+        try:
+            raw, raw_std = self.model.estimate(self.reference, volume)
+            raw = np.asarray(raw, float).reshape(-1)
+            raw_std = None if raw_std is None else np.asarray(raw_std, float).reshape(-1)
+        except Exception as exc:  # noqa: BLE001 - a bad frame must never stop the stream
+            logger.warning("frame %d: model failed: %s", frame.index, exc)
+            return None, None, f"model failed: {type(exc).__name__}: {exc}"
+        if not np.isfinite(raw).all():
+            return None, None, "model gave a non-finite force"
+        return raw, raw_std, None
+
+    def _record(self, frame: Frame, t: float, mean, std, raw, raw_std, reason) -> dict:
+        """The estimate dict of one frame (see the module docstring)."""
+        latency_s = time.perf_counter() - frame.received if frame.received else None
+        estimate = {
+            "t": t,
+            "frame": int(frame.index),
+            "force_N": _as_list(mean),
+            "std_N": _as_list(std),
+            "raw_force_N": _as_list(raw),
+            "raw_std_N": _as_list(raw_std),
+            "latency_ms": None if latency_s is None else latency_s * 1e3,
+            "valid": reason is None,
+            "reason": reason,
+        }
+        if frame.force_N is not None:
+            estimate["true_force_N"] = _as_list(frame.force_N)
+        if self.predict_to is not None and mean is not None:
+            horizon = (latency_s or 0.0) if self.predict_to == "delivery" \
+                else float(self.predict_to)
+            with self._lock:
+                ahead, ahead_std = self.filter.forecast(horizon)
+            estimate["predicted"] = {"t": self._last_t + horizon, "horizon_s": horizon,
+                                     "force_N": _as_list(ahead), "std_N": _as_list(ahead_std)}
+        return estimate
+
+    # -- estimates at any time ---------------------------------------------------------------
+    def source_time(self, wall: float | None = None) -> float | None:
+        """The source's clock (s) at ``time.perf_counter()`` value ``wall`` (default now),
+        from the last filtered frame's time stamp and arrival; None before the first."""
+        with self._lock:
+            clock = self._clock
+        if clock is None:
+            return None
+        t_frame, received = clock
+        return t_frame + ((time.perf_counter() if wall is None else wall) - received)
+
+    def forecast_at(self, t: float):
+        """``(force (m,), std (m,), horizon_s)`` the filter predicts for source time ``t``
+        (not before the last filtered frame); None before the first estimate."""
+        with self._lock:
+            if self._state is None or self.filter.t is None:
+                return None
+            horizon = max(float(t) - self.filter.t, 0.0)
+            mean, std = self.filter.forecast(horizon)
+        return mean, std, horizon
 
     def _filter(self, z, z_std, t) -> tuple[np.ndarray | None, np.ndarray | None]:
         if z is None:
@@ -316,14 +395,16 @@ class StreamEngine:
                          "the volumes to the model's spacing or use a model trained on this one")
 
     def run(self, source: FrameSource | Iterable[Frame], sink: EstimateSink | None = None, *,
-            max_frames: int | None = None,
+            max_frames: int | None = None, rate_hz: float | None = None,
             on_estimate: Callable[[dict], None] | None = None) -> dict:
         """Process a source until it ends (or ``max_frames`` frames); returns the summary.
 
         A source with a fixed ``spacing_mm`` is checked first (:meth:`check_source`). Live
         sources (``source.live``) are read by a thread into a :class:`FrameQueue` of
         ``queue_size`` frames, so that the engine always works on the newest volumes and
-        drops the oldest when it falls behind; other sources are read on demand.
+        drops the oldest when it falls behind; other sources are read on demand. With
+        ``rate_hz``, the sink receives estimates at that fixed rate instead of one per
+        volume (:class:`~hybridforce.stream.fixed_rate.FixedRatePublisher`).
         """
         source = as_source(source)
         try:
@@ -331,10 +412,47 @@ class StreamEngine:
         except InputError:
             source.close()
             raise
-        live = bool(source.live)
         started = time.perf_counter()
-        queue = FrameQueue(self.queue_size) if live else None
+        queue = FrameQueue(self.queue_size) if source.live else None
         stop = threading.Event()
+        publisher = None
+        if rate_hz is not None and sink is not None:
+            from hybridforce.stream.fixed_rate import FixedRatePublisher
+
+            publisher = FixedRatePublisher(self, sink, rate_hz).start()
+        n = 0
+        try:
+            for frame in self._frames_of(source, queue, stop):
+                estimate = self.process(frame)
+                n += 1
+                if estimate is not None:
+                    if publisher is not None:
+                        publisher.notify(estimate)
+                    elif sink is not None:
+                        sink.write(estimate)
+                    if on_estimate is not None:
+                        on_estimate(estimate)
+                if max_frames is not None and n >= max_frames:
+                    break
+        finally:
+            stop.set()
+            source.close()
+            if publisher is not None:
+                publisher.stop()
+        self.summary.dropped = queue.dropped if queue is not None else 0
+        self.summary.rejected += int(source.rejected)
+        self.summary.wall_s = time.perf_counter() - started
+        summary = self.summary.as_dict()
+        if publisher is not None:
+            summary["fixed_rate"] = {"rate_hz": publisher.rate_hz, "sent": publisher.sent,
+                                     "skipped": publisher.skipped}
+        return summary
+
+    @staticmethod
+    def _frames_of(source: FrameSource, queue: FrameQueue | None, stop: threading.Event):
+        """The source's frames: pulled on demand, or read by a thread into ``queue``."""
+        if queue is None:
+            return iter(source)
 
         def produce():
             try:
@@ -347,28 +465,5 @@ class StreamEngine:
             finally:
                 queue.finish()
 
-        if live:
-            threading.Thread(target=produce, name="hybridforce-stream-source",
-                             daemon=True).start()
-            frames = iter(lambda: queue.get(), None)
-        else:
-            frames = iter(source)
-        n = 0
-        try:
-            for frame in frames:
-                estimate = self.process(frame)
-                n += 1
-                if estimate is not None:
-                    if sink is not None:
-                        sink.write(estimate)
-                    if on_estimate is not None:
-                        on_estimate(estimate)
-                if max_frames is not None and n >= max_frames:
-                    break
-        finally:
-            stop.set()
-            source.close()
-        self.summary.dropped = queue.dropped if queue is not None else 0
-        self.summary.rejected += int(source.rejected)
-        self.summary.wall_s = time.perf_counter() - started
-        return self.summary.as_dict()
+        threading.Thread(target=produce, name="hybridforce-stream-source", daemon=True).start()
+        return iter(lambda: queue.get(), None)

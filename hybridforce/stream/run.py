@@ -20,7 +20,8 @@ logger = logging.getLogger(__name__)
 def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
                realtime: bool = False, out: str | None = None, max_frames: int | None = None,
                idle_timeout_s: float | None = None, rebaseline_after: int | None = None,
-               queue_size: int = 2) -> dict:
+               queue_size: int = 2, predict_to: str | float | None = None,
+               rate_hz: float | None = None) -> dict:
     """Stream force estimates from ``source`` to ``out`` with a pipeline of a finished study.
 
     The pipeline's input contract (grid and voxel spacing of the data it was fitted on)
@@ -48,6 +49,13 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
     queue_size : int
         Frames that may wait on a live source (TCP, ``realtime`` replay) before the oldest
         are dropped; a folder is read on demand and never drops a file.
+    predict_to : "delivery" or float, optional
+        Also give each estimate predicted for its delivery time, or ``predict_to`` seconds
+        ahead (latency compensation, see :mod:`hybridforce.stream.engine`).
+    rate_hz : float, optional
+        Publish at this fixed rate, predicting between volumes
+        (:mod:`hybridforce.stream.fixed_rate`); needs a source on a real clock (TCP, a
+        folder, a ``realtime`` replay).
 
     Returns
     -------
@@ -59,39 +67,51 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
     if not source:
         raise InputError("no source given: use dataset:PATH[:SEQUENCE], folder:DIR or "
                          "tcp:HOST:PORT")
+    if rate_hz is not None and str(source).startswith("dataset:") and not realtime:
+        raise InputError("--rate needs a source on a real clock: a dataset replayed with "
+                         "--realtime, a folder or a socket")
     pipe = load_pipeline(model_dir, pipeline)
+    _warn_if_uncalibrated(pipe)
     src = _open_source_for(pipe, source, realtime, idle_timeout_s, model_dir)
-    # the study calibrated the smoother (noise levels, model-error std) on held-out
-    # sequences and saved it with the pipeline
-    smoother = pipe.smoother
-    calibration = getattr(smoother, "calibration_", None) if smoother is not None else None
-    if smoother is not None and calibration is None:
-        logger.warning("the smoother of %s was not calibrated against ground truth: its 2σ "
-                       "band describes the filter alone and is too narrow for estimators "
-                       "with autocorrelated errors (rerun the study to calibrate it)",
-                       pipe.name or pipeline)
-    engine = StreamEngine(PipelineModel(pipe), smoother, rebaseline_after=rebaseline_after,
-                          queue_size=queue_size)
+    engine = StreamEngine(PipelineModel(pipe), pipe.smoother,
+                          rebaseline_after=rebaseline_after, queue_size=queue_size,
+                          predict_to=predict_to)
     try:
         engine.check_source(src)
     except InputError:
         src.close()
         raise
-    sink = open_sink(out)
+    sink = open_sink(out, fixed_rate=rate_hz is not None)
     logger.info("streaming %s with %s", source, pipe)
     try:
-        summary = engine.run(src, sink, max_frames=max_frames)
+        summary = engine.run(src, sink, max_frames=max_frames, rate_hz=rate_hz)
     finally:
         sink.close()
     summary["pipeline"] = pipe.name
-    if calibration is not None:
-        summary["calibration"] = {
-            **calibration,
-            "process_noise": np.asarray(smoother.process_noise_).tolist(),
-            "measurement_noise_scale": np.asarray(smoother.measurement_noise_scale_).tolist(),
-            "model_error_std_N": np.asarray(smoother.model_error_std_).tolist()}
+    summary.update(_calibration_summary(pipe.smoother))
     summary["source"] = str(source)
     return summary
+
+
+def _warn_if_uncalibrated(pipe) -> None:
+    # the study calibrated the smoother (noise levels, model-error std) on held-out
+    # sequences and saved it with the pipeline
+    if pipe.smoother is not None and getattr(pipe.smoother, "calibration_", None) is None:
+        logger.warning("the smoother of %s was not calibrated against ground truth: its 2σ "
+                       "band describes the filter alone and is too narrow for estimators "
+                       "with autocorrelated errors (rerun the study to calibrate it)",
+                       pipe.name)
+
+
+def _calibration_summary(smoother) -> dict:
+    calibration = getattr(smoother, "calibration_", None) if smoother is not None else None
+    if calibration is None:
+        return {}
+    return {"calibration": {
+        **calibration,
+        "process_noise": np.asarray(smoother.process_noise_).tolist(),
+        "measurement_noise_scale": np.asarray(smoother.measurement_noise_scale_).tolist(),
+        "model_error_std_N": np.asarray(smoother.model_error_std_).tolist()}}
 
 
 def _open_source_for(pipe, source: str, realtime: bool, idle_timeout_s, model_dir):

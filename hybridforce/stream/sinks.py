@@ -28,6 +28,8 @@ logger = logging.getLogger(__name__)
 #: Columns of the CSV sink; vectors are spread over ``_x``, ``_y``, ``_z`` columns.
 CSV_COLUMNS = ("frame", "t", "valid", "force_N", "std_N", "raw_force_N", "raw_std_N",
                "latency_ms", "reason")
+#: Columns of the CSV sink of a fixed-rate stream (:mod:`hybridforce.stream.fixed_rate`).
+FIXED_RATE_CSV_COLUMNS = ("t", "kind", "frame", "horizon_s", "valid", "force_N", "std_N")
 
 
 def _dumps(estimate: dict) -> str:
@@ -56,21 +58,22 @@ class JsonLinesSink:
 class CsvSink:
     """A CSV file with one row per estimate (columns :data:`CSV_COLUMNS`, vectors spread)."""
 
-    def __init__(self, path):
+    def __init__(self, path, columns=CSV_COLUMNS):
         self.path = Path(path)
+        self.columns = tuple(columns)
         try:
             self._file = open(self.path, "w", newline="", encoding="utf-8")  # noqa: SIM115
         except OSError as exc:
             raise InputError(f"{self.path}: cannot write the CSV sink: {exc}") from None
         self._writer = csv.writer(self._file)
         header = []
-        for col in CSV_COLUMNS:
+        for col in self.columns:
             header += [f"{col}_{c}" for c in "xyz"] if col.endswith("_N") else [col]
         self._writer.writerow(header)
 
     def write(self, estimate: dict) -> None:
         row = []
-        for col in CSV_COLUMNS:
+        for col in self.columns:
             value = estimate.get(col)
             if col.endswith("_N"):
                 values = list(value) if value is not None else [None] * 3
@@ -150,8 +153,12 @@ class TcpPublisher:
             self._clients = []
 
 
-def open_sink(spec: str | None):
-    """``None`` -> JSON lines on stdout; ``FILE.csv``; ``FILE.jsonl``; ``tcp:HOST:PORT``."""
+def open_sink(spec: str | None, *, fixed_rate: bool = False):
+    """``None`` -> JSON lines on stdout; ``FILE.csv``; ``FILE.jsonl``; ``tcp:HOST:PORT``.
+
+    ``fixed_rate``: the records are those of a fixed-rate publisher (CSV columns
+    :data:`FIXED_RATE_CSV_COLUMNS`).
+    """
     if spec is None or spec == "-":
         return JsonLinesSink()
     spec = str(spec)
@@ -162,7 +169,7 @@ def open_sink(spec: str | None):
         return TcpPublisher(host or "127.0.0.1", int(port))
     suffix = Path(spec).suffix.lower()
     if suffix == ".csv":
-        return CsvSink(spec)
+        return CsvSink(spec, FIXED_RATE_CSV_COLUMNS if fixed_rate else CSV_COLUMNS)
     if suffix in (".jsonl", ".json", ".ndjson"):
         try:
             return JsonLinesSink(spec)
