@@ -130,11 +130,39 @@ def fit_flow_gp_kalman(ds, fit, *, flow_params=None, random_state: int = 0):
     return pipeline, folds
 
 
-def _stream(engine: StreamEngine, ds, sequence: int, repeats: int) -> dict:
+def _stream(engine: StreamEngine, ds, sequence: int, repeats: int, estimates=None) -> dict:
+    """Replay ``sequence`` ``repeats`` times; the last pass's estimates go to ``estimates``."""
     summary = None
-    for _ in range(repeats):
-        summary = engine.run(DatasetSource(ds.path, sequence))
+    for r in range(repeats):
+        last = estimates is not None and r == repeats - 1
+        summary = engine.run(DatasetSource(ds.path, sequence),
+                             on_estimate=estimates.append if last else None)
     return summary
+
+
+def _delivery_records(ds, sequence, estimates, smoother, size, **extra) -> list[dict]:
+    """Error of held raw vs predicted estimates while they are used, per motion phase
+    (:func:`~hybridforce.stream.evaluation.delivery_errors`)."""
+    from hybridforce.stream.evaluation import delivery_errors
+
+    valid = [e for e in estimates if e["valid"]]
+    if len(valid) < 3:
+        return []
+    idx = np.flatnonzero(ds.sequences == sequence)
+    order = idx[np.argsort(ds.times_s[idx])]
+    errors = delivery_errors(
+        [e["t"] for e in valid], [e["latency_ms"] / 1e3 for e in valid],
+        np.array([e["raw_force_N"] for e in valid]),
+        np.array([e["raw_std_N"] for e in valid]) if valid[0]["raw_std_N"] else None,
+        smoother, ds.times_s[order], ds.forces_clean[order], ds.poses[order, 3])
+    records = []
+    for phase, e in errors.items():
+        if not e["n"]:
+            continue
+        for metric, unit in (("hold_last_mN", "mN"), ("predicted_mN", "mN"), ("ratio", "1")):
+            records.append(record("flow_gp_kalman", size, f"delivery_{metric}_{phase}",
+                                  e[metric], unit, grid_points=e["n"], **extra))
+    return records
 
 
 def _torch_threads() -> int:
@@ -181,7 +209,8 @@ def _flow_gp_kalman(ds, size, repeats) -> list[dict]:
     fit, sequence = split_sequences(ds)
     pipeline, _ = fit_flow_gp_kalman(ds, fit)
     engine = StreamEngine(PipelineModel(pipeline), pipeline.smoother)
-    summary = _stream(engine, ds, sequence, repeats)
+    estimates: list[dict] = []
+    summary = _stream(engine, ds, sequence, repeats, estimates)
     extra = {"frames": summary["estimates"], "n_train": int(len(fit)),
              "flow_params": {k: list(v) if isinstance(v, tuple) else v
                              for k, v in STREAM_FLOW_PARAMS.items()},
@@ -202,6 +231,7 @@ def _flow_gp_kalman(ds, size, repeats) -> list[dict]:
         if summary.get(metric) is not None:
             records.append(record("flow_gp_kalman", size, metric, summary[metric], unit,
                                   **extra))
+    records += _delivery_records(ds, sequence, estimates, pipeline.smoother, size, **extra)
     return records
 
 
