@@ -160,6 +160,14 @@ def open_sink(spec: str | None):
         if not sep or not port.isdigit():
             raise InputError(f"sink {spec!r}: expected tcp:HOST:PORT")
         return TcpPublisher(host or "127.0.0.1", int(port))
+    if spec.startswith("igtl:"):
+        host, sep, port = spec[5:].rpartition(":")
+        if not sep or not port.isdigit():
+            raise InputError(f"sink {spec!r}: expected igtl:HOST:PORT (e.g. "
+                             "igtl:127.0.0.1:18944)")
+        from hybridforce.stream.igtl import IgtlPublisher
+
+        return IgtlPublisher(host or "127.0.0.1", int(port))
     suffix = Path(spec).suffix.lower()
     if suffix == ".csv":
         return CsvSink(spec)
@@ -168,4 +176,5 @@ def open_sink(spec: str | None):
             return JsonLinesSink(spec)
         except OSError as exc:
             raise InputError(f"{spec}: cannot write the JSON-lines sink: {exc}") from None
-    raise InputError(f"sink {spec!r}: expected FILE.csv, FILE.jsonl or tcp:HOST:PORT")
+    raise InputError(f"sink {spec!r}: expected FILE.csv, FILE.jsonl, tcp:HOST:PORT or "
+                     "igtl:HOST:PORT")

@@ -49,7 +49,7 @@ __all__ = ["DatasetSource", "FolderSource", "TcpSource", "FrameIterable", "as_so
 
 logger = logging.getLogger(__name__)
 
-SOURCE_KINDS = ("dataset", "folder", "tcp")
+SOURCE_KINDS = ("dataset", "folder", "tcp", "igtl")
 
 
 class FrameIterable:
@@ -448,14 +448,15 @@ class TcpSource:
 
 
 def open_source(spec: str, *, realtime: bool = False, **options):
-    """Build a source from ``dataset:PATH[:SEQUENCE]``, ``folder:DIR`` or ``tcp:HOST:PORT``.
+    """Build a source from ``dataset:PATH[:SEQUENCE]``, ``folder:DIR``, ``tcp:HOST:PORT``
+    or ``igtl:HOST:PORT`` (OpenIGTLink IMAGE messages, :mod:`hybridforce.stream.igtl`).
 
     ``options`` go to the source's constructor (e.g. ``idle_timeout_s``).
     """
     kind, sep, rest = str(spec).partition(":")
     if not sep or not rest:
-        raise InputError(f"source {spec!r}: expected dataset:PATH[:SEQUENCE], folder:DIR or "
-                         "tcp:HOST:PORT")
+        raise InputError(f"source {spec!r}: expected dataset:PATH[:SEQUENCE], folder:DIR, "
+                         "tcp:HOST:PORT or igtl:HOST:PORT")
     kind = look_up_option(kind, SOURCE_KINDS, what="source kind")
     if kind == "dataset":
         path, sequence = rest, None
@@ -467,5 +468,10 @@ def open_source(spec: str, *, realtime: bool = False, **options):
         return FolderSource(rest, **options)
     host, sep2, port = rest.rpartition(":")
     if not sep2 or not port.isdigit():
-        raise InputError(f"source {spec!r}: expected tcp:HOST:PORT (e.g. tcp:127.0.0.1:5600)")
+        raise InputError(f"source {spec!r}: expected {kind}:HOST:PORT (e.g. "
+                         f"{kind}:127.0.0.1:{18944 if kind == 'igtl' else 5600})")
+    if kind == "igtl":
+        from hybridforce.stream.igtl import IgtlSource
+
+        return IgtlSource(host or "127.0.0.1", int(port), **options)
     return TcpSource(host or "127.0.0.1", int(port), **options)

@@ -1,0 +1,174 @@
+"""Reading OpenIGTLink messages off a socket with bounded size and time, CRC checked.
+
+An OpenIGTLink message is a 58-byte header followed by ``body_size`` bytes of body::
+
+    version      uint16   1 (OpenIGTLink 1-2) or 2 (OpenIGTLink 3: extended header, metadata)
+    type         char[12] IMAGE, TRANSFORM, STRING, ... (NUL-padded ASCII)
+    device_name  char[20] the sending device (NUL-padded)
+    timestamp    uint32 seconds + uint32 fraction of a second (0: not set)
+    body_size    uint64
+    crc          uint64   CRC-64 (ECMA-182) of the body
+
+all big-endian. pyigtl (:meth:`pyigtl.MessageBase.parse_header`) parses the header;
+:func:`read_message` adds what a server facing the network needs and pyigtl's own server
+lacks: the announced body size is checked against a limit *before* the body is read, the
+whole message must arrive within a deadline (a sender trickling bytes is dropped), the
+type and device name must be printable ASCII, and the body's CRC must match. Any breach
+raises :class:`MessageError`; the stream cannot be resynchronised after one, so the
+connection is closed.
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+import time
+from dataclasses import dataclass
+
+__all__ = ["HEADER_SIZE", "DEFAULT_MAX_MESSAGE_BYTES", "STANDARD_TYPES", "QUERY_PREFIXES",
+           "MessageError", "IgtlMessage", "parse_header", "read_message", "crc64"]
+
+HEADER_SIZE = 58
+_HEADER = struct.Struct(">H12s20sIIQQ")
+#: Default largest body accepted: a 256³ float32 volume and its image header.
+DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024 + 4096
+#: Message types of the OpenIGTLink 3 standard (a receiver may ignore those it does not use).
+STANDARD_TYPES = frozenset({
+    "TRANSFORM", "POSITION", "QTRANS", "IMAGE", "IMGMETA", "LBMETA", "COLORT", "STATUS",
+    "CAPABILITY", "STRING", "POINT", "TRAJ", "TDATA", "QTDATA", "SENSOR", "NDARRAY",
+    "POLYDATA", "BIND", "COMMAND", "RTS_COMMAND", "VIDEO", "VIDEOMETA"})
+#: Prefixes of the standard query and control messages (GET_IMAGE, STT_TDATA, ...).
+QUERY_PREFIXES = ("GET_", "STT_", "STP_", "RTS_")
+
+
+class MessageError(ValueError):
+    """A message that breaks the protocol or the receiver's limits."""
+
+
+@dataclass(eq=False)
+class IgtlMessage:
+    """One message as read off the wire: parsed header fields and the raw body.
+
+    Attributes
+    ----------
+    header : dict
+        pyigtl's header fields: ``header_version``, ``message_type``, ``device_name``,
+        ``timestamp`` (s, 0.0 when the sender left it unset), ``body_size``.
+    body : bytes or bytearray
+        The body, its CRC already checked.
+    """
+
+    header: dict
+    body: bytes | bytearray
+
+    @property
+    def type(self) -> str:
+        return self.header["message_type"]
+
+    @property
+    def device(self) -> str:
+        return self.header["device_name"]
+
+
+def crc64(data) -> int:
+    """OpenIGTLink's CRC-64 (ECMA-182 polynomial, no reflection) of ``data``."""
+    from pyigtl.messages import CRC64
+
+    return CRC64(bytes(data) if isinstance(data, memoryview) else data)
+
+
+def _printable(text: str) -> bool:
+    return all(" " <= c <= "~" for c in text)
+
+
+def parse_header(raw: bytes, *, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
+                 ) -> tuple[dict, int]:
+    """Parse and check a 58-byte header; returns (pyigtl's header fields, CRC).
+
+    Raises
+    ------
+    MessageError
+        A version other than 1 or 2, a type or device name that is not printable ASCII,
+        or a body larger than ``max_message_bytes``.
+    """
+    from pyigtl import MessageBase
+
+    if len(raw) != HEADER_SIZE:
+        raise MessageError(f"message header of {len(raw)} bytes (expected {HEADER_SIZE})")
+    crc = _HEADER.unpack(raw)[6]
+    try:
+        fields = MessageBase.parse_header(raw)
+    except (UnicodeDecodeError, struct.error) as exc:
+        raise MessageError(f"unreadable message header: {exc}") from None
+    if fields["header_version"] not in (1, 2):
+        raise MessageError(f"message header version {fields['header_version']} "
+                           "(OpenIGTLink knows 1 and 2)")
+    kind, device = fields["message_type"], fields["device_name"]
+    if not kind or not _printable(kind) or not _printable(device):
+        raise MessageError(f"message type {kind!r} / device name {device!r} is not "
+                           "printable ASCII")
+    if fields["body_size"] > max_message_bytes:
+        raise MessageError(f"{kind} message of {fields['body_size']} bytes exceeds the "
+                           f"limit of {max_message_bytes}")
+    return fields, crc
+
+
+def _recv_exact(sock: socket.socket, n: int, deadline: float, started: bool) -> bytearray | None:
+    """``n`` bytes before ``deadline`` (monotonic); None on a clean end before the first."""
+    buf = bytearray(n)
+    view = memoryview(buf)
+    got = 0
+    while got < n:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            raise MessageError(f"message not complete in time ({got} of {n} bytes)")
+        sock.settimeout(remaining)
+        try:
+            k = sock.recv_into(view[got:], n - got)
+        except TimeoutError:
+            raise MessageError(f"message not complete in time ({got} of {n} bytes)") from None
+        if k == 0:
+            if got == 0 and not started:
+                return None
+            raise MessageError(f"connection closed mid-message ({got} of {n} bytes)")
+        got += k
+    return buf
+
+
+def read_message(sock: socket.socket, *, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+                 timeout_s: float = 10.0, check_crc: bool = True) -> IgtlMessage | None:
+    """Read one message whose first byte is waiting on ``sock``.
+
+    Parameters
+    ----------
+    sock : socket.socket
+        A connected socket (its timeout is changed).
+    max_message_bytes : int
+        Largest body accepted; a larger one is refused from its header, unread.
+    timeout_s : float
+        Deadline for the whole message, from its first byte.
+    check_crc : bool
+        Compare the body's CRC-64 with the header's.
+
+    Returns
+    -------
+    IgtlMessage or None
+        None when the peer closed the connection before the message began.
+
+    Raises
+    ------
+    MessageError
+        See :func:`parse_header`; also a message not complete within ``timeout_s``, a
+        connection closed mid-message and a CRC mismatch.
+    """
+    deadline = time.monotonic() + float(timeout_s)
+    raw = _recv_exact(sock, HEADER_SIZE, deadline, started=False)
+    if raw is None:
+        return None
+    fields, crc = parse_header(bytes(raw), max_message_bytes=max_message_bytes)
+    body = _recv_exact(sock, fields["body_size"], deadline, started=True) \
+        if fields["body_size"] else bytearray()
+    if check_crc and crc64(body) != crc:
+        raise MessageError(f"{fields['message_type']} message from {fields['device_name']!r}: "
+                           "CRC mismatch")
+    return IgtlMessage(fields, body)
