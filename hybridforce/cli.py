@@ -38,6 +38,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port in 0..65535, got {text!r}")
+    return value
+
+
 class _GridShape(argparse.Action):
     """``--shape Z Y X``: three sizes checked as a working grid when parsed (before any work)."""
 
@@ -225,11 +235,13 @@ def _add_stream(sub):
     p.add_argument("--model", required=True, help="study output folder with fitted pipelines")
     p.add_argument("--pipeline", default=None, help="pipeline name (default: the best)")
     p.add_argument("--source", required=True,
-                   help="dataset:PATH[:SEQUENCE], folder:DIR or tcp:HOST:PORT")
+                   help="dataset:PATH[:SEQUENCE], folder:DIR, tcp:HOST:PORT or igtl:HOST:PORT "
+                   "(OpenIGTLink IMAGE messages)")
     p.add_argument("--realtime", action="store_true",
                    help="replay a dataset at its recorded rate")
-    p.add_argument("--out", default=None, help="sink: FILE.csv, FILE.jsonl or tcp:HOST:PORT "
-                   "(default: JSON lines on stdout)")
+    p.add_argument("--out", default=None, help="sink: FILE.csv, FILE.jsonl, tcp:HOST:PORT or "
+                   "igtl:HOST:PORT (OpenIGTLink TRANSFORM + STRING; default: JSON lines on "
+                   "stdout)")
     p.add_argument("--max-frames", type=_positive_int, default=None,
                    help="stop after this many frames")
     p.add_argument("--idle-timeout", type=float, default=None, metavar="S",
@@ -239,6 +251,11 @@ def _add_stream(sub):
     p.add_argument("--queue-size", type=_positive_int, default=2,
                    help="tcp and --realtime sources: frames that may wait before the oldest "
                    "are dropped (default: 2; a folder never drops a file)")
+    p.add_argument("--display", type=_port, nargs="?", const=0, default=None, metavar="PORT",
+                   help="serve a live force page on http://127.0.0.1:PORT/ while streaming "
+                   "(no PORT or 0: any free port; the URL is logged)")
+    p.add_argument("--display-host", default="127.0.0.1", metavar="HOST",
+                   help="interface the live page is served on (default: 127.0.0.1)")
     p.set_defaults(func=_cmd_stream)
 
 
@@ -249,7 +266,8 @@ def _cmd_stream(args):
     summary = run_stream(model_dir=args.model, pipeline=args.pipeline, source=args.source,
                          realtime=args.realtime, out=args.out, max_frames=args.max_frames,
                          idle_timeout_s=args.idle_timeout,
-                         rebaseline_after=args.rebaseline_after, queue_size=args.queue_size)
+                         rebaseline_after=args.rebaseline_after, queue_size=args.queue_size,
+                         display=args.display, display_host=args.display_host)
     print(format_summary(summary), file=sys.stderr)
     print(json.dumps({"summary": summary}, default=str), file=sys.stderr)
 

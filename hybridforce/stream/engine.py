@@ -171,6 +171,9 @@ class StreamEngine:
         self._no_contact = 0
         self._state: tuple[np.ndarray, np.ndarray] | None = None
         self._frames = 0
+        #: The live-source queue of the current run (None when frames are pulled on
+        #: demand); its ``dropped`` counts while the run goes on.
+        self.queue: FrameQueue | None = None
 
     # -- reference --------------------------------------------------------------------------
     def set_reference(self, volume: np.ndarray, *, reset: bool = True,
@@ -334,6 +337,7 @@ class StreamEngine:
         live = bool(source.live)
         started = time.perf_counter()
         queue = FrameQueue(self.queue_size) if live else None
+        self.queue = queue
         stop = threading.Event()
 
         def produce():

@@ -20,7 +20,8 @@ logger = logging.getLogger(__name__)
 def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
                realtime: bool = False, out: str | None = None, max_frames: int | None = None,
                idle_timeout_s: float | None = None, rebaseline_after: int | None = None,
-               queue_size: int = 2) -> dict:
+               queue_size: int = 2, display: int | None = None,
+               display_host: str = "127.0.0.1") -> dict:
     """Stream force estimates from ``source`` to ``out`` with a pipeline of a finished study.
 
     The pipeline's input contract (grid and voxel spacing of the data it was fitted on)
@@ -48,6 +49,12 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
     queue_size : int
         Frames that may wait on a live source (TCP, ``realtime`` replay) before the oldest
         are dropped; a folder is read on demand and never drops a file.
+    display : int, optional
+        Serve the live force page (:mod:`hybridforce.stream.display`) on this port while
+        streaming (0: any free port; the URL is logged and is the summary's
+        ``display_url``).
+    display_host : str
+        Interface the page is served on.
 
     Returns
     -------
@@ -78,11 +85,27 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
         src.close()
         raise
     sink = open_sink(out)
+    shown = None
+    if display is not None:
+        from hybridforce.stream.display import attach_display
+
+        try:
+            shown, src = attach_display(engine, src, display, host=display_host,
+                                        title=pipe.name or "hybridforce")
+        except InputError:
+            sink.close()
+            src.close()
+            raise
     logger.info("streaming %s with %s", source, pipe)
     try:
-        summary = engine.run(src, sink, max_frames=max_frames)
+        summary = engine.run(src, sink, max_frames=max_frames,
+                             on_estimate=None if shown is None else shown.push)
     finally:
         sink.close()
+        if shown is not None:
+            shown.close()
+    if shown is not None:
+        summary["display_url"] = shown.url
     summary["pipeline"] = pipe.name
     if calibration is not None:
         summary["calibration"] = {
