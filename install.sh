@@ -16,4 +16,18 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
   fi
 fi
 
+# The display's browser test drives Debian's Chromium through its own chromedriver
+# (nothing is downloaded at test time); install both for the test tools when missing.
+if [ "$extra" = test ] && ! { command -v chromium >/dev/null 2>&1 \
+    && command -v chromedriver >/dev/null 2>&1; }; then
+  if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi
+  if command -v apt-get >/dev/null 2>&1; then
+    $SUDO apt-get update -qq && \
+      $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver \
+        >/dev/null
+  else
+    echo "install.sh: please install Chromium and chromedriver (the display test needs them)" >&2
+  fi
+fi
+
 python -m pip install -q -c constraints.txt -e ".[${extra}]"

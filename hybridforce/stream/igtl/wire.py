@@ -20,6 +20,9 @@ connection is closed.
 
 from __future__ import annotations
 
+import functools
+import importlib.util
+import logging
 import socket
 import struct
 import time
@@ -39,6 +42,8 @@ STANDARD_TYPES = frozenset({
     "POLYDATA", "BIND", "COMMAND", "RTS_COMMAND", "VIDEO", "VIDEOMETA"})
 #: Prefixes of the standard query and control messages (GET_IMAGE, STT_TDATA, ...).
 QUERY_PREFIXES = ("GET_", "STT_", "STP_", "RTS_")
+
+logger = logging.getLogger(__name__)
 
 
 class MessageError(ValueError):
@@ -70,10 +75,20 @@ class IgtlMessage:
         return self.header["device_name"]
 
 
+@functools.cache
+def _warn_if_crc_is_slow() -> None:
+    if importlib.util.find_spec("crcmod._crcfunext") is None:
+        logger.warning("crcmod runs without its compiled extension here: checking the CRC "
+                       "takes about a second per MiB (reinstall crcmod where a C compiler "
+                       "is available, or do not check CRCs)")
+
+
 def crc64(data) -> int:
     """OpenIGTLink's CRC-64 (ECMA-182 polynomial, no reflection) of ``data``."""
     from pyigtl.messages import CRC64
 
+    if len(data) > 1 << 16:
+        _warn_if_crc_is_slow()
     return CRC64(bytes(data) if isinstance(data, memoryview) else data)
 
 
