@@ -235,8 +235,9 @@ def _add_stream(sub):
     p.add_argument("--model", required=True, help="study output folder with fitted pipelines")
     p.add_argument("--pipeline", default=None, help="pipeline name (default: the best)")
     p.add_argument("--source", required=True,
-                   help="dataset:PATH[:SEQUENCE], folder:DIR, tcp:HOST:PORT or igtl:HOST:PORT "
-                   "(OpenIGTLink IMAGE messages)")
+                   help="dataset:PATH[:SEQUENCE], folder:DIR, tcp:HOST:PORT, igtl:HOST:PORT "
+                   "(OpenIGTLink IMAGE messages sent to us) or igtl-client:HOST:PORT (from "
+                   "a server such as PlusServer)")
     p.add_argument("--realtime", action="store_true",
                    help="replay a dataset at its recorded rate")
     p.add_argument("--out", default=None, help="sink: FILE.csv, FILE.jsonl, tcp:HOST:PORT or "

@@ -316,11 +316,49 @@ def test_source_serves_a_limited_number_of_senders():
         source.close()
 
 
+@pytest.fixture
+def pyigtl_server():
+    """pyigtl's own server on a free loopback port (it installs SIGINT/SIGTERM handlers:
+    they are put back afterwards)."""
+    import signal
+
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    server = pyigtl.OpenIGTLinkServer(port=0, local_server=True)
+    try:
+        yield server
+    finally:
+        server.stop()
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+
+
+@pytest.mark.network
+def test_client_mode_reads_a_server_that_pushes_images(pyigtl_server):
+    """``igtl-client:``: connect to a server (PlusServer's role), take what it pushes."""
+    port = pyigtl_server.server_address[1]
+    source = open_source(f"igtl-client:127.0.0.1:{port}", reconnect_s=0.1)
+    try:
+        assert source.connect and str(source) == f"igtl-client:127.0.0.1:{port}"
+        got, thread = _collect(source, 2)
+        assert _wait_for(lambda: source.n_connected == 1)
+        volume = _indexed_volume(dtype=np.uint16)
+        for k in range(2):
+            pyigtl_server.send_message(image_message(volume, SPACING, t=20.0 + k), wait=True)
+        thread.join(10)
+        assert [f.t for f in got] == pytest.approx([20.0, 21.0])
+        np.testing.assert_allclose(got[0].volume, volume / 65535.0, rtol=1e-6)
+        assert got[0].spacing_mm == pytest.approx(SPACING, rel=1e-6)
+    finally:
+        source.close()
+
+
 def test_specs_name_igtl():
     src = open_source("igtl::0")
     assert isinstance(src, IgtlSource) and src.host == "127.0.0.1"
     with pytest.raises(InputError, match="igtl:HOST:PORT"):
         open_source("igtl:localhost")
+    with pytest.raises(InputError, match="did you mean 'igtl-client'"):
+        open_source("igtl-clinet:localhost:1")
     with pytest.raises(InputError, match="permutation of 'ijk'"):
         IgtlSource(axes="kjj")
     with pytest.raises(InputError, match="igtl:HOST:PORT"):

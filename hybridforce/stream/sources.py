@@ -49,7 +49,7 @@ __all__ = ["DatasetSource", "FolderSource", "TcpSource", "FrameIterable", "as_so
 
 logger = logging.getLogger(__name__)
 
-SOURCE_KINDS = ("dataset", "folder", "tcp", "igtl")
+SOURCE_KINDS = ("dataset", "folder", "tcp", "igtl", "igtl-client")
 
 
 class FrameIterable:
@@ -448,15 +448,17 @@ class TcpSource:
 
 
 def open_source(spec: str, *, realtime: bool = False, **options):
-    """Build a source from ``dataset:PATH[:SEQUENCE]``, ``folder:DIR``, ``tcp:HOST:PORT``
-    or ``igtl:HOST:PORT`` (OpenIGTLink IMAGE messages, :mod:`hybridforce.stream.igtl`).
+    """Build a source from ``dataset:PATH[:SEQUENCE]``, ``folder:DIR``, ``tcp:HOST:PORT``,
+    ``igtl:HOST:PORT`` (an OpenIGTLink server taking IMAGE messages) or
+    ``igtl-client:HOST:PORT`` (connecting to one, e.g. PlusServer; see
+    :mod:`hybridforce.stream.igtl`).
 
     ``options`` go to the source's constructor (e.g. ``idle_timeout_s``).
     """
     kind, sep, rest = str(spec).partition(":")
     if not sep or not rest:
         raise InputError(f"source {spec!r}: expected dataset:PATH[:SEQUENCE], folder:DIR, "
-                         "tcp:HOST:PORT or igtl:HOST:PORT")
+                         "tcp:HOST:PORT, igtl:HOST:PORT or igtl-client:HOST:PORT")
     kind = look_up_option(kind, SOURCE_KINDS, what="source kind")
     if kind == "dataset":
         path, sequence = rest, None
@@ -469,9 +471,10 @@ def open_source(spec: str, *, realtime: bool = False, **options):
     host, sep2, port = rest.rpartition(":")
     if not sep2 or not port.isdigit():
         raise InputError(f"source {spec!r}: expected {kind}:HOST:PORT (e.g. "
-                         f"{kind}:127.0.0.1:{18944 if kind == 'igtl' else 5600})")
-    if kind == "igtl":
+                         f"{kind}:127.0.0.1:{5600 if kind == 'tcp' else 18944})")
+    if kind in ("igtl", "igtl-client"):
         from hybridforce.stream.igtl import IgtlSource
 
-        return IgtlSource(host or "127.0.0.1", int(port), **options)
+        return IgtlSource(host or "127.0.0.1", int(port), connect=kind == "igtl-client",
+                          **options)
     return TcpSource(host or "127.0.0.1", int(port), **options)

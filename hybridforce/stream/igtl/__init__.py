@@ -1,7 +1,8 @@
 """OpenIGTLink for the stream: IMAGE messages in, force estimates out.
 
-- :class:`IgtlSource` (``--source igtl:HOST:PORT``) — an OpenIGTLink server that PLUS, 3D
-  Slicer or any pyigtl client sends IMAGE messages to; axes, spacing and scalar types in
+- :class:`IgtlSource` (``--source igtl:HOST:PORT``) — an OpenIGTLink server that 3D Slicer
+  or any pyigtl client sends IMAGE messages to, or (``igtl-client:HOST:PORT``) a client of
+  a server that pushes them such as PlusServer; axes, spacing and scalar types in
   :mod:`.image`, limits and checks in :mod:`.wire` and :mod:`.source`.
 - :class:`IgtlPublisher` (``--out igtl:HOST:PORT``) — an OpenIGTLink server that sends each
   estimate as a TRANSFORM (translation = force in mN) and a STRING (the JSON estimate) to

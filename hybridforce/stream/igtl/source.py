@@ -24,6 +24,11 @@ What happens to each message:
 
 At most ``max_connections`` senders at once; more are closed on arrival (counted in
 :attr:`refused_connections`).
+
+With ``connect=True`` (``--source igtl-client:HOST:PORT``) the source is the client
+instead: it connects to an OpenIGTLink server that pushes images — PlusServer, or a 3D
+Slicer connector of type server — reads its messages the same way, and reconnects every
+``reconnect_s`` seconds while the server is away.
 """
 
 from __future__ import annotations
@@ -82,6 +87,10 @@ class IgtlSource:
         Stop when no frame arrived for this long (default: serve until closed).
     check_crc : bool
         Check every body's CRC-64.
+    connect : bool
+        Connect to an OpenIGTLink server at ``host:port`` instead of listening.
+    reconnect_s : float
+        With ``connect``: seconds between connection attempts.
     """
 
     live = True
@@ -93,7 +102,8 @@ class IgtlSource:
                  device: str | None = None, reference_device: str | None = None,
                  axes: str = "kji", max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
                  message_timeout_s: float = 10.0, max_connections: int = 4,
-                 idle_timeout_s: float | None = None, check_crc: bool = True):
+                 idle_timeout_s: float | None = None, check_crc: bool = True,
+                 connect: bool = False, reconnect_s: float = 1.0):
         try:
             self.axes = check_axes(axes)
         except ValueError as exc:
@@ -109,6 +119,8 @@ class IgtlSource:
         self.max_connections = int(max_connections)
         self.idle_timeout_s = idle_timeout_s
         self.check_crc = bool(check_crc)
+        self.connect = bool(connect)
+        self.reconnect_s = float(reconnect_s)
         self.address: tuple[str, int] | None = None
         self.rejected = 0
         self.ignored = 0
@@ -123,7 +135,7 @@ class IgtlSource:
 
     def __str__(self) -> str:
         host, port = self.address or (self.host, self.port)
-        return f"igtl:{host}:{port}"
+        return f"igtl{'-client' if self.connect else ''}:{host}:{port}"
 
     @property
     def n_connected(self) -> int:
@@ -132,8 +144,13 @@ class IgtlSource:
             return self._open
 
     def start(self) -> IgtlSource:
-        """Bind and listen; idempotent."""
-        if self._server is not None:
+        """Bind and listen (or start connecting, with ``connect``); idempotent."""
+        if self._server is not None or self.address is not None:
+            return self
+        if self.connect:
+            self.address = (self.host, self.port)
+            threading.Thread(target=self._connect_loop, name="hybridforce-igtl-client",
+                             daemon=True).start()
             return self
         try:
             self._server = socket.create_server((self.host, self.port))
@@ -168,6 +185,27 @@ class IgtlSource:
                 continue
             threading.Thread(target=self._serve, args=(conn, peer), daemon=True,
                              name=f"hybridforce-igtl-{peer[1]}").start()
+
+    def _connect_loop(self) -> None:
+        """Connect to the server, read until it goes, try again (``connect=True``)."""
+        announced = False
+        while not self._closed.is_set():
+            try:
+                conn = socket.create_connection((self.host, self.port), timeout=5.0)
+            except OSError as exc:
+                if not announced:
+                    logger.warning("no OpenIGTLink server on %s:%d yet (%s); retrying every "
+                                   "%.1f s", self.host, self.port, exc, self.reconnect_s)
+                    announced = True
+                self._closed.wait(self.reconnect_s)
+                continue
+            announced = False
+            with self._lock:
+                self._open += 1
+                self.connections += 1
+            logger.info("connected to the OpenIGTLink server %s:%d", self.host, self.port)
+            self._serve(conn, (self.host, self.port))
+            self._closed.wait(self.reconnect_s)
 
     def _wait_for_data(self, conn: socket.socket) -> bool:
         """Block until the sender starts a message (True) or leaves / we close (False)."""
