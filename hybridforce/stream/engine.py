@@ -196,6 +196,9 @@ class StreamEngine:
         self._no_contact = 0
         self._state: tuple[np.ndarray, np.ndarray] | None = None
         self._frames = 0
+        #: The live-source queue of the current run (None when frames are pulled on
+        #: demand); its ``dropped`` counts while the run goes on.
+        self.queue: FrameQueue | None = None
 
     # -- reference --------------------------------------------------------------------------
     def set_reference(self, volume: np.ndarray, *, reset: bool = True,
@@ -414,6 +417,7 @@ class StreamEngine:
             raise
         started = time.perf_counter()
         queue = FrameQueue(self.queue_size) if source.live else None
+        self.queue = queue
         stop = threading.Event()
         publisher = None
         if rate_hz is not None and sink is not None:

@@ -21,7 +21,8 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
                realtime: bool = False, out: str | None = None, max_frames: int | None = None,
                idle_timeout_s: float | None = None, rebaseline_after: int | None = None,
                queue_size: int = 2, predict_to: str | float | None = None,
-               rate_hz: float | None = None) -> dict:
+               rate_hz: float | None = None, display: int | None = None,
+               display_host: str = "127.0.0.1") -> dict:
     """Stream force estimates from ``source`` to ``out`` with a pipeline of a finished study.
 
     The pipeline's input contract (grid and voxel spacing of the data it was fitted on)
@@ -56,6 +57,10 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
         Publish at this fixed rate, predicting between volumes
         (:mod:`hybridforce.stream.fixed_rate`); needs a source on a real clock (TCP, a
         folder, a ``realtime`` replay).
+    display, display_host : int and str, optional
+        Serve the live force page (:mod:`hybridforce.stream.display`) on this port and
+        interface while streaming (port 0: any free one; the URL is the summary's
+        ``display_url``).
 
     Returns
     -------
@@ -82,15 +87,36 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
         src.close()
         raise
     sink = open_sink(out, fixed_rate=rate_hz is not None)
+    shown, src = _open_display(engine, src, sink, display, display_host, pipe.name)
     logger.info("streaming %s with %s", source, pipe)
     try:
-        summary = engine.run(src, sink, max_frames=max_frames, rate_hz=rate_hz)
+        summary = engine.run(src, sink, max_frames=max_frames, rate_hz=rate_hz,
+                             on_estimate=None if shown is None else shown.push)
     finally:
         sink.close()
+        if shown is not None:
+            shown.close()
+    if shown is not None:
+        summary["display_url"] = shown.url
     summary["pipeline"] = pipe.name
     summary.update(_calibration_summary(pipe.smoother))
     summary["source"] = str(source)
     return summary
+
+
+def _open_display(engine, src, sink, port, host: str, title: str | None):
+    """``(display or None, source)``: the live page attached to the engine and the source
+    (which it taps for images); on failure the sink and source are closed."""
+    if port is None:
+        return None, src
+    from hybridforce.stream.display import attach_display
+
+    try:
+        return attach_display(engine, src, port, host=host, title=title or "hybridforce")
+    except InputError:
+        sink.close()
+        src.close()
+        raise
 
 
 def _warn_if_uncalibrated(pipe) -> None:
