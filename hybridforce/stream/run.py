@@ -25,26 +25,21 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
                display_host: str = "127.0.0.1") -> dict:
     """Stream force estimates from ``source`` to ``out`` with a pipeline of a finished study.
 
-    The pipeline's input contract (grid and voxel spacing of the data it was fitted on)
-    is checked against the source and every frame; volumes of another grid or spacing
-    are refused (see :mod:`hybridforce.stream.engine`).
+    The pipeline's input contract (grid, voxel spacing) is checked against the source
+    and every frame (see :mod:`hybridforce.stream.engine`).
 
     Parameters
     ----------
-    model_dir : str or Path
-        Study output folder (``results.json``, ``models/``).
-    pipeline : str, optional
-        Pipeline name; default: the one with the lowest test MAE.
+    model_dir, pipeline : str
+        Study output folder and pipeline name (default: the one with the lowest test MAE).
     source : str
-        ``dataset:PATH[:SEQUENCE]``, ``folder:DIR`` or ``tcp:HOST:PORT``.
-    realtime : bool
-        Replay a dataset at its recorded rate.
-    out : str, optional
-        ``FILE.csv``, ``FILE.jsonl`` or ``tcp:HOST:PORT``; default JSON lines on stdout.
-    max_frames : int, optional
-        Stop after this many frames.
-    idle_timeout_s : float, optional
-        Folder and TCP sources stop after this long without a frame.
+        ``dataset:PATH[:SEQUENCE]``, ``folder:DIR``, ``tcp:HOST:PORT``, ``igtl:HOST:PORT``
+        or ``igtl-client:HOST:PORT``.
+    realtime, out : optional
+        Replay a dataset at its recorded rate; the sink (``FILE.csv``, ``FILE.jsonl``,
+        ``tcp:HOST:PORT`` or ``igtl:HOST:PORT``; default JSON lines on stdout).
+    max_frames, idle_timeout_s : optional
+        Stop after this many frames, or (live sources) after this long without one (s).
     rebaseline_after : int, optional
         Take a new reference after this many frames without contact.
     queue_size : int
