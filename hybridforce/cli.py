@@ -216,6 +216,29 @@ def _cmd_study_init(args):
     print(f"wrote {write_template(args.file, overwrite=args.force)}")
 
 
+# --- predict --------------------------------------------------------------------------------
+def _add_predict(sub):
+    p = sub.add_parser("predict", help="apply a study's fitted pipeline to another dataset")
+    p.add_argument("dataset", help="dataset file (.h5) of the same grid, spacing and target")
+    p.add_argument("--model", required=True, help="study output folder with fitted pipelines")
+    p.add_argument("--pipeline", default=None, help="pipeline name (default: the best)")
+    p.add_argument("-o", "--output", required=True, help="CSV file to write")
+    p.add_argument("--force", action="store_true", help="replace an existing output file")
+    p.set_defaults(func=_cmd_predict)
+
+
+def _cmd_predict(args):
+    from hybridforce.prediction import predict_dataset, write_predictions_csv
+
+    result = predict_dataset(args.model, args.dataset, pipeline=args.pipeline)
+    path = write_predictions_csv(result, args.output, overwrite=args.force)
+    print(f"wrote {path} ({len(result['index'])} estimates by {result['pipeline']})")
+    if result["metrics"] is not None:
+        shown = {k: v for k, v in result["metrics"].items()
+                 if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        print("metrics: " + ", ".join(f"{k} {v:.4g}" for k, v in shown.items()))
+
+
 # --- report ---------------------------------------------------------------------------------
 def _add_report(sub):
     p = sub.add_parser("report", help="(re)build the PDF report of a finished study")
@@ -320,8 +343,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="warnings only, no progress bars")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
-    for add in (_add_simulate, _add_info, _add_import, _add_view, _add_study, _add_report,
-                _add_stream, _add_bench):
+    for add in (_add_simulate, _add_info, _add_import, _add_view, _add_study, _add_predict,
+                _add_report, _add_stream, _add_bench):
         add(sub)
     return parser
 
