@@ -2,15 +2,18 @@
 
 Every command exits 0 on success and 2 with a one-line ``error: ...`` for bad input
 (an :class:`~hybridforce.errors.HybridforceError`); ``study run`` exits 1 when some of its
-runs failed (their results and the report are still written). Heavy imports happen inside
-the command.
+runs failed (their results and the report are still written), any command exits 1 with one
+line when memory or disk space ran out, and quietly with 141 (128 + SIGPIPE) when the reader
+of its output went away. Heavy imports happen inside the command.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import logging
+import os
 import sys
 
 from hybridforce import __version__
@@ -39,16 +42,23 @@ def _positive_int(text: str) -> int:
 
 
 class _GridShape(argparse.Action):
-    """``--shape Z Y X``: three sizes checked as a working grid when parsed (before any work)."""
+    """``--shape Z Y X``: three sizes checked as a working grid when parsed (before any work):
+    at least :data:`~hybridforce.grid.MIN_GRID_EDGE` voxels per axis and at most
+    :data:`~hybridforce.limits.GRID_VOXELS` in all."""
 
     def __call__(self, parser, namespace, values, option_string=None):
+        import math
+
         from hybridforce.errors import InputError
         from hybridforce.grid import check_grid_shape
+        from hybridforce.limits import GRID_VOXELS
 
         try:
-            setattr(namespace, self.dest, check_grid_shape(values))
+            shape = check_grid_shape(values)
+            GRID_VOXELS.check(math.prod(shape), f"working grid {shape}")
         except InputError as exc:
             parser.error(f"argument {option_string}: {exc}")
+        setattr(namespace, self.dest, shape)
 
 
 def _print_json(obj) -> None:
@@ -145,13 +155,14 @@ def _add_view(sub):
     p.add_argument("path", help="dataset file (.h5)")
     p.add_argument("--index", type=int, default=0, help="sample index (default: 0)")
     p.add_argument("-o", "--output", required=True, help="PNG file to write")
+    p.add_argument("--force", action="store_true", help="replace an existing image")
     p.set_defaults(func=_cmd_view)
 
 
 def _cmd_view(args):
     from hybridforce.report.pair_view import save_pair_view
 
-    print(f"wrote {save_pair_view(args.path, args.index, args.output)}")
+    print(f"wrote {save_pair_view(args.path, args.index, args.output, overwrite=args.force)}")
 
 
 # --- study ----------------------------------------------------------------------------------
@@ -309,26 +320,74 @@ def _configure_logging(verbose: bool, quiet: bool) -> None:
     logger.propagate = False
 
 
+#: Exit code of a command whose standard output was closed by its reader (``| head``):
+#: 128 + SIGPIPE, what a shell reports for a process that SIGPIPE ended.
+EXIT_BROKEN_PIPE = 128 + 13
+
+
+def _silence_stdout() -> None:
+    """Point the standard output at /dev/null, so that the interpreter's last flush of a
+    closed pipe does not raise again (as the Python documentation advises for SIGPIPE)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):  # no file descriptor (an in-process call)
+        pass
+
+
+def _resource_error(exc: BaseException) -> str | None:
+    """The one-line message of an error that is the machine's limit, not a bug: memory or
+    disk space ran out. None for any other error."""
+    if isinstance(exc, MemoryError):
+        return f"out of memory ({exc})" if str(exc) else "out of memory"
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        where = f": {exc.filename}" if exc.filename else ""
+        return f"no space left on the device{where} ({os.strerror(exc.errno)})"
+    return None
+
+
+def _run_command(args) -> int:
+    """Run the parsed command; map user errors, resource errors and a closed pipe to codes."""
+    try:
+        code = args.func(args) or 0
+        sys.stdout.flush()
+    except HybridforceError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        _silence_stdout()
+        return EXIT_BROKEN_PIPE
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except (MemoryError, OSError) as exc:
+        message = _resource_error(exc)
+        if message is None or args.verbose:
+            raise
+        print(f"error: {message}; the work was not finished (-v shows where)", file=sys.stderr)
+        return 1
+    return int(code)
+
+
 def main(argv=None) -> int:
-    """Entry point of the ``hybridforce`` console script; returns the exit code."""
+    """Entry point of the ``hybridforce`` console script; returns the exit code.
+
+    0 on success; 2 with one line ``error: ...`` on bad input; 1 when work partly failed or
+    memory or disk space ran out; 130 on Ctrl-C; :data:`EXIT_BROKEN_PIPE`, silently, when
+    the reader of the standard output went away (``hybridforce info data.h5 | head -1``).
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     saved = (logger.handlers[:], logger.level, logger.propagate)
     _configure_logging(args.verbose, args.quiet)
     try:
-        code = args.func(args) or 0
-    except HybridforceError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
+        return _run_command(args)
     finally:
         # Leave the process's logging as it was (main may be called in-process).
         logger.handlers[:] = saved[0]
         logger.setLevel(saved[1])
         logger.propagate = saved[2]
-    return int(code)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from scipy.ndimage import gaussian_filter
 
+from hybridforce.atomic import atomic_path
 from hybridforce.data.container import Pair, load_dataset
 from hybridforce.errors import InputError
 from hybridforce.features.surfaces import max_intensity_projection, surface_depth_map
@@ -194,16 +195,44 @@ def _info_lines(pair: Pair, force, contact, shape, spacing) -> list[str]:
     return lines
 
 
+def _check_image_output(output: Path, overwrite: bool) -> None:
+    """Refuse, before any drawing, an output that is a folder, or a file without ``overwrite``,
+    or of a type matplotlib cannot write."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    if output.is_dir():
+        raise InputError(f"{output}: is a folder; give the image file to write")
+    if output.exists() and not overwrite:
+        raise InputError(f"{output}: exists; choose another name or replace it with --force")
+    formats = FigureCanvasAgg(Figure()).get_supported_filetypes()
+    if output.suffix.lower().lstrip(".") not in formats:
+        raise InputError(f"{output}: unknown image type {output.suffix or '(no suffix)'!r} "
+                         f"(writable: {', '.join('.' + f for f in sorted(formats))})")
+
+
 def save_pair_view(dataset_path: str | os.PathLike, index: int,
-                   output_png: str | os.PathLike) -> Path:
+                   output_png: str | os.PathLike, *, overwrite: bool = False) -> Path:
     """Draw sample ``index`` of a dataset file into a PNG (see :func:`plot_pair`).
+
+    Parameters
+    ----------
+    dataset_path : str or Path
+        A dataset file.
+    index : int
+        Sample index (negative counts from the end).
+    output_png : str or Path
+        The image to write (its suffix picks the type: .png, .pdf, .svg, ...), atomically.
+    overwrite : bool
+        Replace an existing image (otherwise it is an InputError, raised before any work).
 
     Raises
     ------
     InputError
-        The dataset cannot be read, or ``index`` is out of range.
+        The output exists (without ``overwrite``), is a folder or of an unknown type; the
+        dataset cannot be read, or ``index`` is out of range.
     """
     output = Path(output_png)
+    _check_image_output(output, overwrite)
     with load_dataset(dataset_path) as ds:
         n = len(ds)
         if not -n <= int(index) < n:
@@ -212,13 +241,10 @@ def save_pair_view(dataset_path: str | os.PathLike, index: int,
         pair = ds[int(index)]
         fig = plot_pair(pair, ds.spacing_mm,
                         title=f"{Path(dataset_path).name} sample {int(index) % n}")
-    formats = fig.canvas.get_supported_filetypes()
-    if output.suffix.lower().lstrip(".") not in formats:
-        raise InputError(f"{output}: unknown image type {output.suffix or '(no suffix)'!r} "
-                         f"(writable: {', '.join('.' + f for f in sorted(formats))})")
     try:
         output.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(output, dpi=110)
+        with atomic_path(output, suffix=output.suffix) as partial:
+            fig.savefig(partial, dpi=110)
     except OSError as exc:
         raise InputError(f"{output}: cannot write the image ({exc.strerror or exc})") from None
     return output

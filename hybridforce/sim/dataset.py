@@ -9,8 +9,10 @@ number of workers, and an interrupted run resumes where it stopped.
 from __future__ import annotations
 
 import logging
+import math
 import multiprocessing
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +20,7 @@ import numpy as np
 from hybridforce.data.container import DatasetWriter, check_output_path
 from hybridforce.errors import InputError
 from hybridforce.grid import check_grid_shape
+from hybridforce.limits import GRID_VOXELS, format_bytes
 from hybridforce.progress import progress
 from hybridforce.sim.geometry import Grid
 from hybridforce.sim.pair import check_seed, resolve_preset
@@ -72,7 +75,8 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
         Number of samples (default: the preset's).
     shape : tuple of 3 int, optional
         Working grid (Z, Y, X) (default: the preset's, 64³), at least
-        :data:`~hybridforce.grid.MIN_GRID_EDGE` voxels along every axis.
+        :data:`~hybridforce.grid.MIN_GRID_EDGE` voxels along every axis and at most
+        :data:`~hybridforce.limits.GRID_VOXELS` voxels in all.
     seed : int
         Same seed, same data (for any number of workers).
     store_displacement : bool
@@ -93,15 +97,28 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
     -------
     Path
         The completed file.
+
+    Raises
+    ------
+    InputError
+        Before anything is rendered or written: a bad preset, seed, grid or number of
+        pairs; a grid above the voxel limit; an output that is a folder, not ``.h5``, or
+        exists without ``overwrite``; volumes that cannot fit on the disk.
     """
     if shape is not None:
         shape = check_grid_shape(shape)
-    check_output_path(path, overwrite=overwrite)
+    _check_output(Path(path), overwrite)
     preset = resolve_preset(preset)
     seed = check_seed(seed)
     grid = Grid(tuple(preset.shape if shape is None else shape))
+    GRID_VOXELS.check(math.prod(grid.shape), f"working grid {grid.shape}")
     if raw:
         Grid((512, 128, 128)).block_factors(grid.shape)
+    n_planned = preset.n_pairs if n_pairs is None else n_pairs
+    if isinstance(n_planned, (int, np.integer)) and not isinstance(n_planned, bool):
+        _check_disk_space(Path(path), int(n_planned) * math.prod(grid.shape)
+                          * np.dtype(volume_dtype).itemsize * (4 if store_displacement else 1),
+                          resume)
     plan = plan_dataset(preset, n_pairs=n_pairs, seed=seed)
     n = len(plan.samples)
     config = {"generator": "hybridforce.sim", "preset": preset.name, "protocol":
@@ -119,6 +136,42 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
         raise InputError(f"{path}: simulation did not complete")
     logger.info("wrote %s", path)
     return Path(path)
+
+
+def _check_output(path: Path, overwrite: bool) -> None:
+    """Refuse, before any work, an output that cannot become the dataset file: a folder (also
+    with ``overwrite``: a folder is never removed), a folder where its ``.partial`` goes, a
+    file where its folder goes, a name that is not ``.h5``, or an existing file without
+    ``overwrite``."""
+    partial = path.with_name(path.name + ".partial")
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder; give the dataset file to write (.h5)")
+    if partial.is_dir():
+        raise InputError(f"{partial}: is a folder, where the unfinished dataset is written; "
+                         "remove it or choose another output name")
+    parent = next((p for p in path.parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise InputError(f"{path}: cannot write the dataset here ({parent} is a file)")
+    if path.suffix.lower() not in (".h5", ".hdf5"):
+        raise InputError(f"{path}: a dataset file is HDF5; name it with .h5 or .hdf5 "
+                         f"(got {path.suffix or 'no suffix'!r})")
+    check_output_path(path, overwrite=overwrite)
+
+
+def _check_disk_space(path: Path, needed_bytes: int, resume: bool) -> None:
+    """Refuse a data set whose volumes alone (a lower bound of the file) cannot fit on the
+    disk that would hold ``path``."""
+    folder = next((p for p in path.absolute().parents if p.is_dir()), None)
+    if folder is None:
+        return
+    partial = path.with_name(path.name + ".partial")
+    if resume and partial.is_file():
+        needed_bytes -= partial.stat().st_size
+    free = shutil.disk_usage(folder).free
+    if needed_bytes > free:
+        raise InputError(f"{path}: the data set needs at least {format_bytes(needed_bytes)} "
+                         f"for its volumes, but {folder} has {format_bytes(free)} free; "
+                         "simulate fewer pairs or a smaller --shape, or write elsewhere")
 
 
 def _render_into(writer, plan, preset, grid, raw: bool, store_displacement: bool,
@@ -150,13 +203,18 @@ def _render_into(writer, plan, preset, grid, raw: bool, store_displacement: bool
 def render_workers(workers, n_tasks: int) -> int:
     """Rendering processes used for ``n_tasks`` references: ``workers``, or up to 2 by
     default, never more than there are tasks or CPUs available."""
+    available = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
     if workers is None:
-        available = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-            os.cpu_count() or 1)
         workers = min(2, available)
-    if int(workers) < 1:
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) \
+            or int(workers) < 1:
         raise InputError(f"workers must be a positive integer, got {workers!r}")
-    return max(1, min(int(workers), n_tasks))
+    if int(workers) > available:
+        # each worker holds a reference group's volumes: more workers than CPUs only add memory
+        logger.warning("%d rendering workers asked for, %d CPUs available: using %d",
+                       int(workers), available, available)
+    return max(1, min(int(workers), n_tasks, available))
 
 
 def _write_all(writer, plan, results, total):
