@@ -104,8 +104,13 @@ class SimulateSpec(_Model):
     @classmethod
     def _positive_shape(cls, shape):
         from hybridforce.grid import check_grid_shape
+        from hybridforce.limits import GRID_VOXELS
 
-        return None if shape is None else check_grid_shape(shape)
+        if shape is None:
+            return None
+        shape = check_grid_shape(shape)
+        GRID_VOXELS.check(math.prod(shape), f"working grid {shape}")
+        return shape
 
 
 class DatasetSpec(_Model):

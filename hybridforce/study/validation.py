@@ -9,7 +9,8 @@ valid choices and the nearest one::
         'gaussian_process'? (valid: 'gaussian_process', 'linear', 'ridge')
       line 3, split.ratios: ratios [train, val, test] must sum to 1, got [0.8, 0.1, 0.2]
 
-YAML is read with ``yaml.safe_load``: no tags, no code, no import paths.
+YAML is read by :func:`~hybridforce.study.yaml_file.read_study_yaml`: the safe loader (no
+tags, no code, no import paths), bounded size, depth and alias expansion, no duplicate keys.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from pydantic import BaseModel, ValidationError
 from hybridforce.errors import InputError, nearest_name
 from hybridforce.pipeline import registry
 from hybridforce.study.schema import StudyConfig
+from hybridforce.study.yaml_file import read_study_yaml
 
 __all__ = ["load_study_config", "validate_study_file", "check_components", "format_key"]
 
@@ -121,24 +123,23 @@ def _problem_block(path, problems: list[tuple[int | None, str, str]]) -> InputEr
 
 
 def _read_yaml(path: Path):
-    if not path.is_file():
-        raise InputError(f"{path}: no such study file")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: not a text (UTF-8) study YAML") from None
-    try:
-        data = yaml.safe_load(text)
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise InputError(f"{path}: YAML syntax error{where}: {problem}") from None
+    data, root = read_study_yaml(path)
     if not isinstance(data, dict):
         raise InputError(f"{path}: a study file must be a mapping of keys (name, dataset, "
                          f"split, pipelines, ...), got {type(data).__name__}")
     return data, root
+
+
+def _load(path: Path) -> tuple[StudyConfig, yaml.Node]:
+    data, root = _read_yaml(path)
+    try:
+        return StudyConfig.model_validate(data), root
+    except ValidationError as exc:
+        problems = []
+        for err in exc.errors():
+            loc = tuple(err["loc"])
+            problems.append((_line_of(root, loc), format_key(loc), _describe(err)))
+        raise _problem_block(path, problems) from None
 
 
 def load_study_config(path: str | os.PathLike) -> StudyConfig:
@@ -147,18 +148,10 @@ def load_study_config(path: str | os.PathLike) -> StudyConfig:
     Raises
     ------
     InputError
-        Missing file, YAML syntax error, or schema violations (all in one block).
+        Missing file, YAML syntax error, a file over the limits of
+        :mod:`~hybridforce.study.yaml_file`, or schema violations (all in one block).
     """
-    path = Path(path)
-    data, root = _read_yaml(path)
-    try:
-        return StudyConfig.model_validate(data)
-    except ValidationError as exc:
-        problems = []
-        for err in exc.errors():
-            loc = tuple(err["loc"])
-            problems.append((_line_of(root, loc), format_key(loc), _describe(err)))
-        raise _problem_block(path, problems) from None
+    return _load(Path(path))[0]
 
 
 def _check_component(kind: str, name: str, params: dict, key: str, problems: list,
@@ -239,8 +232,7 @@ def validate_study_file(path: str | os.PathLike, *, check_data: bool = True) -> 
         One block listing every problem (file, line, key path, value, choices, nearest).
     """
     path = Path(path)
-    cfg = load_study_config(path)
-    _, root = _read_yaml(path)
+    cfg, root = _load(path)
     lines = _key_lines(root, cfg)
     problems = check_components(cfg, lines=lines)
     if check_data and cfg.dataset.path is not None and not Path(cfg.dataset.path).is_file():
