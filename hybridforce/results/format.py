@@ -11,6 +11,8 @@ A study output folder (written by :func:`hybridforce.study.run_study`)::
     config.yaml             the resolved configuration
     environment.json        versions, CPU, GPU (:func:`hybridforce.environment.environment`)
     study.log               the log of every run of this study
+    inputs.json             size, modification time and fingerprint of the data set file
+    study.lock              held while a study run writes the folder
     example_pair.npz        the pair drawn in the report (optional)
     report.pdf, report/     the report and its figures and tables
 
@@ -29,7 +31,8 @@ from __future__ import annotations
 __all__ = [
     "RESULTS_FILE", "RESULTS_SCHEMA", "RESULTS_SCHEMA_VERSION", "READABLE_VERSIONS",
     "SPLIT_CODES", "PREDICTIONS_DIR", "MODELS_DIR", "FEATURES_DIR", "CELLS_DIR",
-    "EXAMPLE_PAIR_FILE", "ENVIRONMENT_FILE", "CONFIG_FILE", "LOG_FILE", "PREDICTION_KEYS",
+    "EXAMPLE_PAIR_FILE", "ENVIRONMENT_FILE", "CONFIG_FILE", "LOG_FILE", "INPUTS_FILE",
+    "LOCK_FILE", "PREDICTION_KEYS",
     "ENTRY_KEYS", "INTERPRETABILITY_KEYS", "STUDY_KEYS", "DATASET_KEYS", "SPLIT_KEYS",
     "run_name", "predictions_file", "model_folder",
 ]
@@ -47,6 +50,8 @@ EXAMPLE_PAIR_FILE = "example_pair.npz"
 ENVIRONMENT_FILE = "environment.json"
 CONFIG_FILE = "config.yaml"
 LOG_FILE = "study.log"
+INPUTS_FILE = "inputs.json"
+LOCK_FILE = "study.lock"
 
 #: Codes of the ``split`` array in a predictions file.
 SPLIT_CODES = {"train": 0, "val": 1, "test": 2}

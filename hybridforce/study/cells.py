@@ -9,7 +9,10 @@
 
 Every file is written atomically (:mod:`hybridforce.atomic`), so a killed cell leaves either
 its complete output or none; the done marker carries the hash of the cell's spec, so a
-resumed study recomputes a cell only when its configuration changed.
+resumed study recomputes a cell only when its configuration changed or its outputs are gone
+or damaged (:func:`feature_chunk_problem`, :func:`saved_outputs_problem`). A cell that
+finds its data set file changed (:mod:`hybridforce.study.inputs`) raises
+:class:`~hybridforce.study.inputs.DatasetChangedError`, which stops the study.
 """
 
 from __future__ import annotations
@@ -22,15 +25,20 @@ from pathlib import Path
 import numpy as np
 
 from hybridforce.atomic import atomic_directory, atomic_savez, atomic_write_json
+from hybridforce.errors import InputError
 from hybridforce.metrics import coverage, target_metrics
 from hybridforce.results import entries
 from hybridforce.results.format import SPLIT_CODES
+from hybridforce.study.inputs import DatasetChangedError, check_dataset_unchanged
 from hybridforce.timing import time_each
 
-__all__ = ["feature_cell", "pipeline_cell", "load_features", "target_values"]
+__all__ = ["feature_cell", "pipeline_cell", "load_features", "target_values",
+           "feature_chunk_problem", "saved_outputs_problem"]
 
 logger = logging.getLogger(__name__)
 
+#: Arrays of a feature chunk file.
+_CHUNK_KEYS = ("index", "features", "names", "time_s")
 #: Columns of the Boussinesq–Cerruti load (N at the nominal modulus) among the features.
 _INVERSION_COLUMNS = ("inv_fx_N", "inv_fy_N", "inv_fz_N")
 
@@ -55,6 +63,7 @@ def feature_cell(spec: dict) -> dict:
     from hybridforce.pipeline.registry import build_component
 
     ds = load_dataset(spec["dataset"])
+    _check_dataset(spec)
     X = ds.pairs(np.asarray(spec["indices"], dtype=np.int64))
     stage = build_component("feature", spec["stage"]["name"], spec["stage"]["params"],
                             spacing_mm=spec["spacing_mm"])
@@ -64,27 +73,101 @@ def feature_cell(spec: dict) -> dict:
     names = [str(n) for n in stage.get_feature_names_out()]
     path = Path(spec["file"])
     path.parent.mkdir(parents=True, exist_ok=True)
+    _check_dataset(spec)
     atomic_savez(path, index=X.indices, features=F, names=np.asarray(names, dtype=str),
                  time_s=np.float64(elapsed))
     ds.close()
     return {"file": str(path), "n": len(X), "width": int(F.shape[1]), "time_s": elapsed}
 
 
+def _check_dataset(spec: dict) -> None:
+    """Stop the cell if the data set file is not the one the study started with."""
+    if spec.get("dataset_identity"):
+        check_dataset_unchanged(spec["dataset_identity"], when="while the study ran")
+
+
+def _try_read_chunk(file) -> tuple[dict[str, np.ndarray] | None, str | None]:
+    """``(arrays, None)`` of a feature chunk, or ``(None, what is wrong)`` for a damaged file."""
+    try:
+        with np.load(file, allow_pickle=False) as z:
+            return {key: np.asarray(z[key]) for key in _CHUNK_KEYS}, None
+    except Exception as exc:  # noqa: BLE001 - zip, CRC, pickle and key errors alike
+        return None, f"damaged feature chunk ({type(exc).__name__}: {exc})"
+
+
+def _read_chunk(file) -> dict[str, np.ndarray]:
+    """The arrays of a feature chunk; InputError (one line) for a damaged file."""
+    arrays, problem = _try_read_chunk(file)
+    if problem is not None:
+        raise InputError(f"{file}: {problem}; rerun the study with --resume to recompute it")
+    return arrays
+
+
+def feature_chunk_problem(file, indices) -> str | None:
+    """What is wrong with a feature chunk expected to hold samples ``indices``, or None.
+
+    Reads the whole chunk: a truncated or corrupted file (a bad zip, a CRC error), missing
+    arrays, other samples or inconsistent widths are all problems.
+    """
+    z, problem = _try_read_chunk(file)
+    if problem is not None:
+        return problem
+    F, index, names = z["features"], z["index"], z["names"]
+    if index.ndim != 1 or not np.array_equal(index, np.asarray(indices)):
+        return "it holds other samples than expected"
+    if F.ndim != 2 or F.shape[0] != index.size or names.shape != (F.shape[1],):
+        return (f"inconsistent arrays (features {F.shape}, index {index.shape}, names "
+                f"{names.shape})")
+    return None
+
+
 def load_features(files: list[str], n_samples: int) -> tuple[np.ndarray, list[str], float]:
     """Assemble one stage's chunks into ``(n_samples, k)`` (NaN rows where not computed).
 
     Returns the features, their names and the summed computing time (s).
+
+    Raises
+    ------
+    InputError
+        A chunk is damaged (named in the message; ``--resume`` recomputes it).
     """
     F, names, total = None, [], 0.0
     for file in files:
-        with np.load(file, allow_pickle=False) as z:
-            block, index = z["features"], z["index"]
-            if F is None:
-                F = np.full((n_samples, block.shape[1]), np.nan)
-                names = [str(n) for n in z["names"]]
-            F[index] = block
-            total += float(z["time_s"])
+        z = _read_chunk(file)
+        block, index = z["features"], z["index"]
+        if F is None:
+            F = np.full((n_samples, block.shape[1]), np.nan)
+            names = [str(n) for n in z["names"]]
+        F[index] = block
+        total += float(z["time_s"])
     return F, names, total
+
+
+def saved_outputs_problem(out: Path, entry: dict) -> str | None:
+    """What is missing or damaged among a finished run's saved outputs, or None.
+
+    The predictions file must open with its arrays; the model folder must hold its manifest.
+    """
+    from hybridforce.pipeline.force_pipeline import PIPELINE_FILE
+    from hybridforce.results.format import PREDICTION_KEYS
+
+    predictions, model = entry.get("predictions"), entry.get("model")
+    if predictions:
+        try:
+            with np.load(Path(out) / predictions, allow_pickle=False) as z:
+                missing = [key for key in PREDICTION_KEYS if key not in z.files]
+                for key in z.files:
+                    z[key]  # reads and checks the CRC of every array
+        except FileNotFoundError:
+            return f"{predictions} is missing"
+        except Exception as exc:  # noqa: BLE001 - any damage of the file
+            return f"{predictions} is damaged ({type(exc).__name__})"
+        if missing:
+            return f"{predictions} lacks {missing}"
+    if model and not (Path(out) / model / PIPELINE_FILE).is_file():
+        return f"{model} is missing" if not (Path(out) / model).exists() else \
+            f"{model}/{PIPELINE_FILE} is missing"
+    return None
 
 
 # -- pipelines --------------------------------------------------------------------------------
@@ -122,7 +205,10 @@ def pipeline_cell(spec: dict) -> dict:
     t_start = time.perf_counter()
     try:
         entry = _run_pipeline(spec)
+    except DatasetChangedError:
+        raise
     except Exception as exc:  # noqa: BLE001 - a cell reports any failure in its entry
+        _check_dataset(spec)  # an error caused by a changed data set stops the study
         logger.error("pipeline %s failed: %s\n%s", spec["run"], exc,
                      entries.failure_traceback(exc))
         entry = entries.failed_entry(spec["entry"], exc)
@@ -148,6 +234,7 @@ def _run_pipeline(spec: dict) -> dict:
 
     contract = InputContract.from_dict(spec["contract"])
     data = _load_cell_data(spec, contract.target)
+    _check_dataset(spec)
     pipe = build_pipeline(spec["pipeline"], contract=contract, seed=spec["seed"])
     fit = _fit(pipe, data, spec["feature_files"])
     y_pred, y_std = _predict_used(pipe, data, fit)
@@ -161,6 +248,7 @@ def _run_pipeline(spec: dict) -> dict:
         if test_metrics is not None:
             metrics["test_smoothed"] = test_metrics
     latencies = _single_pair_latencies(pipe, data, spec["latency_pairs"])
+    _check_dataset(spec)
     _save_outputs(Path(spec["out"]), spec["run"], pipe, arrays)
     info = entries.interpretability(pipe)
     if fit.inversion is not None:

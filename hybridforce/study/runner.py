@@ -6,14 +6,19 @@ pipeline × seed in its own cell; gather the cells' entries into ``results.json`
 report. The folder layout is :mod:`hybridforce.results.format`'s.
 
 Every file is written atomically; with ``resume=True`` finished cells are kept (their spec
-hash must match and their outputs must be there) and only the rest runs. Ctrl-C stops the
-cells, writes ``results.json`` of what finished (``study.status = "interrupted"``) and
-re-raises.
+hash must match and their outputs must be there and readable) and only the rest runs; a
+damaged feature chunk is recomputed. Ctrl-C stops the cells, writes ``results.json`` of what
+finished (``study.status = "interrupted"``) and re-raises.
+
+One run at a time writes a folder (:mod:`hybridforce.study.lock`). The data set file is
+identified when the study starts (:mod:`hybridforce.study.inputs`, recorded in
+``inputs.json``); if it changed since the previous run of the folder, or changes while the
+study runs, the study stops with a :class:`~hybridforce.study.inputs.DatasetChangedError`
+rather than mix two data sets.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 from dataclasses import dataclass, field
@@ -25,6 +30,7 @@ import yaml
 
 from hybridforce.atomic import atomic_write_json, atomic_write_text
 from hybridforce.errors import InputError
+from hybridforce.jsonfile import read_json_file
 from hybridforce.metrics import mean_absolute_error
 from hybridforce.results import entries
 from hybridforce.results.format import (
@@ -32,15 +38,25 @@ from hybridforce.results.format import (
     CONFIG_FILE,
     ENVIRONMENT_FILE,
     FEATURES_DIR,
+    INPUTS_FILE,
+    LOCK_FILE,
     LOG_FILE,
     MODELS_DIR,
     PREDICTIONS_DIR,
     run_name,
 )
 from hybridforce.serialization import config_hash
-from hybridforce.study.cells import feature_cell, pipeline_cell, target_values
+from hybridforce.study.cells import (
+    feature_cell,
+    feature_chunk_problem,
+    pipeline_cell,
+    saved_outputs_problem,
+    target_values,
+)
 from hybridforce.study.data import prepare_dataset, split_indices
 from hybridforce.study.executors import make_executor
+from hybridforce.study.inputs import check_dataset_unchanged, dataset_identity
+from hybridforce.study.lock import study_lock
 from hybridforce.study.schema import StudyConfig
 from hybridforce.study.validation import validate_study_file
 
@@ -70,6 +86,7 @@ class _Study:
     sections: dict = field(default_factory=dict)
     specs: list = field(default_factory=list)
     entries: dict = field(default_factory=dict)
+    identity: dict = field(default_factory=dict)
 
 
 def _attach_log(out: Path):
@@ -94,10 +111,19 @@ def _attach_log(out: Path):
     return detach
 
 
-def _prepare_out(out: Path, resume: bool) -> None:
+def _create_out(out: Path) -> None:
+    """The output folder exists (to hold the lock) or an InputError says why it cannot."""
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: --out names a file, not a folder")
-    if out.exists() and not resume and any(out.iterdir()):
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{out}: cannot create the output folder ({exc.strerror})") from None
+
+
+def _prepare_out(out: Path, resume: bool) -> None:
+    """Under the folder's lock: refuse a used folder without ``resume``; make the subfolders."""
+    if not resume and any(p.name != LOCK_FILE for p in out.iterdir()):
         raise InputError(f"{out}: output folder exists and is not empty; rerun with --resume "
                          "to continue it or choose another --out")
     try:
@@ -125,6 +151,8 @@ def _load_data(study: _Study) -> None:
     cfg = study.cfg
     study.ds_path = prepare_dataset(cfg.dataset)
     ds = study.ds = load_dataset(study.ds_path)
+    study.identity = _recorded_identity(study.out, dataset_identity(study.ds_path,
+                                                                    ds.fingerprint))
     study.contract = InputContract.of_dataset(ds, cfg.target)
     y = target_values(ds, study.contract.target)
     unlabelled = int(np.isnan(y).any(axis=1).sum())
@@ -140,6 +168,29 @@ def _load_data(study: _Study) -> None:
     }
     study.sections["dataset"] = _dataset_section(study, y)
     study.sections["target"] = study.contract.target.describe()
+
+
+def _recorded_identity(out: Path, identity: dict) -> dict:
+    """Compare the data set with the one an earlier run of this folder read, then record it.
+
+    Raises
+    ------
+    DatasetChangedError
+        The same file as in the earlier run, but changed since (size or content).
+    """
+    path = out / INPUTS_FILE
+    if path.is_file():
+        try:
+            earlier = read_json_file(path, what="record of the study's inputs").get("dataset")
+        except (InputError, AttributeError) as exc:
+            logger.warning("%s is unreadable (%s); recording the data set anew", path, exc)
+            earlier = None
+        if isinstance(earlier, dict) and earlier.get("path") == identity["path"]:
+            check_dataset_unchanged(earlier, when=f"since the previous run of {out}")
+        elif isinstance(earlier, dict):
+            logger.info("the data set is now %s (was %s)", identity["path"], earlier.get("path"))
+    atomic_write_json(path, {"dataset": identity})
+    return identity
 
 
 def _dataset_section(study: _Study, y: np.ndarray) -> dict:
@@ -185,11 +236,16 @@ def _feature_jobs(study: _Study) -> tuple[list[dict], dict[str, list[str]]]:
         for c, start in enumerate(range(0, n, chunk)):
             file = study.out / FEATURES_DIR / key / f"chunk-{c:04d}.npz"
             files[key].append(str(file))
-            if not file.is_file():
-                jobs.append({"dataset": str(study.ds_path),
-                             "indices": list(range(start, min(start + chunk, n))),
-                             "stage": stage, "spacing_mm": list(ds.spacing_mm),
-                             "file": str(file)})
+            indices = list(range(start, min(start + chunk, n)))
+            if file.is_file():
+                problem = feature_chunk_problem(file, indices)
+                if problem is None:
+                    continue
+                logger.warning("%s: %s; recomputing it", file, problem)
+                file.unlink()
+            jobs.append({"dataset": str(study.ds_path), "dataset_identity": study.identity,
+                         "indices": indices, "stage": stage,
+                         "spacing_mm": list(ds.spacing_mm), "file": str(file)})
     return jobs, files
 
 
@@ -218,6 +274,7 @@ def _cell_spec(study: _Study, p, repeat: int, seed: int, files) -> dict:
         "streaming": bool(np.any(ds.sequences >= 0)),
         "entry": entries.entry_head(description, repeat, seed),
         "marker": str(study.out / CELLS_DIR / f"{run}.json"),
+        "dataset_identity": study.identity,
     }
     spec["key"] = config_hash({k: spec[k] for k in ("pipeline", "seed", "split", "contract",
                                                     "latency_pairs", "coverage_sigma",
@@ -232,20 +289,19 @@ def _finished_entry(spec: dict, out: Path) -> dict | None:
     if not marker.is_file():
         return None
     try:
-        cell = json.loads(marker.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        cell = {}
+        cell = read_json_file(marker, what="done marker")
+    except InputError as exc:
+        logger.warning("%s; refitting %s", exc, spec["run"])
+        return None
     cell = cell if isinstance(cell, dict) else {}
     entry = cell.get("entry") if isinstance(cell, dict) else None
     if cell.get("key") != spec["key"] or not isinstance(entry, dict) \
             or entry.get("status") != "done":
         logger.info("%s: configuration changed or run failed; refitting", spec["run"])
         return None
-    missing = [rel for rel in (entry.get("predictions"), entry.get("model"))
-               if rel and not (out / rel).exists()]
-    if missing:
-        logger.warning("%s: finished earlier, but %s is missing; refitting", spec["run"],
-                       ", ".join(missing))
+    problem = saved_outputs_problem(out, entry)
+    if problem:
+        logger.warning("%s: finished earlier, but %s; refitting", spec["run"], problem)
         return None
     return entry
 
@@ -346,14 +402,24 @@ def run_study(file: str | os.PathLike, out: str | os.PathLike | None = None, res
     InputError
         Bad study file, missing data, or an existing output folder without ``resume``.
     """
-    from hybridforce.environment import environment
-
     file = Path(file)
     cfg = validate_study_file(file)
     out = Path(out) if out is not None else Path("reports") / cfg.name
-    _prepare_out(out, resume)
+    _create_out(out)
+    with study_lock(out):
+        _prepare_out(out, resume)
+        _run_locked(_Study(cfg=cfg, file=file, out=out, started=_now()), resume, executor,
+                    scheduler)
+    return out
+
+
+def _run_locked(study: _Study, resume: bool, executor: str | None,
+                scheduler: str | None) -> None:
+    """The steps of :func:`run_study`, holding the output folder's lock."""
+    from hybridforce.environment import environment
+
+    cfg, out = study.cfg, study.out
     detach_log = _attach_log(out)
-    study = _Study(cfg=cfg, file=file, out=out, started=_now())
     try:
         logger.info("study %s: %d pipelines x %d repeats -> %s", cfg.name, len(cfg.pipelines),
                     len(cfg.run_seeds), out)
@@ -362,16 +428,17 @@ def run_study(file: str | os.PathLike, out: str | os.PathLike | None = None, res
         atomic_write_json(out / ENVIRONMENT_FILE, env)
         with make_executor(cfg.executor, kind=executor, scheduler=scheduler) as pool:
             env["executor"] = pool.describe()
-            atomic_write_text(out / CONFIG_FILE, _resolved_config(cfg, file, study.ds_path,
-                                                                  pool))
+            atomic_write_text(out / CONFIG_FILE, _resolved_config(cfg, study.file,
+                                                                  study.ds_path, pool))
             files = _compute_features(study, pool)
+            check_dataset_unchanged(study.identity, when="while the study ran")
             _fit_pipelines(study, pool, files, resume)
+        check_dataset_unchanged(study.identity, when="while the study ran")
         _finish(study)
     finally:
         if study.ds is not None:
             study.ds.close()
         detach_log()
-    return out
 
 
 def _log_entry(entry: dict) -> None:
