@@ -11,7 +11,11 @@ A saved model is a directory with two files:
 
 Loading never executes code from the files: the class is looked up by name in an allow-list
 (:func:`register_model_class`), the tensor file must match the SHA-256 recorded in
-``model.json``, and the class rebuilds itself from the JSON config and the arrays. A class is
+``model.json``, its tensors the names, dtypes and shapes recorded there, and the class
+rebuilds itself from the JSON config and the arrays. Sizes are checked before reading
+(:data:`~hybridforce.limits.JSON_FILE_BYTES`, :data:`~hybridforce.limits.MODEL_FILE_BYTES`,
+:data:`~hybridforce.limits.TENSOR_HEADER_BYTES`), so a damaged or forged file is one
+:class:`~hybridforce.errors.InputError` line, never a traceback or a huge allocation. A class is
 persistable when it implements ``_get_state() -> (json_safe_dict, dict_of_ndarrays)`` and the
 classmethod ``_from_state(config, arrays)``.
 """
@@ -19,7 +23,6 @@ classmethod ``_from_state(config, arrays)``.
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 from collections.abc import Callable
 from datetime import UTC, datetime
@@ -30,6 +33,8 @@ import safetensors.numpy
 
 from hybridforce.atomic import atomic_write_bytes, atomic_write_json
 from hybridforce.errors import InputError, nearest_name
+from hybridforce.jsonfile import read_json_file
+from hybridforce.limits import MODEL_FILE_BYTES, TENSOR_HEADER_BYTES
 
 __all__ = ["save_estimator", "load_estimator", "register_model_class",
            "register_lazy_model_class", "MODEL_FORMAT"]
@@ -143,8 +148,9 @@ def load_estimator(directory):
     Raises
     ------
     InputError
-        Missing, foreign (no format marker), newer-format, unknown-class or tampered
-        (checksum mismatch) files, named in the message.
+        Missing, foreign (no format marker), newer-format, unknown-class, oversized,
+        truncated, tampered (checksum mismatch) or forged (header, tensors other than
+        recorded) files, named in the message.
     """
     directory = Path(directory)
     if directory.name == MODEL_FILE:
@@ -153,11 +159,7 @@ def load_estimator(directory):
     if not model_file.is_file():
         raise InputError(f"{model_file}: no such file; expected a model directory written by "
                          "save_estimator (model.json + model.safetensors)")
-    try:
-        document = json.loads(model_file.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"{model_file}: not a hybridforce model file (invalid JSON: {exc})") \
-            from None
+    document = read_json_file(model_file, what="hybridforce model file")
     if not isinstance(document, dict) or document.get("format") != MODEL_FORMAT:
         raise InputError(f"{model_file}: not a hybridforce model file (no "
                          f"'format': {MODEL_FORMAT!r} marker); refusing to load it")
@@ -170,17 +172,68 @@ def load_estimator(directory):
     if not isinstance(tensors, dict) or tensors.get("file") != TENSOR_FILE:
         raise InputError(f"{model_file}: 'tensors' must name {TENSOR_FILE!r} and its sha256")
     tensor_file = directory / TENSOR_FILE
-    if not tensor_file.is_file():
-        raise InputError(f"{tensor_file}: no such file; the model directory is incomplete")
-    payload = tensor_file.read_bytes()
+    payload = _read_tensor_file(tensor_file)
     digest = hashlib.sha256(payload).hexdigest()
     if digest != tensors.get("sha256"):
         raise InputError(f"{tensor_file}: sha256 {digest} does not match the "
                          f"{tensors.get('sha256')!r} recorded in {model_file}; the model files "
                          "were modified or mixed up, refusing to load them")
-    arrays = safetensors.numpy.load(payload)
+    try:
+        arrays = safetensors.numpy.load(payload)
+    except Exception as exc:  # noqa: BLE001 - SafetensorError and whatever a forged file causes
+        raise InputError(f"{tensor_file}: not a readable safetensors file "
+                         f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") \
+            from None
+    _check_recorded_arrays(arrays, tensors.get("arrays"), tensor_file, model_file)
     try:
         return cls._from_state(document["config"], arrays)
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
         raise InputError(f"{model_file}: inconsistent {document['class']} state "
                          f"({type(exc).__name__}: {exc})") from None
+
+
+def _read_tensor_file(path: Path) -> bytes:
+    """The bytes of a safetensors file, after checking its size and its header's length.
+
+    A safetensors file is an 8-byte little-endian header length ``n``, ``n`` bytes of JSON
+    header, then the tensor data. The length is checked against the file's size and
+    :data:`~hybridforce.limits.TENSOR_HEADER_BYTES` before anything else is read, so a
+    forged length (2^62) is one line, never an allocation.
+    """
+    if not path.is_file():
+        raise InputError(f"{path}: no such file; the model directory is incomplete")
+    size = path.stat().st_size
+    MODEL_FILE_BYTES.check(size, str(path))
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if len(head) < 8:
+            raise InputError(f"{path}: {size} bytes, too short for a safetensors file "
+                             "(truncated?)")
+        header_bytes = int.from_bytes(head, "little")
+        if header_bytes > size - 8:
+            raise InputError(f"{path}: its header claims {header_bytes} bytes but the file "
+                             f"has {size - 8} after the length field; truncated or not a "
+                             "safetensors file")
+        TENSOR_HEADER_BYTES.check(header_bytes, f"{path}: header")
+        return head + f.read()
+
+
+def _check_recorded_arrays(arrays: dict, recorded, tensor_file: Path, model_file: Path) -> None:
+    """The tensors must be those ``model.json`` records: same names, dtypes and shapes."""
+    if not isinstance(recorded, dict):
+        return  # written before the record existed: nothing to compare
+    found = {name: {"dtype": str(a.dtype), "shape": list(a.shape)} for name, a in arrays.items()}
+    expected = {str(name): {"dtype": str((spec or {}).get("dtype")),
+                            "shape": list((spec or {}).get("shape") or [])}
+                for name, spec in recorded.items() if isinstance(spec, dict) or spec is None}
+    if found == expected:
+        return
+    def text(spec):
+        return "none" if spec is None else f"{spec['dtype']}{spec['shape']}"
+
+    differ = [f"{name}: {text(expected.get(name))} recorded, {text(found.get(name))} stored"
+              for name in sorted(set(found) | set(expected))
+              if found.get(name) != expected.get(name)]
+    raise InputError(f"{tensor_file}: the tensors differ from those recorded in {model_file} "
+                     f"({'; '.join(differ[:4])}{'; ...' if len(differ) > 4 else ''}); refusing "
+                     "to load them")
