@@ -17,7 +17,6 @@ before the regression.
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -28,6 +27,8 @@ from typing import Any
 import numpy as np
 
 from hybridforce.errors import InputError
+from hybridforce.jsonfile import read_json_file
+from hybridforce.results.document import check_results_document
 from hybridforce.results.format import (
     DATASET_KEYS,
     ENTRY_KEYS,
@@ -160,8 +161,7 @@ class PipelineRun:
         if not path.is_file():
             logger.warning("predictions of pipeline %r not found: %s", self.name, path)
             return None
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {key: npz[key] for key in npz.files}
+        arrays = read_npz(path, what="predictions file")
         missing = [key for key in PREDICTION_KEYS if key not in arrays]
         if missing:
             raise InputError(f"{path}: missing arrays {missing}; a predictions file holds "
@@ -214,8 +214,7 @@ class ExamplePair:
 
     @classmethod
     def from_file(cls, path: Path) -> ExamplePair:
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {key: npz[key] for key in npz.files}
+        arrays = read_npz(path, what="example pair")
         required = ("reference", "deformed", "flow", "spacing_mm", "force_N")
         missing = [key for key in required if key not in arrays]
         if missing:
@@ -303,6 +302,22 @@ class StudyResults:
         return ExamplePair.from_file(path) if path.is_file() else None
 
 
+def read_npz(path: Path, *, what: str) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` file written by a study (no pickled objects).
+
+    Raises
+    ------
+    InputError
+        One line naming the file: not a zip, truncated, a CRC error, an object array.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            return {key: npz[key] for key in npz.files}
+    except Exception as exc:  # noqa: BLE001 - zip, CRC, EOF, pickle and format errors alike
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InputError(f"{path}: damaged {what} ({reason})") from None
+
+
 def _target_of(results: dict) -> Target:
     block = results.get("target") or {"name": "force"}
     target = get_target(block.get("name"))
@@ -330,10 +345,7 @@ def read_results_document(study_dir) -> tuple[Path, dict]:
     if not path.is_file():
         raise InputError(f"{path} not found: {study_dir} is not a finished study folder "
                          "(`hybridforce study run` writes results.json)")
-    try:
-        results = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path} is not valid JSON: {exc}") from None
+    results = read_json_file(path, what="results.json")
     if not isinstance(results, dict) or results.get("schema") != RESULTS_SCHEMA:
         found = results.get("schema") if isinstance(results, dict) else type(results).__name__
         raise InputError(f"{path}: schema {found!r} is not {RESULTS_SCHEMA!r}")
@@ -344,6 +356,7 @@ def read_results_document(study_dir) -> tuple[Path, dict]:
                          f"{', '.join(map(str, READABLE_VERSIONS))}")
     if not isinstance(results.get("pipelines"), list):
         raise InputError(f"{path}: key 'pipelines' must be a list of pipeline entries")
+    check_results_document(path, results)
     return study_dir, results
 
 
@@ -351,6 +364,5 @@ def load_study_results(study_dir) -> StudyResults:
     """Read ``study_dir/results.json`` (see :func:`read_results_document`)."""
     study_dir, results = read_results_document(study_dir)
     target = _target_of(results)
-    runs = [PipelineRun(entry, study_dir, target) for entry in results["pipelines"]
-            if isinstance(entry, dict)]
+    runs = [PipelineRun(entry, study_dir, target) for entry in results["pipelines"]]
     return StudyResults(study_dir=study_dir, results=results, runs=runs)
