@@ -378,7 +378,18 @@ def main(argv=None) -> int:
     the reader of the standard output went away (``hybridforce info data.h5 | head -1``).
     """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except BrokenPipeError:  # --help into a closed pipe
+        _silence_stdout()
+        return EXIT_BROKEN_PIPE
+    except SystemExit as exc:  # --help, --version: what they printed must reach the reader
+        try:
+            sys.stdout.flush()
+        except BrokenPipeError:
+            _silence_stdout()
+            raise SystemExit(EXIT_BROKEN_PIPE) from None
+        raise exc
     saved = (logger.handlers[:], logger.level, logger.propagate)
     _configure_logging(args.verbose, args.quiet)
     try:
