@@ -54,9 +54,11 @@ def read_json_file(path: str | os.PathLike, *, what: str = "JSON file") -> Any:
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
-        ending = " (the file ends early: truncated?)" if exc.pos >= len(text.rstrip()) else ""
-        raise InputError(f"{path} is not valid JSON: {exc.msg} at line {exc.lineno}, column "
-                         f"{exc.colno}{ending}") from None
+        # an unterminated string is one whose closing quote the parser did not find by the end
+        at_end = exc.pos >= len(text.rstrip()) or exc.msg.startswith("Unterminated string")
+        ending = "; the file ends early (truncated?)" if at_end else ""
+        raise InputError(f"{path} is not valid JSON: {exc.msg} (line {exc.lineno}, column "
+                         f"{exc.colno}){ending}") from None
     except RecursionError:
         raise InputError(f"{path}: is not a {what} (its JSON is nested too deeply to "
                          "read)") from None
