@@ -52,14 +52,14 @@ def dataset_identity(path: str | os.PathLike, fingerprint: str | None = None) ->
     Returns
     -------
     dict
-        ``path`` (absolute), ``size`` (bytes), ``mtime_ns``, ``modified`` (ISO time),
-        ``fingerprint`` and ``sha256``.
+        ``path`` (as given: the study's cells name the file so), ``absolute_path``, ``size``
+        (bytes), ``mtime_ns``, ``modified`` (ISO time), ``fingerprint`` and ``sha256``.
     """
     path = Path(path)
     stat = path.stat()
-    return {"path": str(path.absolute()), "size": stat.st_size, "mtime_ns": stat.st_mtime_ns,
-            "modified": _iso(stat.st_mtime_ns), "fingerprint": fingerprint,
-            "sha256": file_sha256(path)}
+    return {"path": str(path), "absolute_path": str(path.absolute()), "size": stat.st_size,
+            "mtime_ns": stat.st_mtime_ns, "modified": _iso(stat.st_mtime_ns),
+            "fingerprint": fingerprint, "sha256": file_sha256(path)}
 
 
 def _iso(mtime_ns: int) -> str:
