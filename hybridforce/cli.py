@@ -41,6 +41,20 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _grid_edge(text: str) -> int:
+    """The edge of a cubic working grid: a positive integer whose cube is within
+    :data:`~hybridforce.limits.GRID_VOXELS`."""
+    from hybridforce.errors import InputError
+    from hybridforce.limits import GRID_VOXELS
+
+    edge = _positive_int(text)
+    try:
+        GRID_VOXELS.check(edge ** 3, f"cubic working grid of edge {edge}")
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return edge
+
+
 class _GridShape(argparse.Action):
     """``--shape Z Y X``: three sizes checked as a working grid when parsed (before any work):
     at least :data:`~hybridforce.grid.MIN_GRID_EDGE` voxels per axis and at most
@@ -269,7 +283,7 @@ def _cmd_stream(args):
 def _add_bench(sub):
     p = sub.add_parser("bench", help="benchmarks: simulate, flow, estimators, cnn, stream")
     p.add_argument("name", help="benchmark name")
-    p.add_argument("--sizes", type=_positive_int, nargs="+", default=None,
+    p.add_argument("--sizes", type=_grid_edge, nargs="+", default=None,
                    help="edges of the cubic working grid (default: 32 64)")
     p.add_argument("--repeats", type=_positive_int, default=None,
                    help="timing repeats (default: the benchmark's)")

@@ -84,6 +84,16 @@ def test_a_grid_over_the_voxel_limit_is_refused_before_any_work(argv, env, patte
     assert snapshot(tmp_path) == {}                      # no .partial, no dataset
 
 
+@pytest.mark.parametrize("sizes, pattern", [
+    (["100000"], r"argument --sizes: cubic working grid of edge 100000: 1,000,000,000,000,000 "
+                 r"voxels exceeds the limit of 16,777,216 voxels"),
+    (["32", "512"], r"cubic working grid of edge 512: 134,217,728 voxels exceeds the limit"),
+], ids=["huge", "one_of_two"])
+def test_a_benchmark_grid_over_the_voxel_limit_is_refused_when_parsed(sizes, pattern, capsys):
+    code, _, err = run_main(capsys, "bench", "flow", "--sizes", *sizes)
+    assert_one_line_error(code, err, 2, pattern)
+
+
 def _no_work(*args, **kwargs):
     raise AssertionError("the simulation was planned before its output was checked")
 

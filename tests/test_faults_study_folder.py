@@ -32,6 +32,7 @@ import hybridforce.study.lock as lock_module
 from hybridforce.errors import InputError
 from hybridforce.sim import simulate_dataset
 from hybridforce.study import cells, runner
+from hybridforce.study.executors import local_workers
 from hybridforce.study.lock import lock_holder, process_start_ticks, study_lock
 
 FLOW = {"flow": {"flow_params": {"levels": 2}}}
@@ -374,3 +375,11 @@ def test_a_run_whose_saved_outputs_are_damaged_is_refitted_on_resume(damage, log
     for old, new in zip(before["pipelines"], _results(copy)["pipelines"]):
         assert new["metrics"]["test"]["mae_mN"] == pytest.approx(old["metrics"]["test"]
                                                                  ["mae_mN"], rel=1e-12)
+
+
+# -- what a study may ask of this machine ---------------------------------------------------------
+@pytest.mark.parametrize("asked", [10_000, 3])
+def test_local_workers_are_capped_at_the_cpus_available(asked, caplog):
+    available = len(os.sched_getaffinity(0))
+    assert local_workers(asked) == min(asked, available)
+    assert ("CPUs available" in caplog.text) == (asked > available)

@@ -26,7 +26,7 @@ from contextlib import contextmanager
 from hybridforce.progress import progress
 
 __all__ = ["Executor", "LocalExecutor", "DaskExecutor", "make_executor", "limit_threads",
-           "EXECUTORS"]
+           "local_workers", "EXECUTORS"]
 
 logger = logging.getLogger(__name__)
 
@@ -248,15 +248,32 @@ class DaskExecutor(Executor):
 EXECUTORS = {"local": LocalExecutor, "dask": DaskExecutor}
 
 
+def local_workers(workers: int) -> int:
+    """Worker processes to start on this machine: ``workers``, at most one per CPU available.
+
+    Every worker imports torch and holds its cell's data; more of them than CPUs only adds
+    memory (a YAML asking for 1,000 workers would otherwise start 1,000 processes).
+    """
+    available = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
+    if workers > available:
+        logger.warning("executor.workers: %d asked for, %d CPUs available: starting %d",
+                       workers, available, available)
+    return max(1, min(int(workers), available))
+
+
 def make_executor(spec, *, kind: str | None = None, scheduler: str | None = None) -> Executor:
     """The executor of an :class:`~.schema.ExecutorSpec`, with command-line overrides.
 
-    ``scheduler`` implies ``kind="dask"``.
+    ``scheduler`` implies ``kind="dask"``. Workers started on this machine (a local pool, a
+    local dask cluster) are capped by :func:`local_workers`.
     """
     from hybridforce.errors import look_up_option
 
     kind = kind or ("dask" if scheduler else spec.kind)
     look_up_option(kind, EXECUTORS, what="executor")
     if kind == "dask":
-        return DaskExecutor(scheduler or spec.scheduler, spec.workers, spec.threads_per_worker)
-    return LocalExecutor(spec.workers, spec.threads_per_worker)
+        address = scheduler or spec.scheduler
+        workers = spec.workers if address else local_workers(spec.workers)
+        return DaskExecutor(address, workers, spec.threads_per_worker)
+    return LocalExecutor(local_workers(spec.workers), spec.threads_per_worker)
