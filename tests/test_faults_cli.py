@@ -216,3 +216,17 @@ def _raiser(exc):
     def command(args):
         raise exc
     return command
+
+
+# -- study init: a template never replaces a file without --force, nor a folder ever ---------
+@pytest.mark.parametrize("setup, extra, pattern", [
+    (lambda t: _file(t, "s.yaml"), [], r"s\.yaml: file exists; pass --force to overwrite it"),
+    (lambda t: _folder(t, "s.yaml"), ["--force"],
+     r"s\.yaml: is a folder; give the study file to write"),
+], ids=["exists", "folder_even_with_force"])
+def test_study_init_refuses_to_replace(setup, extra, pattern, tmp_path, capsys):
+    setup(tmp_path)
+    before = snapshot(tmp_path)
+    code, _, err = run_main(capsys, "study", "init", tmp_path / "s.yaml", *extra)
+    assert_one_line_error(code, err, 2, pattern)
+    assert snapshot(tmp_path) == before

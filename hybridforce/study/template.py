@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from hybridforce.atomic import atomic_write_text
 from hybridforce.errors import InputError
 
 __all__ = ["TEMPLATE", "write_template"]
@@ -70,16 +71,16 @@ def write_template(path: str | os.PathLike = "study.yaml", *, overwrite: bool = 
     Raises
     ------
     InputError
-        ``path`` exists and ``overwrite`` is False.
+        ``path`` is a folder, or exists and ``overwrite`` is False.
     """
     path = Path(path)
-    if path.exists() and not overwrite:
-        raise InputError(f"{path}: file exists; pass --force to overwrite it")
     if path.is_dir():
         raise InputError(f"{path}: is a folder; give the study file to write (study.yaml)")
+    if path.exists() and not overwrite:
+        raise InputError(f"{path}: file exists; pass --force to overwrite it")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(TEMPLATE, encoding="utf-8")
+        atomic_write_text(path, TEMPLATE)
     except OSError as exc:
         raise InputError(f"{path}: cannot write the template ({exc.strerror or exc})") from None
     return path
