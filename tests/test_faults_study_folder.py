@@ -120,6 +120,17 @@ def test_a_second_run_into_a_locked_folder_is_one_line(resume, tmp_path, dataset
     assert not (work / "out" / "study.lock").exists()           # released with the holder
 
 
+def test_a_folder_that_cannot_hold_the_lock_is_one_line(tmp_path, datasets, capsys,
+                                                         monkeypatch):
+    work = _workspace(tmp_path / "work", datasets[0])
+    monkeypatch.chdir(work)
+    (work / "out" / "study.lock").mkdir(parents=True)
+    monkeypatch.setattr(runner, "_run_locked", _no_study)
+    code, _, err = run_main(capsys, "study", "run", "s.yaml", "--out", "out", "--resume")
+    assert_one_line_error(code, err, 2, r"^error: out: cannot create the lock file study\.lock "
+                          r"\(Is a directory\)$")
+
+
 def _no_study(*args, **kwargs):
     raise AssertionError("the study ran although another run holds its folder")
 

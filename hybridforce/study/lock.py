@@ -161,9 +161,9 @@ def study_lock(folder: str | os.PathLike) -> Iterator[Path]:
         fd = _flock(path, folder) if fcntl is not None else None
         if fd is None:
             fd = _exclusive_file(path, folder)
-    except PermissionError as exc:
+    except OSError as exc:  # read-only, permissions, a folder named study.lock, ...
         raise InputError(f"{folder}: cannot create the lock file {LOCK_FILE} "
-                         f"({exc.strerror})") from None
+                         f"({exc.strerror or exc})") from None
     try:
         yield path
     finally:
