@@ -20,7 +20,7 @@ from pathlib import Path
 
 from hybridforce.errors import InputError
 
-__all__ = ["DatasetChangedError", "dataset_identity", "dataset_change",
+__all__ = ["DatasetChangedError", "dataset_identity", "dataset_change", "stat_unchanged",
            "check_dataset_unchanged", "file_sha256"]
 
 _READ_BYTES = 8 << 20
@@ -64,6 +64,15 @@ def dataset_identity(path: str | os.PathLike, fingerprint: str | None = None) ->
 
 def _iso(mtime_ns: int) -> str:
     return datetime.fromtimestamp(mtime_ns / 1e9, UTC).isoformat(timespec="seconds")
+
+
+def stat_unchanged(recorded: dict) -> bool:
+    """Whether the recorded file has still the recorded size and modification time."""
+    try:
+        stat = Path(recorded["path"]).stat()
+    except OSError:
+        return False
+    return stat.st_size == recorded.get("size") and stat.st_mtime_ns == recorded.get("mtime_ns")
 
 
 def dataset_change(recorded: dict, path: str | os.PathLike | None = None) -> str | None:

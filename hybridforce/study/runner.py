@@ -55,7 +55,11 @@ from hybridforce.study.cells import (
 )
 from hybridforce.study.data import prepare_dataset, split_indices
 from hybridforce.study.executors import make_executor
-from hybridforce.study.inputs import check_dataset_unchanged, dataset_identity
+from hybridforce.study.inputs import (
+    check_dataset_unchanged,
+    dataset_identity,
+    stat_unchanged,
+)
 from hybridforce.study.lock import study_lock
 from hybridforce.study.schema import StudyConfig
 from hybridforce.study.validation import validate_study_file
@@ -151,8 +155,7 @@ def _load_data(study: _Study) -> None:
     cfg = study.cfg
     study.ds_path = prepare_dataset(cfg.dataset)
     ds = study.ds = load_dataset(study.ds_path)
-    study.identity = _recorded_identity(study.out, dataset_identity(study.ds_path,
-                                                                    ds.fingerprint))
+    study.identity = _recorded_identity(study.out, study.ds_path, ds.fingerprint)
     study.contract = InputContract.of_dataset(ds, cfg.target)
     y = target_values(ds, study.contract.target)
     unlabelled = int(np.isnan(y).any(axis=1).sum())
@@ -170,8 +173,12 @@ def _load_data(study: _Study) -> None:
     study.sections["target"] = study.contract.target.describe()
 
 
-def _recorded_identity(out: Path, identity: dict) -> dict:
-    """Compare the data set with the one an earlier run of this folder read, then record it.
+def _recorded_identity(out: Path, ds_path: Path, fingerprint: str) -> dict:
+    """The identity of the data set file (:mod:`~hybridforce.study.inputs`), compared with
+    the one an earlier run of this folder read, then recorded in ``inputs.json``.
+
+    The file is hashed unless the earlier record of the same path still matches its size and
+    modification time.
 
     Raises
     ------
@@ -179,16 +186,19 @@ def _recorded_identity(out: Path, identity: dict) -> dict:
         The same file as in the earlier run, but changed since (size or content).
     """
     path = out / INPUTS_FILE
+    earlier = None
     if path.is_file():
         try:
             earlier = read_json_file(path, what="record of the study's inputs").get("dataset")
         except (InputError, AttributeError) as exc:
             logger.warning("%s is unreadable (%s); recording the data set anew", path, exc)
-            earlier = None
-        if isinstance(earlier, dict) and earlier.get("path") == identity["path"]:
-            check_dataset_unchanged(earlier, when=f"since the previous run of {out}")
-        elif isinstance(earlier, dict):
-            logger.info("the data set is now %s (was %s)", identity["path"], earlier.get("path"))
+    identity = None
+    if isinstance(earlier, dict) and earlier.get("path") == str(ds_path):
+        check_dataset_unchanged(earlier, when=f"since the previous run of {out}")
+        identity = earlier if stat_unchanged(earlier) else None
+    elif isinstance(earlier, dict):
+        logger.info("the data set is now %s (was %s)", ds_path, earlier.get("path"))
+    identity = identity or dataset_identity(ds_path, fingerprint)
     atomic_write_json(path, {"dataset": identity})
     return identity
 
