@@ -174,7 +174,8 @@ CASES = [
     ("unsigned_change", "linear", unsigned_change, {},
      r"model\.safetensors: sha256 [0-9a-f]{64} does not match the '[0-9a-f]{64}' recorded"),
     ("shapes_forged_in_both_files", "gp", _forged("theta", lambda a: a.reshape(-1)), {},
-     r"model\.json: inconsistent GaussianProcessForceEstimator state \(IndexError: "),
+     r"model\.json: inconsistent GaussianProcessForceEstimator state \(ValueError: .*"
+     r"'theta' has shape \(18,\), expected 2 dimensions"),
     ("model_json_truncated", "linear", _model_json(b'{"format": "hybridforce.model", "cl'), {},
      r"model\.json is not valid JSON: Unterminated string starting at \(line 1, column 33\); "
      r"the file ends early \(truncated\?\)"),
@@ -211,9 +212,6 @@ def test_a_damaged_or_forged_model_is_one_line(kind, damage, env, pattern, fitte
     assert re.search(pattern, message), message
 
 
-@pytest.mark.xfail(strict=True, reason="LinearForceEstimator._from_state does not check its "
-                   "arrays against each other: a coefficient matrix forged to (3, 2), with its "
-                   "record in model.json forged to match, loads and fails only in predict")
 def test_a_model_forged_consistently_in_both_files_is_refused_when_loaded(fitted, tmp_path):
     directory = save_estimator(fitted["linear"], tmp_path / "model")
     _forged("coef", lambda a: a[:, :2])(directory)

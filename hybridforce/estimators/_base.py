@@ -16,7 +16,8 @@ from sklearn.utils.validation import validate_data
 
 from hybridforce.errors import InputError
 
-__all__ = []
+__all__ = ["standardization", "set_feature_names", "validate_predict_X",
+           "feature_names", "check_state_shapes"]
 
 
 def standardization(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -79,3 +80,25 @@ def feature_names(estimator) -> list[str]:
     if names is None:
         return [f"x{i}" for i in range(estimator.n_features_in_)]
     return [str(name) for name in names]
+
+
+def check_state_shapes(arrays: dict, expected: dict, what: str) -> None:
+    """Raise ValueError unless every array has its expected shape.
+
+    ``expected`` maps array names to shapes whose entries are ints or names; a name takes
+    its value from the first array that uses it, and every other use must agree (so that a
+    coefficient matrix and the feature means cannot disagree on the number of features).
+    """
+    sizes: dict[str, int] = {}
+    for name, shape in expected.items():
+        if name not in arrays:
+            continue
+        actual = np.shape(arrays[name])
+        if len(actual) != len(shape):
+            raise ValueError(f"{what}: array {name!r} has shape {actual}, expected "
+                             f"{len(shape)} dimensions")
+        for size, dim in zip(actual, shape):
+            want = sizes.setdefault(dim, size) if isinstance(dim, str) else dim
+            if size != want:
+                raise ValueError(f"{what}: array {name!r} has shape {actual}; its dimension "
+                                 f"{dim!r} should be {want}")

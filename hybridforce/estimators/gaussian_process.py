@@ -42,6 +42,7 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 
 from hybridforce.errors import InputError
 from hybridforce.estimators._base import (
+    check_state_shapes,
     feature_names,
     set_feature_names,
     standardization,
@@ -442,8 +443,14 @@ class GaussianProcessForceEstimator(RegressorMixin, BaseEstimator):
         params = dict(config["params"])
         for name in ("length_scale_bounds", "noise_level_bounds"):
             params[name] = tuple(params[name])
+        k = int(config["n_features_in"])
+        check_state_shapes(arrays, {
+            "theta": ("m", k + 2), "log_marginal_likelihood": ("m",), "basis": ("b", k),
+            "posterior_weights": ("b", "m"), "posterior_cholesky": ("m", "b", "b"),
+            "dtc_cholesky": ("m", "b", "b"), "x_mean": (k,), "x_scale": (k,),
+            "y_mean": ("m",), "y_scale": ("m",)}, "GaussianProcessForceEstimator")
         est = cls(**params)
-        est.n_features_in_ = int(config["n_features_in"])
+        est.n_features_in_ = k
         if config.get("feature_names_in") is not None:
             est.feature_names_in_ = np.asarray(config["feature_names_in"], dtype=object)
         est._y_ndim = int(config["y_ndim"])

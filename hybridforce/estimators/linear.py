@@ -22,6 +22,7 @@ from sklearn.utils._param_validation import Interval
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from hybridforce.estimators._base import (
+    check_state_shapes,
     feature_names,
     set_feature_names,
     standardization,
@@ -198,8 +199,12 @@ class LinearForceEstimator(RegressorMixin, BaseEstimator):
 
     @classmethod
     def _from_state(cls, config, arrays):
+        k = int(config["n_features_in"])
+        check_state_shapes(arrays, {"coef": ("m", k), "standardized_coef": ("m", k),
+                                    "intercept": ("m",), "x_mean": (k,), "x_scale": (k,),
+                                    "y_mean": ("m",)}, "LinearForceEstimator")
         est = cls(**config["params"])
-        est.n_features_in_ = int(config["n_features_in"])
+        est.n_features_in_ = k
         if config.get("feature_names_in") is not None:
             est.feature_names_in_ = np.asarray(config["feature_names_in"], dtype=object)
         est.x_mean_, est.x_scale_ = arrays["x_mean"], arrays["x_scale"]

@@ -22,7 +22,6 @@ was recorded) still load; their contract then comes from the caller (the study f
 from __future__ import annotations
 
 import inspect
-import json
 import logging
 import os
 from pathlib import Path
@@ -32,6 +31,7 @@ import numpy as np
 
 from hybridforce.atomic import atomic_write_json
 from hybridforce.errors import InputError
+from hybridforce.jsonfile import read_json_file
 from hybridforce.pipeline import registry
 from hybridforce.pipeline.contract import InputContract
 from hybridforce.serialization import json_safe
@@ -342,10 +342,7 @@ def _read_document(directory: Path) -> dict[str, Any]:
     path = directory / PIPELINE_FILE
     if not path.is_file():
         raise InputError(f"{directory}: not a saved pipeline (no {PIPELINE_FILE})")
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: not valid JSON ({exc})") from None
+    doc = read_json_file(path, what="saved pipeline")
     version = doc.get("schema_version") if isinstance(doc, dict) else None
     if (not isinstance(doc, dict) or doc.get("schema") != PIPELINE_SCHEMA
             or version not in (1, PIPELINE_SCHEMA_VERSION)):
