@@ -22,7 +22,9 @@ from dataclasses import dataclass
 from hybridforce.errors import InputError
 
 __all__ = ["Limit", "LIMITS", "STUDY_FILE_BYTES", "YAML_NODES", "YAML_DEPTH", "JSON_FILE_BYTES",
-           "MODEL_FILE_BYTES", "TENSOR_HEADER_BYTES", "GRID_VOXELS", "format_bytes"]
+           "MODEL_FILE_BYTES", "TENSOR_HEADER_BYTES", "GRID_VOXELS", "STREAM_FRAME_BYTES",
+           "STREAM_BUFFER_BYTES", "STREAM_CONNECTIONS", "STREAM_FRAME_SECONDS",
+           "STREAM_TIME_JUMP_SECONDS", "format_bytes"]
 
 
 def format_bytes(n: int | float) -> str:
@@ -120,6 +122,24 @@ TENSOR_HEADER_BYTES = Limit("HYBRIDFORCE_MAX_TENSOR_HEADER_BYTES", 16 << 20, "by
 GRID_VOXELS = Limit("HYBRIDFORCE_MAX_GRID_VOXELS", 1 << 24, "voxels",
                     "voxels of one volume of the working grid")
 
+#: Payload of one streamed volume (a TCP frame, a file in a watched folder): 64 MiB is a
+#: 256³ float32 volume.
+STREAM_FRAME_BYTES = Limit("HYBRIDFORCE_MAX_STREAM_FRAME_BYTES", 64 << 20, "bytes",
+                           "size of one streamed volume")
+#: Bytes that all connections of a stream source may hold at once while frames arrive.
+STREAM_BUFFER_BYTES = Limit("HYBRIDFORCE_MAX_STREAM_BUFFER_BYTES", 256 << 20, "bytes",
+                            "bytes buffered by all the connections of a stream source")
+#: Senders connected to a stream source at once.
+STREAM_CONNECTIONS = Limit("HYBRIDFORCE_MAX_STREAM_CONNECTIONS", 8, "connections",
+                           "senders connected to a stream source at once")
+#: Seconds a sender may take for one frame, from its first byte to its last.
+STREAM_FRAME_SECONDS = Limit("HYBRIDFORCE_MAX_STREAM_FRAME_SECONDS", 10, "s",
+                             "time to receive one streamed frame")
+#: Seconds a frame's time stamp may jump ahead of the last one before it is doubted.
+STREAM_TIME_JUMP_SECONDS = Limit("HYBRIDFORCE_MAX_STREAM_TIME_JUMP_SECONDS", 60, "s",
+                                 "forward jump of a streamed frame's time stamp")
+
 #: Every limit, for the documentation and ``hybridforce info``-style listings.
 LIMITS = (STUDY_FILE_BYTES, YAML_NODES, YAML_DEPTH, JSON_FILE_BYTES, MODEL_FILE_BYTES,
-          TENSOR_HEADER_BYTES, GRID_VOXELS)
+          TENSOR_HEADER_BYTES, GRID_VOXELS, STREAM_FRAME_BYTES, STREAM_BUFFER_BYTES,
+          STREAM_CONNECTIONS, STREAM_FRAME_SECONDS, STREAM_TIME_JUMP_SECONDS)
