@@ -3,9 +3,11 @@
 import json
 
 import pytest
+import torch
 
 from hybridforce.benchmarks import run_benchmark
 from hybridforce.estimators.nets import ARCHITECTURES, ForceResNet, count_parameters
+from hybridforce.estimators.nets import runtime
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -15,13 +17,23 @@ def test_cnn_benchmark_records_every_architecture_on_the_cpu():
     json.dumps(result)  # the CLI prints it as JSON
     records = result["records"]
     assert {r["name"] for r in records} == set(ARCHITECTURES)
+    cpu = torch.device("cpu")
     for name, arch in ARCHITECTURES.items():
-        mine = {r["metric"]: r for r in records if r["name"] == name}
-        assert set(mine) == {"params", "latency_ms_median", "latency_ms_p95",
-                             "train_pairs_per_s"}
-        assert all(r["device"] == "cpu" and r["size"] == 8 for r in mine.values())
+        mine = [r for r in records if r["name"] == name]
+        assert all(r["device"] == "cpu" and r["size"] == 8 for r in mine)
+        one = {r["metric"]: r for r in mine if r["metric"] != "train_pairs_per_s"}
+        assert set(one) == {"params", "latency_ms_median", "latency_ms_p95"}
         net = ForceResNet(arch.spatial_dims, arch.siamese)  # the paper layout is benchmarked
-        assert mine["params"]["value"] == count_parameters(net)
-        assert 0 < mine["latency_ms_median"]["value"] <= mine["latency_ms_p95"]["value"]
-        assert mine["latency_ms_median"]["unit"] == "ms"
-        assert mine["train_pairs_per_s"]["value"] > 0
+        assert one["params"]["value"] == count_parameters(net)
+        assert 0 < one["latency_ms_median"]["value"] <= one["latency_ms_p95"]["value"]
+        assert one["latency_ms_median"]["unit"] == "ms"
+        # the float32 reference, then the path fit() takes where it differs
+        training = [r for r in mine if r["metric"] == "train_pairs_per_s"]
+        fit_precision = runtime.resolve_precision("auto", cpu, name)
+        fit_layout = runtime.memory_format_name(runtime.training_memory_format(
+            name, arch.spatial_dims, cpu, fit_precision))
+        expected = [("float32", "contiguous")]
+        if (fit_precision, fit_layout) != expected[0]:
+            expected.append((fit_precision, fit_layout))
+        assert [(r["precision"], r["memory_format"]) for r in training] == expected
+        assert all(r["value"] > 0 and r["unit"] == "pairs/s" for r in training)

@@ -70,11 +70,13 @@ def test_every_variant_fits_and_predicts_forces(name):
     assert est.volume_shape_ == (SIZE,) * 3
 
 
-def test_two_cpu_runs_with_one_seed_give_identical_weights():
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_two_cpu_runs_with_one_seed_give_identical_weights(precision):
     X, y = _pairs(8)
-    a = _tiny(random_state=3).fit(X, y)
-    b = _tiny(random_state=3).fit(X, y)
-    c = _tiny(random_state=4).fit(X, y)
+    a = _tiny(random_state=3, precision=precision).fit(X, y)
+    b = _tiny(random_state=3, precision=precision).fit(X, y)
+    c = _tiny(random_state=4, precision=precision).fit(X, y)
+    assert a.precision_ == b.precision_ == precision
     assert _same_weights(a, b)
     assert not _same_weights(a, c)
     np.testing.assert_array_equal(a.predict(X), b.predict(X))
@@ -110,11 +112,15 @@ def test_best_checkpoint_is_kept_and_validation_drives_it():
 
 def test_learning_rate_halves_on_plateau_and_training_stops_early():
     X, y = _pairs(4)
-    # Steps too small to gain 1 % per epoch: a plateau from the first epoch on.
+    # Steps too small to gain 1 % per epoch: a plateau from the first epoch on. In float32:
+    # under bfloat16 the order of the shuffled batch alone moves a tiny training-mode
+    # network's loss by several per cent.
     est = _tiny(max_epochs=20, patience=3, lr_patience=1, learning_rate=1e-9,
-                tol=0.01).fit(X, y)
+                tol=0.01, precision="float32").fit(X, y)
     assert est.n_epochs_ == 4 and est.best_epoch_ == 1
+    assert est.stopped_by_ == "early_stopping"
     lrs = [h["lr"] for h in est.history_]
+    assert lrs[0] == 1e-9  # the rate each epoch trained with
     assert lrs[-1] < lrs[0] and all(b in (a, a / 2) for a, b in zip(lrs, lrs[1:]))
 
 
@@ -122,6 +128,48 @@ def test_time_budget_stops_training():
     X, y = _pairs(8)
     est = _tiny(max_epochs=50, patience=50, max_train_time_s=1e-3).fit(X, y)
     assert est.n_epochs_ == 1
+    assert est.stopped_by_ == "budget"
+
+
+def test_what_stopped_training_is_recorded_and_saved(tmp_path):
+    X, y = _pairs(8, seed=3)
+    X_val, y_val = _pairs(4, seed=4)
+    budget = _tiny(max_epochs=50, patience=50, max_train_time_s=1e-3).fit(X, y, X_val, y_val)
+    # Too small a learning rate to gain 1 % per epoch: early stopping after `patience`.
+    early = _tiny(max_epochs=50, patience=2, learning_rate=1e-9, tol=0.01,
+                  precision="float32").fit(X, y, X_val, y_val)
+    full = _tiny(max_epochs=3, patience=50).fit(X, y, X_val, y_val)
+    assert (budget.stopped_by_, early.stopped_by_, full.stopped_by_) == \
+        ("budget", "early_stopping", "max_epochs")
+    assert budget.n_epochs_ == 1 and early.n_epochs_ == 3 and full.n_epochs_ == 3
+    for est in (budget, early, full):
+        assert [h["epoch"] for h in est.history_] == list(range(1, est.n_epochs_ + 1))
+        assert all(set(h) == {"epoch", "train_loss", "val_loss", "lr", "time_s"}
+                   for h in est.history_)
+        assert all(h["val_loss"] is not None and h["lr"] > 0 for h in est.history_)
+        times = [h["time_s"] for h in est.history_]
+        assert times == sorted(times) and times[-1] <= est.train_time_s_
+        save_estimator(est, tmp_path / est.stopped_by_)
+        loaded = load_estimator(tmp_path / est.stopped_by_)
+        assert loaded.stopped_by_ == est.stopped_by_ and loaded.history_ == est.history_
+        assert (loaded.precision_, loaded.memory_format_) == \
+            (est.precision_, est.memory_format_)
+
+
+def test_precision_auto_follows_the_cpu_and_the_measured_plan():
+    from hybridforce.estimators.nets import runtime
+
+    X, y = _pairs(6)
+    for name, plan in runtime.CPU_TRAINING_PLAN.items():
+        est = _tiny(architecture=name, max_epochs=1).fit(X, y)
+        fast = plan.bf16_faster and runtime.cpu_bf16_support() is not None
+        assert est.precision_ == ("bfloat16" if fast else "float32"), name
+        assert est.memory_format_ == ("channels_last" if est.precision_ in plan.channels_last
+                                      else "contiguous"), name
+    assert _tiny(precision="bfloat16", mixed_precision=False).fit(X, y).precision_ == \
+        "float32"
+    with pytest.raises(InputError, match="did you mean 'bfloat16'"):
+        _tiny(precision="bfloat15").fit(X, y)
 
 
 def _write_dataset(path, X, y):

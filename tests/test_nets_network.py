@@ -118,3 +118,36 @@ def test_inputs_of_each_variant():
     depth = prepare_input("surfcnn_depth", pairs)
     np.testing.assert_allclose(depth[0, 1], surface_depth_map(dfm[0]) / 10, rtol=1e-6)
     assert depth.min() >= 0 and depth.max() <= 1
+
+
+@pytest.mark.parametrize("spatial_dims", [2, 3])
+def test_a_strided_block_on_a_one_voxel_grid_has_true_gradients_under_bfloat16(spatial_dims):
+    # Where space has shrunk to one voxel (the last blocks at 16³), oneDNN's bfloat16 weight
+    # gradient of a strided 3×3 convolution is garbage; the block must give the float32 one.
+    from hybridforce.estimators.nets.network import Bottleneck
+
+    torch.manual_seed(0)
+    block = Bottleneck(16, 32, stride=2, spatial_dims=spatial_dims).train()
+    x = torch.randn(8, 16, *(1,) * spatial_dims, generator=torch.Generator().manual_seed(1))
+    grads = {}
+    for bf16 in (False, True):
+        block.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = block(x)
+        (out.float() * torch.linspace(-1, 1, out.numel()).reshape(out.shape)).sum().backward()
+        grads[bf16] = {n: p.grad.clone() for n, p in block.named_parameters()}
+    for name, ref in grads[False].items():
+        torch.testing.assert_close(grads[True][name], ref, msg=name)
+
+
+def test_bfloat16_training_at_16_cubed_keeps_gradients_finite():
+    torch.manual_seed(0)
+    net = ForceResNet(3, True, width=4).train()
+    x = torch.rand(8, 2, 16, 16, 16, generator=torch.Generator().manual_seed(1))
+    for _ in range(3):  # garbage memory is not always non-finite on the first pass
+        net.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = net(x)
+        out.float().square().mean().backward()
+        for name, p in net.named_parameters():
+            assert torch.isfinite(p.grad).all(), name

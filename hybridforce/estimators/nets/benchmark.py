@@ -7,8 +7,13 @@ For every architecture (paper layout, ``width=16``) and grid size, on one device
   :meth:`CNNForceEstimator.predict`, from the numpy pair to the force in newtons, input
   preparation and host-device copies included;
 - ``train_pairs_per_s``: optimisation steps on batches already on the device (the model's
-  own throughput; the data pipeline is not timed). Batch 8 on CPU, 64 on CUDA, with the
-  mixed precision that ``fit`` uses there.
+  own throughput; the data pipeline is not timed). Batch 8 on CPU, 64 on CUDA. One record
+  per arithmetic, each with ``precision`` and ``memory_format``: the float32 reference
+  (default memory layout, as PyTorch trains by default) and, where ``fit`` resolves
+  ``precision="auto"`` to something else, the path ``fit`` takes (e.g. bfloat16 autocast in
+  the channels-last layout on a CPU with AMX). The variants' steps are timed interleaved
+  (one step of each in turn) and the median is taken, so that a change of machine load
+  during the run hits them alike.
 
 Every record carries ``device`` (``"cpu"`` or ``"cuda"``), ``device_name`` and the batch
 size. CPU figures depend heavily on machine load: compare records of one run.
@@ -16,6 +21,7 @@ size. CPU figures depend heavily on machine load: compare records of one run.
 
 from __future__ import annotations
 
+import copy
 import logging
 import platform
 import time
@@ -34,7 +40,7 @@ __all__ = ["run"]
 logger = logging.getLogger(__name__)
 
 _DEFAULTS = {  # device type -> (latency repeats, training steps, training batch size)
-    "cpu": (10, 3, 8),
+    "cpu": (10, 5, 8),
     "cuda": (100, 20, 64),
 }
 
@@ -56,25 +62,42 @@ def _latency_ms(est: CNNForceEstimator, pair: np.ndarray, repeats: int) -> np.nd
     return 1e3 * np.asarray(times)
 
 
+def _training_variants(name: str, device: torch.device, mixed_precision: bool
+                       ) -> list[tuple[str, torch.memory_format]]:
+    """(precision, memory format) pairs to time: the float32 reference, then ``fit``'s path."""
+    arch = ARCHITECTURES[name]
+    variants = [("float32", torch.contiguous_format)]
+    precision = runtime.resolve_precision("auto", device, name, mixed_precision)
+    fmt = runtime.training_memory_format(name, arch.spatial_dims, device, precision)
+    if (precision, fmt) not in variants:
+        variants.append((precision, fmt))
+    return variants
+
+
 def _train_pairs_per_s(est: CNNForceEstimator, name: str, size: int, steps: int,
-                       batch_size: int, device: torch.device) -> float:
+                       batch_size: int, device: torch.device, variants) -> list[float]:
+    """Training throughput (pairs/s) of each (precision, memory format) in ``variants``."""
     rng = np.random.default_rng(0)
     pairs = rng.random((batch_size, 2, size, size, size), dtype=np.float32)
     x = torch.from_numpy(prepare_input(name, pairs)).to(device)
     y = torch.rand(batch_size, 3, generator=torch.Generator().manual_seed(0)).to(device)
-    network = est.network_
-    network.train()
-    optimizer = torch.optim.Adam(network.parameters(), lr=est.learning_rate)
-    scaler = runtime.make_grad_scaler(device, est.mixed_precision)
-    _train_batch(network, optimizer, scaler, x, y, device, est.mixed_precision)  # warm-up
-    runtime.synchronize(device)
-    start = time.perf_counter()
+    runs = []
+    for precision, fmt in variants:
+        network = copy.deepcopy(est.network_).to(memory_format=fmt).train()
+        optimizer = torch.optim.Adam(network.parameters(), lr=est.learning_rate)
+        scaler = runtime.make_grad_scaler(device, precision)
+        args = (network, optimizer, scaler, x, y, device, precision, fmt)
+        _train_batch(*args)  # warm-up: allocator, oneDNN / cuDNN primitive caches
+        runs.append(args)
+    times = [[] for _ in runs]
     for _ in range(steps):
-        _train_batch(network, optimizer, scaler, x, y, device, est.mixed_precision)
-    runtime.synchronize(device)
-    elapsed = time.perf_counter() - start
-    network.eval()
-    return steps * batch_size / elapsed
+        for args, spent in zip(runs, times):
+            runtime.synchronize(device)
+            start = time.perf_counter()
+            _train_batch(*args)
+            runtime.synchronize(device)
+            spent.append(time.perf_counter() - start)
+    return [batch_size / float(np.median(t)) for t in times]
 
 
 def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
@@ -86,7 +109,8 @@ def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
         Edges of the cubic working grid (the paper's is 64).
     repeats : int, optional
         Batch-1 predictions timed per case (default: 10 on CPU, 100 on CUDA); the number of
-        timed training steps is a fifth of it, at least 2 (default: 3 on CPU, 20 on CUDA).
+        timed training steps per variant is a fifth of it, at least 2 (default: 5 on CPU,
+        20 on CUDA).
     device : str, optional
         ``"cpu"`` or ``"cuda"``; None or ``"auto"`` runs on the CPU and, when present, on
         CUDA too.
@@ -125,20 +149,24 @@ def _run_on(device: torch.device, sizes: list[int], repeats: int | None) -> list
             pair = np.random.default_rng(1).random((1, 2, size, size, size),
                                                    dtype=np.float32)
             latency = _latency_ms(est, pair, n_latency)
-            throughput = _train_pairs_per_s(est, name, size, n_steps, batch_size, device)
+            variants = _training_variants(name, device, est.mixed_precision)
+            throughput = _train_pairs_per_s(est, name, size, n_steps, batch_size, device,
+                                            variants)
             records += [
                 record(name, size, "params", est.n_parameters_, "count", **extra),
                 record(name, size, "latency_ms_median", np.median(latency), "ms",
                        batch_size=1, repeats=n_latency, **extra),
                 record(name, size, "latency_ms_p95", np.percentile(latency, 95), "ms",
                        batch_size=1, repeats=n_latency, **extra),
-                record(name, size, "train_pairs_per_s", throughput, "pairs/s",
-                       batch_size=batch_size, steps=n_steps,
-                       mixed_precision=bool(device.type == "cuda" and est.mixed_precision),
-                       **extra),
             ]
-            logger.info("%s %d³ on %s: %d params, %.1f ms, %.1f pairs/s", name, size,
-                        device.type, est.n_parameters_, np.median(latency), throughput)
+            records += [
+                record(name, size, "train_pairs_per_s", value, "pairs/s",
+                       batch_size=batch_size, steps=n_steps, precision=precision,
+                       memory_format=runtime.memory_format_name(fmt), **extra)
+                for (precision, fmt), value in zip(variants, throughput)]
+            logger.info("%s %d³ on %s: %d params, %.1f ms, %s pairs/s", name, size,
+                        device.type, est.n_parameters_, np.median(latency),
+                        ", ".join(f"{v:.1f} ({p})" for (p, _), v in zip(variants, throughput)))
             del est
             if device.type == "cuda":
                 torch.cuda.empty_cache()

@@ -2,9 +2,16 @@
 
 ``X`` is a :class:`hybridforce.data.PairArray` (read lazily from the HDF5 file; safe in
 DataLoader worker processes, which reopen the file) or an ndarray ``(n, 2, Z, Y, X)``.
+
+Training batches come from :func:`training_batches`: in the order of one shuffling sampler
+whether they are read in worker processes (a DataLoader, for CUDA) or in the training
+process, where a thread reads and prepares the next batch while the network trains on the
+current one, so that the step never waits for the disk.
 """
 
 from __future__ import annotations
+
+import concurrent.futures
 
 import numpy as np
 import torch
@@ -12,7 +19,8 @@ import torch
 from hybridforce.errors import InputError
 from hybridforce.estimators.nets.architectures import prepare_input
 
-__all__ = ["as_pairs", "check_pairs", "check_forces", "PairDataset", "iter_batches"]
+__all__ = ["as_pairs", "check_pairs", "check_forces", "PairDataset", "iter_batches",
+           "read_batch", "training_batches"]
 
 
 def as_pairs(X):
@@ -106,3 +114,95 @@ def iter_batches(X, architecture: str, batch_size: int):
         else:
             chunk = X[np.arange(start, stop)]
         yield torch.from_numpy(prepare_input(architecture, np.asarray(chunk, np.float32)))
+
+
+def read_batch(X, architecture: str, indices, y: torch.Tensor | None = None):
+    """Network inputs (and targets) of the samples ``indices``, in that order.
+
+    Parameters
+    ----------
+    X : PairArray or ndarray of shape (n, 2, Z, Y, X)
+    architecture : str
+    indices : sequence of int
+    y : Tensor of shape (n, 3), optional
+        Scaled targets of all samples.
+
+    Returns
+    -------
+    Tensor of shape (k, C, ...), or a pair ``(inputs, targets (k, 3))`` when ``y`` is given
+        The same values as stacking :class:`PairDataset` samples; the pairs are read in
+        ascending index order (one read per shared reference) and put back in order.
+    """
+    indices = np.asarray(indices, dtype=np.int64)
+    order = np.argsort(indices, kind="stable")
+    pairs = np.asarray(X[indices[order]], dtype=np.float32)
+    unsorted = np.empty_like(pairs)
+    unsorted[order] = pairs
+    x = torch.from_numpy(prepare_input(architecture, unsorted))
+    return x if y is None else (x, y[torch.from_numpy(indices)])
+
+
+def _read_ahead(X, architecture: str, y: torch.Tensor, batches):
+    """Yield the batches of ``batches`` (index lists), reading the next in a thread."""
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="read-ahead") as pool:
+        pending = None
+        for indices in batches:
+            ahead = pool.submit(read_batch, X, architecture, indices, y)
+            if pending is not None:
+                yield pending.result()
+            pending = ahead
+        if pending is not None:
+            yield pending.result()
+
+
+def training_batches(X, architecture: str, y: np.ndarray, *, batch_size: int,
+                     generator: torch.Generator, num_workers: int = 0,
+                     pin_memory: bool = False, worker_seed: int = 0):
+    """An iterable over shuffled training batches ``(inputs, targets)``, one epoch per pass.
+
+    Parameters
+    ----------
+    X : PairArray or ndarray of shape (n, 2, Z, Y, X)
+    architecture : str
+    y : ndarray of shape (n, 3)
+        Scaled targets.
+    batch_size : int
+    generator : torch.Generator
+        Owns the shuffling, so the order of samples is the same with and without workers.
+    num_workers : int
+        DataLoader worker processes (0: read in this process, one batch ahead, in a thread).
+    pin_memory : bool
+        Page-locked batches (for CUDA).
+    worker_seed : int
+        Base seed of the DataLoader's workers.
+
+    Notes
+    -----
+    A last batch of a single sample is dropped: batch norm cannot normalise it where space
+    has shrunk to one voxel.
+    """
+    n = len(X)
+    batch_size = min(int(batch_size), n)
+    drop_last = n > batch_size and n % batch_size == 1
+    sampler = torch.utils.data.RandomSampler(range(n), generator=generator)
+    batches = torch.utils.data.BatchSampler(sampler, batch_size, drop_last)
+    targets = torch.as_tensor(np.asarray(y, dtype=np.float32))
+    if num_workers > 0:
+        return torch.utils.data.DataLoader(
+            PairDataset(X, architecture, targets), batch_sampler=batches,
+            generator=torch.Generator().manual_seed(int(worker_seed)),
+            num_workers=int(num_workers), pin_memory=pin_memory, persistent_workers=True)
+    return _Epochs(X, architecture, targets, batches)
+
+
+class _Epochs:
+    """Re-iterable: every ``iter`` is one epoch of read-ahead batches."""
+
+    def __init__(self, X, architecture, y, batches):
+        self.X, self.architecture, self.y, self.batches = X, architecture, y, batches
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+    def __iter__(self):
+        return _read_ahead(self.X, self.architecture, self.y, self.batches)

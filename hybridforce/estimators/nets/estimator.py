@@ -6,8 +6,18 @@ the learning rate halved when the monitored loss stops improving, early stopping
 best checkpoint kept. The monitored loss is the validation loss when ``X_val, y_val`` are
 given, else the training loss.
 
-On CPU, runs are deterministic: one ``random_state`` gives identical weights. On CUDA,
-training uses mixed precision and cuDNN autotuning (close, not bitwise, reproducibility).
+Arithmetic (``precision``): on a CPU with native bfloat16 instructions (AMX, AVX512-BF16)
+the 3D networks train under bfloat16 autocast, about twice as fast; on CUDA under bfloat16
+(or float16 with gradient scaling) autocast. The parameters, the gradients, the optimizer
+state, the pooled features, the head and the loss stay float32; prediction is float32 on a
+CPU. See :mod:`~hybridforce.estimators.nets.runtime` for the measurements behind the choice.
+
+Convergence is recorded: ``history_`` holds the per-epoch losses and learning rate and
+``stopped_by_`` says what ended training (``"early_stopping"``, ``"budget"`` or
+``"max_epochs"``); both are saved with the model.
+
+On CPU, runs are deterministic: one ``random_state`` gives identical weights, in either
+precision. On CUDA, training uses cuDNN autotuning (close, not bitwise, reproducibility).
 """
 
 from __future__ import annotations
@@ -28,11 +38,11 @@ from hybridforce.errors import InputError, look_up_option
 from hybridforce.estimators.nets import runtime
 from hybridforce.estimators.nets.architectures import ARCHITECTURES, network_input_shape
 from hybridforce.estimators.nets.data import (
-    PairDataset,
     as_pairs,
     check_forces,
     check_pairs,
     iter_batches,
+    training_batches,
 )
 from hybridforce.estimators.nets.network import ForceResNet, count_parameters
 from hybridforce.estimators.persistence import register_model_class
@@ -44,13 +54,21 @@ logger = logging.getLogger(__name__)
 
 _STATE_PREFIX = "network."
 
+#: Values of ``stopped_by_``.
+STOP_REASONS = ("early_stopping", "budget", "max_epochs")
 
-def _train_batch(network, optimizer, grad_scaler, x, y, device, mixed_precision) -> float:
-    """One optimisation step on a batch; returns the batch's MSE (scaled units)."""
-    x = x.to(device, non_blocking=True)
+
+def _train_batch(network, optimizer, grad_scaler, x, y, device, precision: str,
+                 memory_format=torch.contiguous_format) -> float:
+    """One optimisation step on a batch; returns the batch's MSE (scaled units).
+
+    The forward pass runs under ``precision`` autocast (:func:`~.runtime.autocast`); the
+    loss is computed in float32 from the network's float32 output.
+    """
+    x = x.to(device, non_blocking=True).contiguous(memory_format=memory_format)
     y = y.to(device, non_blocking=True)
     optimizer.zero_grad(set_to_none=True)
-    with runtime.autocast(device, mixed_precision):
+    with runtime.autocast(device, precision):
         loss = torch.nn.functional.mse_loss(network(x).float(), y)
     if grad_scaler is not None:
         grad_scaler.scale(loss).backward()
@@ -60,6 +78,24 @@ def _train_batch(network, optimizer, grad_scaler, x, y, device, mixed_precision)
         loss.backward()
         optimizer.step()
     return float(loss.detach())
+
+
+class _BestCheckpoint:
+    """The best monitored loss so far, its epoch and weights, and epochs since it improved.
+
+    A loss counts as an improvement when it is below ``best * (1 - tol)``.
+    """
+
+    def __init__(self, tol: float):
+        self.tol = tol
+        self.loss, self.epoch, self.state, self.stale = np.inf, 0, None, 0
+
+    def update(self, loss: float, epoch: int, network: torch.nn.Module) -> None:
+        if loss < self.loss * (1.0 - self.tol):
+            self.loss, self.epoch, self.stale = loss, epoch, 0
+            self.state = copy.deepcopy(network.state_dict())
+        else:
+            self.stale += 1
 
 
 @register_model_class
@@ -99,8 +135,14 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         Wall-clock budget for training; stops after the batch that exceeds it.
     device : str
         ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"`` or ``"cuda:N"``.
+    precision : {"auto", "float32", "bfloat16"}
+        Arithmetic of training. ``"auto"``: bfloat16 autocast on a CPU with native bfloat16
+        instructions for the architectures measured faster with it (SIAMCNN, DIFFCNN−/+;
+        the 2D SURFCNNs stay float32), float32 on other CPUs; on CUDA bfloat16 autocast, or
+        float16 with gradient scaling on GPUs without bfloat16. ``"bfloat16"`` forces it
+        (emulated, hence slow, on CPUs without it). Prediction on a CPU is float32.
     mixed_precision : bool
-        Use autocast (bfloat16, or float16 with gradient scaling) on CUDA; ignored on CPU.
+        False forces float32 training (as ``precision="float32"``).
     num_workers : int or None
         DataLoader worker processes reading training pairs (None: none on CPU, where the
         network is the bottleneck; up to 8 on CUDA, where reading pairs is).
@@ -118,8 +160,19 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
     y_min_, y_scale_ : ndarray of shape (3,)
         Target scaler: ``y_scaled = (y - y_min_) / y_scale_`` (newtons).
     history_ : list of dict
-        Per epoch: ``epoch``, ``train_loss``, ``val_loss`` (None without validation data),
-        ``lr``, ``time_s`` (since the start of training).
+        One dict per epoch run, in order, with keys ``epoch`` (1-based), ``train_loss``
+        (mean MSE over the epoch's batches, scaled units), ``val_loss`` (MSE on the
+        validation pairs after the epoch, scaled units; None without validation data),
+        ``lr`` (the learning rate the epoch trained with) and ``time_s`` (seconds since
+        the start of training, at the end of the epoch). JSON-safe.
+    stopped_by_ : {"early_stopping", "budget", "max_epochs"}
+        What ended training: ``patience`` epochs without improvement of the monitored
+        loss, the ``max_train_time_s`` budget, or ``max_epochs``. Only
+        ``"early_stopping"`` means the model converged by the training criterion.
+    precision_ : {"float32", "bfloat16", "float16"}
+        Arithmetic of training, as resolved from ``precision``.
+    memory_format_ : {"contiguous", "channels_last"}
+        Memory layout of training.
     train_time_s_ : float
         Training wall-clock time until stopping (convergence, ``max_epochs`` or budget).
     best_epoch_ : int
@@ -137,8 +190,9 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                  max_epochs: int = 30, patience: int = 10, lr_patience: int = 4,
                  lr_factor: float = 0.5, tol: float = 1e-4, weight_decay: float = 0.0,
                  max_train_time_s: float | None = None, device: str = "auto",
-                 mixed_precision: bool = True, num_workers: int | None = None,
-                 n_threads: int | None = None, random_state: int = 0):
+                 precision: str = "auto", mixed_precision: bool = True,
+                 num_workers: int | None = None, n_threads: int | None = None,
+                 random_state: int = 0):
         self.architecture = architecture
         self.width = width
         self.n_blocks = n_blocks
@@ -153,6 +207,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         self.weight_decay = weight_decay
         self.max_train_time_s = max_train_time_s
         self.device = device
+        self.precision = precision
         self.mixed_precision = mixed_precision
         self.num_workers = num_workers
         self.n_threads = n_threads
@@ -173,6 +228,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         "weight_decay": [Interval(Real, 0, None, closed="left")],
         "max_train_time_s": [Interval(Real, 0, None, closed="neither"), None],
         "device": [str],
+        "precision": [StrOptions(set(runtime.PRECISIONS))],
         "mixed_precision": ["boolean"],
         "num_workers": [Interval(Integral, 0, None, closed="left"), None],
         "n_threads": [Interval(Integral, 1, None, closed="left"), None],
@@ -184,6 +240,8 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         """Validate the constructor parameters; raise :class:`InputError` naming the bad one."""
         if isinstance(self.architecture, str):
             look_up_option(self.architecture, ARCHITECTURES, what="CNN architecture")
+        if isinstance(self.precision, str):
+            look_up_option(self.precision, runtime.PRECISIONS, what="CNN precision")
         try:
             self._validate_params()
         except InvalidParameterError as exc:
@@ -204,6 +262,9 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         self.network_ = network.to(device)
         self._memory_format = torch.contiguous_format
         self.device_ = str(device)
+        self.precision_ = runtime.resolve_precision(self.precision, device, self.architecture,
+                                                    self.mixed_precision)
+        self.memory_format_ = "contiguous"
         self.volume_shape_ = tuple(int(s) for s in volume_shape)
         self.input_shape_ = network_input_shape(self.architecture, self.volume_shape_)
         self.n_parameters_ = count_parameters(network)
@@ -256,48 +317,41 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         return ((y - self.y_min_) / self.y_scale_).astype(np.float32)
 
     def _train(self, X, y_scaled, X_val, y_val_scaled, generator, device) -> None:
+        """Train ``network_`` in place: epochs until early stopping, budget or max_epochs."""
         network = self.network_
-        n = len(X)
-        batch_size = min(int(self.batch_size), n)
-        # A last batch of one sample breaks batch norm where space has shrunk to one voxel.
-        drop_last = n > batch_size and n % batch_size == 1
-        dataset = PairDataset(X, self.architecture, y_scaled)
+        precision = runtime.resolve_precision(self.precision, device, self.architecture,
+                                              self.mixed_precision)
+        fmt = runtime.training_memory_format(
+            self.architecture, ARCHITECTURES[self.architecture].spatial_dims, device,
+            precision)
+        network.to(memory_format=fmt)
+        self._memory_format = fmt
+        self.precision_ = precision
+        self.memory_format_ = runtime.memory_format_name(fmt)
         workers = self.num_workers
         if workers is None:
             workers = 0 if device.type == "cpu" else min(8, max((os.cpu_count() or 1) - 1, 0))
-        # The sampler owns the shuffling generator, so that the order of samples does not
-        # depend on how many worker seeds the loader draws (one per epoch without workers,
-        # one in all with persistent workers).
-        sampler = torch.utils.data.RandomSampler(dataset, generator=generator)
-        loader = torch.utils.data.DataLoader(
-            dataset, batch_size=batch_size, sampler=sampler, drop_last=drop_last,
-            generator=torch.Generator().manual_seed(int(self.random_state)),
-            num_workers=int(workers), pin_memory=device.type == "cuda",
-            persistent_workers=workers > 0)
+        batches = training_batches(X, self.architecture, y_scaled,
+                                   batch_size=int(self.batch_size), generator=generator,
+                                   num_workers=int(workers),
+                                   pin_memory=device.type == "cuda",
+                                   worker_seed=int(self.random_state))
         optimizer = torch.optim.Adam(network.parameters(), lr=float(self.learning_rate),
                                      weight_decay=float(self.weight_decay))
         scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
             optimizer, mode="min", factor=float(self.lr_factor), patience=int(self.lr_patience),
             threshold=float(self.tol), threshold_mode="rel", eps=0.0)
-        grad_scaler = runtime.make_grad_scaler(device, self.mixed_precision)
-        history = []
-        best_loss, best_state, best_epoch, stale = np.inf, None, 0, 0
+        grad_scaler = runtime.make_grad_scaler(device, precision)
+        best = _BestCheckpoint(float(self.tol))
+        history, stopped_by = [], "max_epochs"
         start = time.perf_counter()
-        out_of_time = False
+        deadline = None if self.max_train_time_s is None else start + self.max_train_time_s
         epochs = progress(range(1, int(self.max_epochs) + 1), total=int(self.max_epochs),
                           desc=f"training {self.architecture}")
         for epoch in epochs:
-            network.train()
-            total, count = 0.0, 0
-            for xb, yb in loader:
-                total += _train_batch(network, optimizer, grad_scaler, xb, yb, device,
-                                      self.mixed_precision) * len(xb)
-                count += len(xb)
-                if self.max_train_time_s is not None and \
-                        time.perf_counter() - start > self.max_train_time_s:
-                    out_of_time = True
-                    break
-            train_loss = total / max(count, 1)
+            lr = optimizer.param_groups[0]["lr"]
+            train_loss, out_of_time = self._train_epoch(batches, optimizer, grad_scaler,
+                                                        device, precision, deadline)
             val_loss = None
             if X_val is not None:
                 val_loss = float(np.mean((self._predict_scaled(X_val, device)
@@ -305,33 +359,46 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
             monitored = train_loss if val_loss is None else val_loss
             scheduler.step(monitored)
             history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
-                            "lr": optimizer.param_groups[0]["lr"],
-                            "time_s": time.perf_counter() - start})
+                            "lr": lr, "time_s": time.perf_counter() - start})
             logger.debug("%s epoch %d: train %.4g, val %s", self.architecture, epoch,
                          train_loss, "-" if val_loss is None else f"{val_loss:.4g}")
-            if monitored < best_loss * (1.0 - self.tol):
-                best_loss, best_epoch, stale = monitored, epoch, 0
-                best_state = copy.deepcopy(network.state_dict())
-            else:
-                stale += 1
-            if stale >= self.patience:
-                logger.info("%s: early stop after epoch %d (best %d)", self.architecture,
-                            epoch, best_epoch)
+            best.update(monitored, epoch, network)
+            if best.stale >= self.patience:
+                stopped_by = "early_stopping"
                 break
             if out_of_time:
-                logger.info("%s: training budget of %.0f s spent after epoch %d",
-                            self.architecture, self.max_train_time_s, epoch)
+                stopped_by = "budget"
                 break
         self.train_time_s_ = time.perf_counter() - start
-        if best_state is not None:
-            network.load_state_dict(best_state)
-        network.eval()
+        self._finish_training(best, history, stopped_by)
+
+    def _train_epoch(self, batches, optimizer, grad_scaler, device, precision: str,
+                     deadline: float | None) -> tuple[float, bool]:
+        """One pass over ``batches``; returns (mean training loss, whether out of time)."""
+        self.network_.train()
+        total, count = 0.0, 0
+        for xb, yb in batches:
+            total += _train_batch(self.network_, optimizer, grad_scaler, xb, yb, device,
+                                  precision, self._memory_format) * len(xb)
+            count += len(xb)
+            if deadline is not None and time.perf_counter() > deadline:
+                return total / max(count, 1), True
+        return total / max(count, 1), False
+
+    def _finish_training(self, best: _BestCheckpoint, history: list, stopped_by: str) -> None:
+        """Keep the best checkpoint and record how training went."""
+        if best.state is not None:
+            self.network_.load_state_dict(best.state)
+        self.network_.eval()
         self.history_ = history
+        self.stopped_by_ = stopped_by
         self.n_epochs_ = len(history)
-        self.best_epoch_ = best_epoch
-        self.best_loss_ = float(best_loss)
-        logger.info("%s: %d epochs in %.1f s, best loss %.4g (epoch %d)", self.architecture,
-                    self.n_epochs_, self.train_time_s_, best_loss, best_epoch)
+        self.best_epoch_ = best.epoch
+        self.best_loss_ = float(best.loss)
+        logger.info("%s: %d epochs in %.1f s (%s, %s), stopped by %s, best loss %.4g "
+                    "(epoch %d)", self.architecture, self.n_epochs_, self.train_time_s_,
+                    self.precision_, self.memory_format_, stopped_by.replace("_", " "),
+                    best.loss, best.epoch)
 
     # -- predict ----------------------------------------------------------------------------
     def _predict_scaled(self, X, device, batch_size: int | None = None, *,
@@ -339,12 +406,13 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         """Network outputs (scaled units) for pairs ``X``, in eval mode without gradients.
 
         ``fast_layout`` moves the network to the faster inference memory layout
-        (:func:`~.runtime.inference_memory_format`); validation during training does not.
+        (:func:`~.runtime.inference_memory_format`); validation during training keeps the
+        training layout. Always float32 on a CPU; under autocast on CUDA.
         """
         network = self.network_
         if network.training:
             network.eval()
-        fmt = torch.contiguous_format
+        fmt = getattr(self, "_memory_format", torch.contiguous_format)
         if fast_layout:
             arch = ARCHITECTURES[self.architecture]
             fmt = runtime.inference_memory_format(arch.spatial_dims, device, arch.siamese)
@@ -352,7 +420,9 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
             network.to(memory_format=fmt)  # weights re-laid out once, not on every call
             self._memory_format = fmt
         out = []
-        with torch.inference_mode(), runtime.autocast(device, self.mixed_precision):
+        precision = "float32" if device.type == "cpu" else getattr(self, "precision_",
+                                                                    "float32")
+        with torch.inference_mode(), runtime.autocast(device, precision):
             for xb in iter_batches(X, self.architecture, batch_size or int(self.batch_size)):
                 xb = xb.to(device, non_blocking=True).contiguous(memory_format=fmt)
                 out.append(network(xb).float().cpu().numpy())
@@ -395,6 +465,9 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
             "params": self.get_params(),
             "volume_shape": list(self.volume_shape_),
             "history": self.history_,
+            "stopped_by": self.stopped_by_,
+            "precision": self.precision_,
+            "memory_format": self.memory_format_,
             "train_time_s": self.train_time_s_,
             "n_epochs": self.n_epochs_,
             "best_epoch": self.best_epoch_,
@@ -435,6 +508,10 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                              f"configuration: {exc}") from None
         est.network_.eval()
         est.history_ = list(config.get("history", []))
+        # Models saved before these were recorded: unknown (None), trained in float32.
+        est.stopped_by_ = config.get("stopped_by")
+        est.precision_ = config.get("precision", "float32")
+        est.memory_format_ = config.get("memory_format", "contiguous")
         est.train_time_s_ = float(config.get("train_time_s", float("nan")))
         est.n_epochs_ = int(config.get("n_epochs", len(est.history_)))
         est.best_epoch_ = int(config.get("best_epoch", 0))

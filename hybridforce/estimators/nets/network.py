@@ -67,8 +67,19 @@ class Bottleneck(nn.Module):
         else:
             self.shortcut = nn.Identity()
         self.relu = nn.ReLU(inplace=True)
+        self.stride = stride
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.stride != 1 and 1 in x.shape[2:]:
+            # A strided 3×3 convolution over a grid one voxel wide: oneDNN's bfloat16
+            # weight gradient for it is garbage (uninitialised memory; seen with torch
+            # 2.13 on AMX CPUs, every channel count, 2D and 3D). The block is this small
+            # only on the last, one-voxel grids, so it runs in float32 at no cost.
+            with torch.autocast(device_type=x.device.type, enabled=False):
+                return self._forward(x.float())
+        return self._forward(x)
+
+    def _forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.relu(self.expand(self.spatial(self.reduce(x))) + self.shortcut(x))
 
 

@@ -9,8 +9,12 @@ CPU lessons applied here (see PERFORMANCE.md of the design documents):
 - ``channels_last(_3d)`` memory layout: measured here with SIAMCNN at 64³, batch 1, it
   speeds CPU inference 1.6× with two threads but slows it 1.35× with one, and it slows the
   single-path DIFFCNN; so inference uses it on CPU only for Siamese networks with more than
-  one thread (:func:`inference_memory_format`). Training
-  keeps the default layout.
+  one thread (:func:`inference_memory_format`). Training uses the layout measured fastest
+  per architecture and precision (:data:`CPU_TRAINING_PLAN`).
+- bfloat16 autocast on CPUs with AMX-BF16 or AVX512-BF16 (:func:`cpu_bf16_support`)
+  trains the 3D networks 1.4–2.1× faster; the 2D networks do not gain
+  (:func:`resolve_precision`). Inference stays float32: at 32³ and batch 1 bfloat16 was no
+  faster.
 - ``torch.set_num_threads``: one thread is nearly as fast as two for batch-1 inference.
 """
 
@@ -19,8 +23,10 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import functools
 import logging
 import os
+from dataclasses import dataclass
 
 import torch
 
@@ -28,7 +34,12 @@ from hybridforce.errors import InputError
 
 __all__ = ["resolve_device", "deterministic", "autocast", "make_grad_scaler",
            "tune_cpu_allocator", "inference_memory_format", "num_threads", "seed_everything",
-           "synchronize"]
+           "synchronize", "cpu_bf16_support", "resolve_precision", "CPUTrainingPlan",
+           "CPU_TRAINING_PLAN", "training_memory_format", "channels_last_format",
+           "memory_format_name", "PRECISIONS"]
+
+#: Values of the ``precision`` parameter of :class:`~.estimator.CNNForceEstimator`.
+PRECISIONS = ("auto", "float32", "bfloat16")
 
 logger = logging.getLogger(__name__)
 
@@ -106,16 +117,147 @@ def _amp_dtype() -> torch.dtype:
     return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
 
 
-def autocast(device: torch.device, enabled: bool):
-    """Mixed precision on CUDA (bfloat16 where supported, else float16); a no-op on CPU."""
-    if enabled and device.type == "cuda":
-        return torch.autocast(device_type="cuda", dtype=_amp_dtype())
-    return contextlib.nullcontext()
+@dataclass(frozen=True)
+class CPUTrainingPlan:
+    """What trains one architecture fastest on a CPU (measured, see :data:`CPU_TRAINING_PLAN`).
+
+    Attributes
+    ----------
+    bf16_faster : bool
+        bfloat16 autocast beats float32 on a CPU with native bfloat16 instructions.
+    channels_last : frozenset of str
+        The precisions (``"float32"``, ``"bfloat16"``) under which training in the
+        channels-last memory layout beats the default layout.
+    """
+
+    bf16_faster: bool
+    channels_last: frozenset
 
 
-def make_grad_scaler(device: torch.device, enabled: bool):
+#: Architecture -> :class:`CPUTrainingPlan`. Measured on a 2-core Xeon with AMX-BF16 (torch
+#: 2.13, oneDNN), paper layout (width 16), 32³, batch 8, one thread, median CPU time of a
+#: training step over 6 interleaved rounds (float32 default layout = 1):
+#:
+#: ============== ============ ============ ========== =============
+#: architecture   float32 + CL bfloat16     bf16 + CL  chosen
+#: ============== ============ ============ ========== =============
+#: siamcnn        1.59×        1.59×        2.09×      bf16, CL
+#: diffcnn_minus  0.89×        1.23×        1.41×      bf16, CL
+#: diffcnn_plus   0.92×        1.34×        1.53×      bf16, CL
+#: surfcnn_mip    1.17×        1.00×        1.16×      float32, CL
+#: surfcnn_depth  1.17×        0.97×        1.04×      float32, CL
+#: ============== ============ ============ ========== =============
+#:
+#: The choice is a fixed table rather than a timing at fit time, so that one seed gives one
+#: set of weights whatever the machine's load. The 2D networks are too small for bfloat16
+#: to pay: their steps are bound by memory traffic, not by arithmetic.
+CPU_TRAINING_PLAN: dict[str, CPUTrainingPlan] = {
+    "siamcnn": CPUTrainingPlan(True, frozenset({"float32", "bfloat16"})),
+    "diffcnn_minus": CPUTrainingPlan(True, frozenset({"bfloat16"})),
+    "diffcnn_plus": CPUTrainingPlan(True, frozenset({"bfloat16"})),
+    "surfcnn_mip": CPUTrainingPlan(False, frozenset({"float32", "bfloat16"})),
+    "surfcnn_depth": CPUTrainingPlan(False, frozenset({"float32", "bfloat16"})),
+}
+
+
+def channels_last_format(spatial_dims: int) -> torch.memory_format:
+    """``channels_last_3d`` for 3D networks, ``channels_last`` for 2D ones."""
+    return torch.channels_last_3d if spatial_dims == 3 else torch.channels_last
+
+
+def training_memory_format(architecture: str, spatial_dims: int, device: torch.device,
+                           precision: str) -> torch.memory_format:
+    """The memory layout that trains ``architecture`` fastest (:data:`CPU_TRAINING_PLAN`).
+
+    On CUDA the default layout is kept (not measured here).
+    """
+    plan = CPU_TRAINING_PLAN.get(architecture)
+    if device.type == "cpu" and plan is not None and precision in plan.channels_last:
+        return channels_last_format(spatial_dims)
+    return torch.contiguous_format
+
+
+def memory_format_name(fmt: torch.memory_format) -> str:
+    """``"channels_last"`` for either channels-last layout, else ``"contiguous"``."""
+    return "contiguous" if fmt == torch.contiguous_format else "channels_last"
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_bf16_support() -> str | None:
+    """The CPU's native bfloat16 matrix instructions: ``"amx_bf16"``, ``"avx512_bf16"`` or None.
+
+    Asks torch (``torch.cpu._is_amx_tile_supported`` / ``_is_avx512_bf16_supported``) and
+    falls back to the flags of ``/proc/cpuinfo``. Without them, bfloat16 arithmetic on the
+    CPU is emulated and slower than float32.
+    """
+    flags: set[str] = set()
+    try:
+        if torch.cpu._is_amx_tile_supported():
+            flags.add("amx_bf16")
+        if torch.cpu._is_avx512_bf16_supported():
+            flags.add("avx512_bf16")
+    except AttributeError:
+        try:
+            with open("/proc/cpuinfo") as f:
+                for line in f:
+                    if line.startswith("flags"):
+                        flags.update(line.split(":", 1)[1].split())
+                        break
+        except OSError:
+            pass
+    for name in ("amx_bf16", "avx512_bf16"):
+        if name in flags:
+            return name
+    return None
+
+
+def resolve_precision(precision: str, device: torch.device, architecture: str,
+                      mixed_precision: bool = True) -> str:
+    """The arithmetic that training uses: ``"float32"``, ``"bfloat16"`` or ``"float16"``.
+
+    Parameters
+    ----------
+    precision : {"auto", "float32", "bfloat16"}
+        ``"auto"``: on CUDA, bfloat16 autocast where the GPU supports it, else float16 with
+        gradient scaling; on a CPU, bfloat16 autocast where the CPU has native bfloat16
+        instructions (:func:`cpu_bf16_support`) and the architecture was measured faster with
+        it (:data:`CPU_TRAINING_PLAN`), else float32.
+    device : torch.device
+    architecture : str
+    mixed_precision : bool
+        False forces float32 (whatever ``precision`` says).
+    """
+    if not mixed_precision or precision == "float32":
+        return "float32"
+    if precision == "bfloat16":
+        if device.type == "cpu" and cpu_bf16_support() is None:
+            logger.warning("this CPU has no native bfloat16 instructions: bfloat16 training "
+                           "is emulated and slower than float32")
+        return "bfloat16"
+    if device.type == "cuda":
+        return "bfloat16" if _amp_dtype() == torch.bfloat16 else "float16"
+    plan = CPU_TRAINING_PLAN.get(architecture)
+    if plan is not None and plan.bf16_faster and cpu_bf16_support() is not None:
+        return "bfloat16"
+    return "float32"
+
+
+def autocast(device: torch.device, precision: str):
+    """Autocast to ``precision`` (``"bfloat16"``/``"float16"``) on ``device``; float32: none.
+
+    Under autocast the convolutions run in the lower precision; the parameters, their
+    gradients and the optimizer state stay float32, and the network computes its pooled
+    features, its head and (in the caller) the loss in float32.
+    """
+    if precision == "float32":
+        return contextlib.nullcontext()
+    dtype = {"bfloat16": torch.bfloat16, "float16": torch.float16}[precision]
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+def make_grad_scaler(device: torch.device, precision: str):
     """A gradient scaler where float16 autocast needs one, else None."""
-    if enabled and device.type == "cuda" and _amp_dtype() == torch.float16:
+    if precision == "float16" and device.type == "cuda":
         return torch.amp.GradScaler("cuda")
     return None
 
@@ -131,7 +273,7 @@ def inference_memory_format(spatial_dims: int, device: torch.device,
     threads; a single path of batch one does not gain.
     """
     if device.type == "cpu" and siamese and torch.get_num_threads() > 1:
-        return torch.channels_last_3d if spatial_dims == 3 else torch.channels_last
+        return channels_last_format(spatial_dims)
     return torch.contiguous_format
 
 
