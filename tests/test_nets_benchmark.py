@@ -6,8 +6,7 @@ import pytest
 import torch
 
 from hybridforce.benchmarks import run_benchmark
-from hybridforce.estimators.nets import ARCHITECTURES, ForceResNet, count_parameters
-from hybridforce.estimators.nets import runtime
+from hybridforce.estimators.nets import ARCHITECTURES, ForceResNet, count_parameters, runtime
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
