@@ -145,7 +145,8 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         False forces float32 training (as ``precision="float32"``).
     num_workers : int or None
         DataLoader worker processes reading training pairs (None: none on CPU, where the
-        network is the bottleneck; up to 8 on CUDA, where reading pairs is).
+        network is the bottleneck and a thread of this process reads the next batch during
+        each step; up to 8 on CUDA, where reading pairs is).
     n_threads : int or None
         torch CPU threads during ``fit`` and ``predict`` (None: leave torch's setting).
     random_state : int
