@@ -10,12 +10,15 @@
 #   per training pair  SIAMCNN 38 ms, DIFFCNN- 23 ms, DIFFCNN+ 21 ms, SURFCNN_MIP 4.6 ms,
 #   SURFCNN_DEPTH 5.7 ms; per validation pair 12 / 8 / 6 / 1.6 / 2 ms
 #   -> one epoch of 5,280 training + 660 validation pairs: 210 / 124 / 113 / 25 / 31 s.
+#   simulation 32 ms and features (flow 33, surface 5, inversion 56 ms) per pair
+#   -> ~7 minutes for 6,600 pairs on the two workers before the pipelines start.
 # Each CNN stops after `patience` epochs without a better validation loss; the training
-# budgets (max_train_time_s) are only a safety net, flagged "budget" in results.json when
-# they end a run: about 15 epochs for SIAMCNN and the DIFFCNNs, 23-29 for the SURFCNNs.
-# Worst case, every budget spent: SIAMCNN 52 min on one worker while the other trains the
-# DIFFCNNs (30 + 30 min), then the SURFCNNs (12 min each) -> 74 min of pipelines after
-# ~7 min of simulation and features, ~82 min in all.
+# budgets (max_train_time_s) are a safety net, flagged "budget" in results.json when they
+# end a run: 17 epochs for SIAMCNN, 14-16 for the DIFFCNNs, 23-29 for the SURFCNNs.
+# Worst case, every budget spent: SIAMCNN 60 min on one worker while the other trains the
+# DIFFCNNs (30 + 30 min), then the SURFCNNs (12 min each, one per worker) and the hybrid
+# fits (~3 min) -> ~75 min of pipelines after ~7 min of simulation and features, ~83 min
+# with the report. Converging runs end sooner.
 name: paper_phantom_32
 description: >-
   The paper's phantom protocol (~6,600 pairs, 80/10/10) at 32^3 on a CPU: SIAMCNN,
@@ -55,7 +58,7 @@ pipelines:
   - name: siamcnn
     description: SIAMCNN (two weight-shared 3D paths), paper layout, until early stopping
     cnn: {architecture: siamcnn, width: 16, batch_size: 16, learning_rate: 1.0e-3,
-          max_epochs: 60, patience: 4, lr_patience: 2, max_train_time_s: 3120}
+          max_epochs: 60, patience: 4, lr_patience: 2, max_train_time_s: 3600}
   - name: diffcnn_minus
     description: DIFFCNN- (one 3D path on deformed - reference), paper layout
     cnn: {architecture: diffcnn_minus, width: 16, batch_size: 16, learning_rate: 1.0e-3,

@@ -13,8 +13,9 @@
 # e.g. `pip install -e .` without `-c constraints.txt`). Nothing is downloaded here.
 #
 # Knobs (environment): PAIRS (default 6600, the paper's), CNN_BUDGET_S (default 45),
-# STUDY_TIMEOUT_S (default 390), PYTHON (default python), DEVICE (default cuda; cpu runs
-# the same steps on a CPU, as a smoke test of the script with PAIRS=40 CNN_BUDGET_S=5).
+# STUDY_TIMEOUT_S (default 390), PYTHON (default python), and for a smoke test of this
+# script on a CPU: DEVICE (default cuda), BENCH_SIZES (default "32 64"), SHAPE (default 64),
+# e.g. DEVICE=cpu BENCH_SIZES=16 SHAPE=16 PAIRS=60 CNN_BUDGET_S=5.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 
@@ -24,6 +25,8 @@ CNN_BUDGET_S="${CNN_BUDGET_S:-45}"
 STUDY_TIMEOUT_S="${STUDY_TIMEOUT_S:-390}"
 PYTHON="${PYTHON:-python}"
 DEVICE="${DEVICE:-cuda}"
+BENCH_SIZES="${BENCH_SIZES:-32 64}"
+SHAPE="${SHAPE:-64}"
 WORK="$(mktemp -d "${TMPDIR:-/tmp}/hybridforce-gpu-check.XXXXXX")"
 mkdir -p "$OUT"
 LOG="$OUT/gpu_check.log"
@@ -66,8 +69,9 @@ command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,driver_version,m
 
 # -- 1. the CNN benchmark on the GPU ------------------------------------------------------------
 start=$SECONDS
-say "bench cnn --device $DEVICE (32^3 and 64^3)"
-if timeout 150 "$PYTHON" -m hybridforce -q bench cnn --device "$DEVICE" --json \
+say "bench cnn --device $DEVICE --sizes $BENCH_SIZES"
+# shellcheck disable=SC2086  # BENCH_SIZES is a list of numbers
+if timeout 150 "$PYTHON" -m hybridforce -q bench cnn --device "$DEVICE" --sizes $BENCH_SIZES --json \
     >"$OUT/bench_cnn_$DEVICE.json" 2>>"$LOG"; then
   "$PYTHON" - "$OUT/bench_cnn_$DEVICE.json" <<'EOF' | tee -a "$LOG"
 import json, sys
@@ -86,15 +90,15 @@ say "bench took $((SECONDS - start)) s"
 start=$SECONDS
 STUDY_YAML="$WORK/paper_phantom_gpu.yaml"
 "$PYTHON" - pipelines/paper_phantom.yaml "$STUDY_YAML" "$PAIRS" "$CNN_BUDGET_S" "$DEVICE" \
-  <<'EOF' 2>>"$LOG"
+  "$SHAPE" <<'EOF' 2>>"$LOG"
 import sys
 import yaml
-source, target, pairs, budget, device = sys.argv[1:3] + [int(sys.argv[3]),
-                                                         float(sys.argv[4]), sys.argv[5]]
+source, target, device = sys.argv[1], sys.argv[2], sys.argv[5]
+pairs, budget, shape = int(sys.argv[3]), float(sys.argv[4]), int(sys.argv[6])
 study = yaml.safe_load(open(source))
 study["name"] = "paper_phantom_gpu"
 study["dataset"]["simulate"]["n_pairs"] = pairs
-study["dataset"]["simulate"]["shape"] = [64, 64, 64]
+study["dataset"]["simulate"]["shape"] = [shape] * 3
 for pipeline in study["pipelines"]:
     cnn = pipeline.get("cnn")
     if cnn is not None:  # mixed precision on CUDA: bfloat16 autocast, else float16 + scaling
@@ -105,7 +109,7 @@ for pipeline in study["pipelines"]:
 study["executor"] = {"kind": "local", "workers": 4, "threads_per_worker": 3}
 yaml.safe_dump(study, open(target, "w"), sort_keys=False)
 EOF
-say "study: $PAIRS pairs at 64^3, CNN budget ${CNN_BUDGET_S} s each, timeout ${STUDY_TIMEOUT_S} s"
+say "study: $PAIRS pairs at ${SHAPE}^3, CNN budget ${CNN_BUDGET_S} s each, timeout ${STUDY_TIMEOUT_S} s"
 timeout "$STUDY_TIMEOUT_S" "$PYTHON" -m hybridforce study run "$STUDY_YAML" \
   --out "$WORK/paper_phantom" >"$WORK/study.log" 2>&1
 rc=$?
