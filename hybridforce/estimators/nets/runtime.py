@@ -13,8 +13,10 @@ CPU lessons applied here (see PERFORMANCE.md of the design documents):
   per architecture and precision (:data:`CPU_TRAINING_PLAN`).
 - bfloat16 autocast on CPUs with AMX-BF16 or AVX512-BF16 (:func:`cpu_bf16_support`)
   trains the 3D networks 1.4–2.1× faster; the 2D networks do not gain
-  (:func:`resolve_precision`). Inference stays float32: at 32³ and batch 1 bfloat16 was no
-  faster.
+  (:func:`resolve_precision`). Inference stays float32, so that predictions do not depend
+  on the CPU: at 32³ and batch 1 bfloat16 was no faster (SIAMCNN 11.1 vs 10.5 ms, one
+  thread); at 64³ it was (channels-last: SIAMCNN 67 vs 88 ms, DIFFCNN− 29 vs 66 ms), at
+  about 1 % relative error of the outputs.
 - ``torch.set_num_threads``: one thread is nearly as fast as two for batch-1 inference.
 """
 
