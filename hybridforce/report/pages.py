@@ -45,6 +45,7 @@ from hybridforce.report.tables import (
     runs_table,
     test_errors,
 )
+from hybridforce.report.training_pages import data_efficiency_page, learning_curves_page
 from hybridforce.results.format import SPLIT_CODES
 from hybridforce.results.reader import PipelineRun, StudyResults
 
@@ -158,6 +159,10 @@ def results_page(study: StudyResults) -> list[Figure]:
         notes.append("Train time of hybrid pipelines: the estimator's fit; their feature "
                      f"extraction (mean {np.mean(feature_times):.3f} s per pair) is not in it, "
                      "but is in their latency.")
+    if any(run.converged is False for run in study.runs):
+        notes.append("Not converged: a CNN stopped by its time budget or epoch cap, not by "
+                     "early stopping (learning curves on their own page); its error says "
+                     "little about the architecture.")
     notes += [f"Failed: {name}: {error}" for name, error in failures(study)][:4]
     y = bottom - 0.02
     for note in notes:
@@ -602,6 +607,8 @@ PAGES: tuple[tuple[str, Callable[[StudyResults], list[Figure]]], ...] = (
     ("results", results_page),
     ("results_per_run", runs_page),
     ("mae_distribution", mae_distribution_page),
+    ("learning_curves", learning_curves_page),
+    ("data_efficiency", data_efficiency_page),
     ("best_pipelines", best_pipelines_page),
     ("error_breakdown", error_breakdown_page),
     ("interpretability", interpretability_pages),

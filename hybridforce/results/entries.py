@@ -26,7 +26,7 @@ from hybridforce.results.format import (
     run_name,
 )
 
-__all__ = ["entry_head", "failed_entry", "done_entry", "interpretability",
+__all__ = ["entry_head", "failed_entry", "done_entry", "training_record", "interpretability",
            "inversion_summary", "results_document", "write_results", "write_predictions"]
 
 
@@ -37,7 +37,7 @@ def _checked(entry: dict) -> dict:
     return entry
 
 
-def entry_head(pipeline: dict, repeat: int, seed: int) -> dict:
+def entry_head(pipeline: dict, repeat: int, seed: int, subset: int | None = None) -> dict:
     """The part of a run's entry known before it runs.
 
     Parameters
@@ -46,8 +46,10 @@ def entry_head(pipeline: dict, repeat: int, seed: int) -> dict:
         Plain-data pipeline entry of the study (``PipelineSpec.model_dump()``).
     repeat, seed : int
         Repeat index and seed of the run.
+    subset : int, optional
+        Training pairs of a data-efficiency run on a subset of the training split.
     """
-    run = run_name(pipeline["name"], repeat)
+    run = run_name(pipeline["name"], repeat, subset)
     cnn = pipeline.get("cnn")
     return _checked({
         "name": pipeline["name"], "run": run, "kind": "cnn" if cnn else "hybrid",
@@ -70,9 +72,19 @@ def failure_traceback(exc: BaseException) -> str:
     return "".join(traceback.format_exception(exc, limit=8))
 
 
+def training_record(estimator) -> dict:
+    """How a CNN's training went: what stopped it, its learning curve, its arithmetic
+    (all None for an estimator that does not train by epochs)."""
+    return {"stopped_by": getattr(estimator, "stopped_by_", None),
+            "history": getattr(estimator, "history_", None),
+            "precision": getattr(estimator, "precision_", None),
+            "memory_format": getattr(estimator, "memory_format_", None)}
+
+
 def done_entry(head: dict, *, train_time_s: float, feature_time_s_per_pair: float | None,
-               latencies_ms: list[float], metrics: dict, interpretability: dict) -> dict:
-    """The entry of a finished run."""
+               latencies_ms: list[float], metrics: dict, interpretability: dict,
+               train_size: int, training: dict | None = None) -> dict:
+    """The entry of a finished run (``training``: :func:`training_record`)."""
     unknown = set(interpretability) - set(INTERPRETABILITY_KEYS)
     if unknown:
         raise KeyError(f"interpretability keys {sorted(unknown)} are not in the results format")
@@ -85,6 +97,8 @@ def done_entry(head: dict, *, train_time_s: float, feature_time_s_per_pair: floa
         "latency_pairs": len(latencies_ms),
         "metrics": metrics,
         "interpretability": interpretability,
+        "train_size": int(train_size),
+        **(training or training_record(None)),
     })
 
 

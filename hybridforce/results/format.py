@@ -16,7 +16,8 @@ A study output folder (written by :func:`hybridforce.study.run_study`)::
     example_pair.npz        the pair drawn in the report (optional)
     report.pdf, report/     the report and its figures and tables
 
-``<run>`` is the pipeline name, suffixed ``.r<k>`` for repeat k > 0. ``results.json`` has
+``<run>`` is the pipeline name, suffixed ``.r<k>`` for repeat k > 0 and ``.n<size>`` for a
+fit on a subset of the training split (``train_sizes``). ``results.json`` has
 the sections ``study``, ``dataset``, ``target``, ``split``, ``environment`` and
 ``pipelines`` (one entry per run, keys :data:`ENTRY_KEYS`; interpretability keys
 :data:`INTERPRETABILITY_KEYS`).
@@ -82,6 +83,11 @@ ENTRY_KEYS = {
     "metrics": "split -> metrics dict (train, val, test, test_smoothed)",
     "interpretability": "what the fitted estimator tells about the features",
     "cell_time_s": "wall time of the whole cell (s)",
+    "stopped_by": "CNNs: 'early_stopping', 'budget' or 'max_epochs' (None for hybrids)",
+    "history": "CNNs: per epoch {epoch, train_loss, val_loss, lr, time_s} (None for hybrids)",
+    "precision": "CNNs: arithmetic of training ('float32', 'bfloat16', ...)",
+    "memory_format": "CNNs: memory layout of training ('contiguous', 'channels_last')",
+    "train_size": "training pairs the run was fitted on",
 }
 
 #: Keys of an entry's ``interpretability`` block.
@@ -127,9 +133,11 @@ SPLIT_KEYS = {
 }
 
 
-def run_name(pipeline: str, repeat: int) -> str:
-    """File name of one run: the pipeline name, suffixed ``.r<k>`` for repeat k > 0."""
-    return pipeline if repeat == 0 else f"{pipeline}.r{repeat}"
+def run_name(pipeline: str, repeat: int, train_size: int | None = None) -> str:
+    """File name of one run: the pipeline name, suffixed ``.r<k>`` for repeat k > 0 and
+    ``.n<size>`` for a run on a subset of the training split (data efficiency)."""
+    name = pipeline if repeat == 0 else f"{pipeline}.r{repeat}"
+    return name if train_size is None else f"{name}.n{int(train_size)}"
 
 
 def predictions_file(run: str) -> str:

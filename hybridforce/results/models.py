@@ -39,9 +39,10 @@ def choose_run(study: StudyResults, name: str | None = None) -> PipelineRun:
     runs = [run for run in study.runs if run.done and run.model_dir is not None]
     if not runs:
         raise InputError(f"{study.study_dir}: no finished pipeline with a saved model")
+    whole = [run for run in runs if not run.subset] or runs   # not data-efficiency subsets
     if name is None:
-        return min(runs, key=_headline)
-    matches = [run for run in runs if run.run == name] or [run for run in runs
+        return min(whole, key=_headline)
+    matches = [run for run in runs if run.run == name] or [run for run in whole
                                                            if run.name == name]
     if not matches:
         look_up_option(name, sorted({run.name for run in runs}), what="pipeline")

@@ -106,6 +106,7 @@ class PipelineRun:
     entry: dict
     study_dir: Path
     target: Target = FORCE
+    n_train: int | None = None
 
     def get(self, key: str, default: Any = None) -> Any:
         """An entry key declared in :data:`~hybridforce.results.format.ENTRY_KEYS`."""
@@ -130,6 +131,27 @@ class PipelineRun:
     @property
     def done(self) -> bool:
         return self.get("status", "done") == "done"
+
+    @property
+    def train_size(self) -> int | None:
+        """Training pairs the run was fitted on (None in folders of format 1)."""
+        size = self.get("train_size")
+        return None if size is None else int(size)
+
+    @property
+    def subset(self) -> bool:
+        """Whether the run was fitted on a subset of the training split (data efficiency)."""
+        return (self.train_size is not None and self.n_train is not None
+                and self.train_size < self.n_train)
+
+    @property
+    def converged(self) -> bool | None:
+        """Whether a CNN's training ended by early stopping (None for hybrids): a CNN
+        stopped by its time budget or epoch cap — or whose folder does not say — was
+        not trained to convergence, and its error says little about the architecture."""
+        if self.kind != "cnn":
+            return None
+        return self.get("stopped_by") == "early_stopping"
 
     @property
     def interpretability(self) -> Section:
@@ -290,10 +312,12 @@ class StudyResults:
         return [run for run in self.runs if run.done]
 
     def groups(self) -> dict[str, list[PipelineRun]]:
-        """Runs by pipeline name (repeats together, sorted by ``repeat``), in file order."""
+        """Runs on the whole training split by pipeline name (repeats together, sorted by
+        ``repeat``), in file order; data-efficiency runs on subsets are left out."""
         grouped: dict[str, list[PipelineRun]] = {}
         for run in self.runs:
-            grouped.setdefault(run.name, []).append(run)
+            if not run.subset:
+                grouped.setdefault(run.name, []).append(run)
         return {name: sorted(runs, key=lambda r: r.repeat) for name, runs in grouped.items()}
 
     @cached_property
@@ -364,5 +388,6 @@ def load_study_results(study_dir) -> StudyResults:
     """Read ``study_dir/results.json`` (see :func:`read_results_document`)."""
     study_dir, results = read_results_document(study_dir)
     target = _target_of(results)
-    runs = [PipelineRun(entry, study_dir, target) for entry in results["pipelines"]]
+    n_train = (results.get("split") or {}).get("n_train")
+    runs = [PipelineRun(entry, study_dir, target, n_train) for entry in results["pipelines"]]
     return StudyResults(study_dir=study_dir, results=results, runs=runs)

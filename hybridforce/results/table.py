@@ -22,7 +22,7 @@ from hybridforce.targets import Target
 
 __all__ = ["Table", "format_number", "mean_std", "plus_minus", "ranked_pipelines",
            "results_table", "format_table", "format_results", "failed_runs", "mark_best",
-           "error_columns"]
+           "error_columns", "kind_label"]
 
 _MISSING = "–"
 
@@ -135,6 +135,19 @@ def mark_best(table: Table, ranking: dict[int, list[float | None]],
         table.best |= {(row, column) for row, v in enumerate(values) if v == target}
 
 
+def kind_label(runs: list[PipelineRun]) -> str:
+    """``hybrid``, ``cnn``, or ``cnn, not converged (budget)`` when some run of a CNN did
+    not stop by early stopping (with what stopped it, and how many runs when repeated)."""
+    kind = runs[0].kind
+    unconverged = [run for run in runs if run.converged is False]
+    if not unconverged:
+        return kind
+    reasons = sorted({str(run.get("stopped_by") or "unrecorded").replace("_", " ")
+                      for run in unconverged})
+    count = f"{len(unconverged)} of {len(runs)} runs " if len(runs) > 1 else ""
+    return f"{kind}, not converged ({count}{', '.join(reasons)})"
+
+
 def _smoothed(split: str | None) -> str | None:
     return "test_smoothed" if split == "test" else split
 
@@ -152,7 +165,7 @@ def results_table(study: StudyResults) -> Table:
         if any(run.has_metrics("test_smoothed") for run in runs):
             variants.append((f"{name} (smoothed)", _smoothed))
         for label, split_of in variants:
-            row = [label, runs[0].kind, str(len(runs))]
+            row = [label, kind_label(runs), str(len(runs))]
             for i, (_, split, key, digits, lower_is_better) in enumerate(columns):
                 split = split_of(split) if split == "test" else split
                 text, value = _cell(runs, split, key, digits)
@@ -194,6 +207,9 @@ def format_results(study: StudyResults) -> str:
     for run in study.runs:
         if not run.done:
             lines.append(f"{run.run}: failed: {run.get('error')}")
+    if any(run.converged is False for run in study.runs):
+        lines.append("not converged: a CNN stopped by its time budget or epoch cap, not by "
+                     "early stopping; its error says little about the architecture")
     floor = study.dataset.get("label_noise_mae_mN")
     if floor is not None:
         lines.append(f"label noise (labels vs noise-free forces): MAE {floor:.2f} mN, "

@@ -260,7 +260,9 @@ def _run_pipeline(spec: dict) -> dict:
         spec["entry"], train_time_s=fit.train_time_s,
         feature_time_s_per_pair=(fit.feature_time_s / len(data.split)
                                  if pipe.kind == "hybrid" else None),
-        latencies_ms=list(latencies), metrics=metrics, interpretability=info)
+        latencies_ms=list(latencies), metrics=metrics, interpretability=info,
+        train_size=int(data.idx["train"].size),
+        training=entries.training_record(pipe.estimator))
 
 
 def _fit(pipe, data: _CellData, feature_files) -> _Fit:

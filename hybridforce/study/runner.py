@@ -19,6 +19,7 @@ rather than mix two data sets.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import os
 from dataclasses import dataclass, field
@@ -87,6 +88,7 @@ class _Study:
     ds: object = None
     contract: object = None
     split: dict = field(default_factory=dict)
+    train_order: np.ndarray | None = None
     sections: dict = field(default_factory=dict)
     specs: list = field(default_factory=list)
     entries: dict = field(default_factory=dict)
@@ -164,6 +166,8 @@ def _load_data(study: _Study) -> None:
                          f"{cfg.target} label (NaN); a study needs every sample labelled")
     train, val, test = split_indices(ds, cfg.split)
     study.split = {"train": train, "val": val, "test": test}
+    # nested training subsets (data efficiency): prefixes of one fixed shuffle
+    study.train_order = np.random.default_rng(cfg.split.seed).permutation(train)
     study.sections["split"] = {
         "kind": cfg.split.kind, "ratios": list(cfg.split.ratios), "seed": cfg.split.seed,
         "n_train": int(train.size), "n_val": int(val.size), "n_test": int(test.size),
@@ -269,28 +273,43 @@ def _compute_features(study: _Study, pool) -> dict[str, list[str]]:
 
 
 # -- step 3: pipeline cells ------------------------------------------------------------------
-def _cell_spec(study: _Study, p, repeat: int, seed: int, files) -> dict:
+def _cell_spec(study: _Study, p, repeat: int, seed: int, files, subset=None) -> dict:
+    """The spec of one pipeline cell; ``subset``: the training pairs of a data-efficiency
+    run (the first ``subset`` of a fixed shuffle of the training split: nested sets)."""
     cfg, ds = study.cfg, study.ds
     description = p.model_dump(mode="json")
-    run = run_name(p.name, repeat)
+    run = run_name(p.name, repeat, subset)
+    split = {k: v.tolist() for k, v in study.split.items()}
+    if subset is not None:
+        split["train"] = study.train_order[:subset].tolist()
     spec = {
         "run": run, "out": str(study.out), "dataset": str(study.ds_path),
         "pipeline": description, "seed": seed,
         "contract": study.contract.to_dict(),
-        "split": {k: v.tolist() for k, v in study.split.items()},
+        "split": split,
         "feature_files": [files[_stage_key(s, ds)] for s in p.features or []],
         "latency_pairs": cfg.metrics.latency_pairs,
         "coverage_sigma": cfg.metrics.coverage_sigma,
         "streaming": bool(np.any(ds.sequences >= 0)),
-        "entry": entries.entry_head(description, repeat, seed),
+        "entry": entries.entry_head(description, repeat, seed, subset),
         "marker": str(study.out / CELLS_DIR / f"{run}.json"),
-        "dataset_identity": study.identity,
     }
     spec["key"] = config_hash({k: spec[k] for k in ("pipeline", "seed", "split", "contract",
                                                     "latency_pairs", "coverage_sigma",
                                                     "dataset")}
                               | {"fingerprint": ds.fingerprint})
     return spec
+
+
+def _subset_sizes(study: _Study) -> list[int]:
+    """Training-set sizes of the data-efficiency runs, below the whole split, ascending."""
+    n_train = int(study.split["train"].size)
+    sizes = {n_train if s == "all" else int(s) for s in study.cfg.train_sizes or []}
+    too_big = sorted(s for s in sizes if s > n_train)
+    if too_big:
+        logger.warning("train_sizes %s exceed the %d training pairs; fitting on all of them",
+                       too_big, n_train)
+    return sorted(s for s in sizes if s < n_train)
 
 
 def _finished_entry(spec: dict, out: Path) -> dict | None:
@@ -319,9 +338,10 @@ def _finished_entry(spec: dict, out: Path) -> dict | None:
 def _pipeline_jobs(study: _Study, files, resume: bool) -> list[dict]:
     """Specs of every pipeline × seed (kept on ``study``); returns those still to run."""
     todo = []
+    sizes = [None, *_subset_sizes(study)]
     for p in study.cfg.pipelines:
-        for repeat, seed in enumerate(study.cfg.run_seeds):
-            spec = _cell_spec(study, p, repeat, seed, files)
+        for (repeat, seed), subset in itertools.product(enumerate(study.cfg.run_seeds), sizes):
+            spec = _cell_spec(study, p, repeat, seed, files, subset)
             study.specs.append(spec)
             entry = _finished_entry(spec, study.out) if resume else None
             if entry is not None:

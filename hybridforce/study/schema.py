@@ -261,6 +261,11 @@ class StudyConfig(_Model):
                          "(ignored when 'seeds' is given).")
     seeds: list[int] | None = Field(None, min_length=1, description="Explicit seeds, one fit "
                                     "each.")
+    train_sizes: list[int | Literal["all"]] | None = Field(
+        None, min_length=1, description="Data efficiency: also fit every pipeline on nested "
+        "subsets of the training split of these sizes (training pairs; 'all' is the whole "
+        "split), each evaluated on the same validation and test sets; the report draws test "
+        "error against training pairs.")
     executor: ExecutorSpec = Field(default_factory=ExecutorSpec, description="Where cells run.")
     report: ReportSpec = Field(default_factory=ReportSpec, description="The PDF report.")
 
@@ -292,6 +297,16 @@ class StudyConfig(_Model):
                 raise ValueError(f"metrics.table: {key!r} is not a metric of target "
                                  f"{self.target!r}{did} (valid: {', '.join(valid)})")
         return self
+
+    @field_validator("train_sizes")
+    @classmethod
+    def _positive_sizes(cls, sizes):
+        if sizes is not None:
+            bad = [s for s in sizes if s != "all" and (isinstance(s, bool) or s < 1)]
+            if bad:
+                raise ValueError(f"train_sizes must be positive numbers of training pairs "
+                                 f"or 'all', got {bad}")
+        return sizes
 
     @property
     def run_seeds(self) -> list[int]:
