@@ -36,14 +36,16 @@ pipelines:
     description: surface-registration descriptors, Gaussian process
     features: [surface]
     estimator: gaussian_process
+  # Trained until early stopping (patience 6 epochs on the validation loss) within a
+  # CPU-time budget; a network the budget stops is marked "not converged" in the results.
   - name: siamcnn
-    description: SIAMCNN (two weight-shared 3D paths), width 6, training-time budget
+    description: SIAMCNN (two weight-shared 3D paths), width 6, until early stopping
     cnn: {architecture: siamcnn, width: 6, batch_size: 8, learning_rate: 1.0e-3,
-          max_epochs: 60, max_train_time_s: 240}
+          max_epochs: 100, patience: 6, lr_patience: 2, max_train_time_s: 360}
   - name: diffcnn_minus
-    description: DIFFCNN- (one 3D path on deformed - reference), width 6, time budget
+    description: DIFFCNN- (one 3D path on deformed - reference), width 6, until early stopping
     cnn: {architecture: diffcnn_minus, width: 6, batch_size: 8, learning_rate: 1.0e-3,
-          max_epochs: 60, max_train_time_s: 200}
+          max_epochs: 100, patience: 6, lr_patience: 2, max_train_time_s: 300}
 
 metrics:
   latency_pairs: 5
