@@ -38,15 +38,18 @@ import json
 import math
 import socket
 import struct
+import threading
+import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from hybridforce.grid import check_spacing
+from hybridforce.limits import STREAM_BUFFER_BYTES, STREAM_FRAME_BYTES, STREAM_FRAME_SECONDS
 
 __all__ = ["MAGIC", "ALLOWED_DTYPES", "MAX_HEADER_BYTES", "DEFAULT_MAX_FRAME_BYTES",
-           "FrameError", "Frame", "encode_frame", "decode_header", "read_frame",
+           "FrameError", "Frame", "ByteBudget", "encode_frame", "decode_header", "read_frame",
            "send_frames", "volume_to_float32"]
 
 MAGIC = b"HFV1"
@@ -59,8 +62,9 @@ ALLOWED_DTYPES = {
     "uint16": np.dtype("<u2"),
 }
 MAX_HEADER_BYTES = 64 * 1024
-#: Default largest payload: a 256³ float32 volume.
-DEFAULT_MAX_FRAME_BYTES = 64 * 1024 * 1024
+#: Default largest payload: a 256³ float32 volume (:data:`~hybridforce.limits.STREAM_FRAME_BYTES`
+#: holds the limit in force).
+DEFAULT_MAX_FRAME_BYTES = STREAM_FRAME_BYTES.default
 _PREFIX = struct.Struct(">4sI")
 
 
@@ -148,7 +152,7 @@ def encode_frame(volume: np.ndarray, t: float, *, reference: bool = False,
     return _PREFIX.pack(MAGIC, len(head)) + head + payload
 
 
-def decode_header(raw: bytes, *, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES) -> dict:
+def decode_header(raw: bytes, *, max_frame_bytes: int | None = None) -> dict:
     """Parse and check a frame header; returns it with ``nbytes`` and ``np_dtype`` added.
 
     Raises
@@ -190,6 +194,7 @@ def decode_header(raw: bytes, *, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES)
             raise FrameError(str(exc)) from None
     np_dtype = ALLOWED_DTYPES[dtype]
     nbytes = math.prod(shape) * np_dtype.itemsize
+    max_frame_bytes = STREAM_FRAME_BYTES.value() if max_frame_bytes is None else max_frame_bytes
     if nbytes > max_frame_bytes:
         raise FrameError(f"frame of {nbytes} bytes exceeds the limit of {max_frame_bytes}")
     header["nbytes"] = nbytes
@@ -197,53 +202,113 @@ def decode_header(raw: bytes, *, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES)
     return header
 
 
-def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
-    """Read exactly ``n`` bytes; None on a clean end of stream before the first byte."""
+class ByteBudget:
+    """Bytes that the connections of one source may hold at once (thread-safe).
+
+    A connection reserves a frame's bytes before it reads the payload and releases them
+    when the frame has been handed on, so that many senders announcing large frames cannot
+    exhaust memory together (:data:`~hybridforce.limits.STREAM_BUFFER_BYTES`).
+    """
+
+    def __init__(self, capacity: int):
+        self.capacity = int(capacity)
+        self.used = 0
+        self._lock = threading.Lock()
+
+    def acquire(self, n: int) -> bool:
+        with self._lock:
+            if self.used + n > self.capacity:
+                return False
+            self.used += n
+            return True
+
+    def release(self, n: int) -> None:
+        with self._lock:
+            self.used = max(self.used - n, 0)
+
+
+def _recv_exact(sock: socket.socket, n: int, deadline: float | None = None,
+                started: bool = True) -> bytes | None:
+    """Read exactly ``n`` bytes before ``deadline`` (``time.monotonic``); None on a clean
+    end of stream before the first byte of a frame (``started=False``)."""
     buf = bytearray(n)
     view = memoryview(buf)
     got = 0
     while got < n:
-        k = sock.recv_into(view[got:], n - got)
+        if deadline is not None:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise FrameError(f"frame not complete in time ({got} of {n} bytes of this "
+                                 "part received): a sender must finish a frame within "
+                                 f"{STREAM_FRAME_SECONDS.value()} s "
+                                 f"({STREAM_FRAME_SECONDS.variable})")
+            sock.settimeout(min(remaining, 30.0))
+        try:
+            k = sock.recv_into(view[got:], n - got)
+        except TimeoutError:
+            continue
         if k == 0:
-            if got == 0:
+            if got == 0 and not started:
                 return None
             raise FrameError(f"connection closed mid-frame ({got} of {n} bytes)")
         got += k
     return bytes(buf)
 
 
-def read_frame(sock: socket.socket, *, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES
-               ) -> tuple[dict, np.ndarray] | None:
-    """Read one frame from a connected socket.
+def read_frame(sock: socket.socket, *, max_frame_bytes: int | None = None,
+               budget: ByteBudget | None = None) -> tuple[dict, np.ndarray, int] | None:
+    """Read one frame from a connected socket, within the time limit of one frame.
+
+    Parameters
+    ----------
+    sock : socket.socket
+    max_frame_bytes : int, optional
+        Largest payload (default :data:`~hybridforce.limits.STREAM_FRAME_BYTES`).
+    budget : ByteBudget, optional
+        Shared by the source's connections; the frame's bytes are reserved before its
+        payload is read (the caller releases them, see the returned count).
 
     Returns
     -------
-    (header, volume) or None
-        ``volume`` is float32 of ``header["shape"]``; None when the peer closed the
-        connection between frames.
+    (header, volume, reserved) or None
+        ``volume`` is float32 of ``header["shape"]``; ``reserved`` the bytes taken from
+        ``budget`` (0 without one); None when the peer closed between frames.
 
     Raises
     ------
     FrameError
-        Any protocol violation; the stream cannot be resynchronised, close it.
+        Any protocol violation, a frame over the limits, or one not received in time; the
+        stream cannot be resynchronised, close it.
     """
-    prefix = _recv_exact(sock, _PREFIX.size)
+    max_frame_bytes = STREAM_FRAME_BYTES.value() if max_frame_bytes is None \
+        else int(max_frame_bytes)
+    deadline = None
+    prefix = _recv_exact(sock, _PREFIX.size, None, started=False)
     if prefix is None:
         return None
+    deadline = time.monotonic() + STREAM_FRAME_SECONDS.value()
     magic, hlen = _PREFIX.unpack(prefix)
     if magic != MAGIC:
         raise FrameError(f"bad frame magic {magic!r} (expected {MAGIC!r})")
     if hlen == 0 or hlen > MAX_HEADER_BYTES:
         raise FrameError(f"frame header of {hlen} bytes (allowed 1..{MAX_HEADER_BYTES})")
-    raw = _recv_exact(sock, hlen)
-    if raw is None:
-        raise FrameError("connection closed before the frame header")
-    header = decode_header(raw, max_frame_bytes=max_frame_bytes)
-    payload = _recv_exact(sock, header["nbytes"]) if header["nbytes"] else b""
-    if payload is None:
-        raise FrameError("connection closed before the frame payload")
-    volume = np.frombuffer(payload, dtype=header["np_dtype"]).reshape(header["shape"])
-    return header, volume_to_float32(volume)
+    header = decode_header(_recv_exact(sock, hlen, deadline), max_frame_bytes=max_frame_bytes)
+    reserved = 0
+    if budget is not None:
+        # the payload and its float32 copy live at the same time
+        reserved = header["nbytes"] + math.prod(header["shape"]) * 4
+        if not budget.acquire(reserved):
+            raise FrameError(f"server busy: {budget.used} bytes buffered by other senders, "
+                             f"this frame needs {reserved} more (limit {budget.capacity}, "
+                             f"{STREAM_BUFFER_BYTES.variable})")
+    try:
+        payload = _recv_exact(sock, header["nbytes"], deadline) if header["nbytes"] else b""
+        volume = np.frombuffer(payload, dtype=header["np_dtype"]).reshape(header["shape"])
+        return header, volume_to_float32(volume), reserved
+    except BaseException:
+        if budget is not None:
+            budget.release(reserved)
+        raise
 
 
 def send_frames(address: tuple[str, int] | str, frames: Iterable, *,
