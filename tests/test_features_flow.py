@@ -5,7 +5,7 @@ import pytest
 from scipy import ndimage as ndi
 
 from hybridforce.errors import InputError
-from hybridforce.features import flow_confidence, optical_flow_3d
+from hybridforce.features import FlowParameters, FlowReference, flow_confidence, optical_flow_3d
 
 
 def texture(shape=(32, 32, 32), sigma=1.5, seed=0):
@@ -115,7 +115,7 @@ def test_bad_input_says_what_was_expected(reference, deformed, match):
 
 def test_volume_smaller_than_the_requested_pyramid():
     with pytest.raises(InputError, match="too small for a 4-level pyramid"):
-        optical_flow_3d(np.zeros((16, 32, 32)), np.zeros((16, 32, 32)), levels=4)
+        optical_flow_3d(np.zeros((16, 32, 32)), np.zeros((16, 32, 32)), params={"levels": 4})
 
 
 def test_unknown_method_and_parameter_suggest_names():
@@ -123,7 +123,9 @@ def test_unknown_method_and_parameter_suggest_names():
     with pytest.raises(InputError, match="did you mean 'skimage_ilk'"):
         optical_flow_3d(ref, ref, method="skimage_ilkk")
     with pytest.raises(InputError, match="did you mean 'window_sigma'"):
-        optical_flow_3d(ref, ref, window_sigm=2.0)
+        optical_flow_3d(ref, ref, params={"window_sigm": 2.0})
+    with pytest.raises(InputError, match="did you mean 'window_sigma'"):
+        FlowParameters.from_mapping({"window_sigm": 2.0})
 
 
 def test_sign_convention_against_the_simulator_ground_truth():
@@ -133,7 +135,7 @@ def test_sign_convention_against_the_simulator_ground_truth():
     pair = simulate_pair("phantom", shape=(32, 32, 32), seed=3)
     truth = pair.displacement
     tissue, contact = evaluation_masks(pair.reference, pair.deformed, truth)
-    flow = optical_flow_3d(pair.reference, pair.deformed)
+    flow = optical_flow_3d(pair.reference, pair.deformed, spacing_mm=pair.meta["spacing_mm"])
     ours = endpoint_errors(flow, truth, tissue, contact)
     zero = endpoint_errors(np.zeros_like(flow), truth, tissue, contact)
     flipped = endpoint_errors(-flow, truth, tissue, contact)
@@ -142,3 +144,36 @@ def test_sign_convention_against_the_simulator_ground_truth():
     cosine = (flow * truth)[:, contact].sum() / np.sqrt(
         (flow ** 2)[:, contact].sum() * (truth ** 2)[:, contact].sum())
     assert cosine > 0.5
+
+
+@pytest.mark.parametrize("spacing, match", [
+    ((0.1, 0.1), "one entry per volume axis"),
+    ((0.1, 0.1, 0.1, 0.1), "one entry per volume axis"),
+    ((0.1, 0.0, 0.1), "finite positive"),
+    ((0.1, -0.2, 0.1), "finite positive"),
+    ((0.1, float("nan"), 0.1), "finite positive"),
+])
+def test_bad_spacing_raises_a_value_error_naming_it(spacing, match):
+    ref = texture(shape=(16, 16, 16))
+    with pytest.raises(ValueError, match="spacing_mm.*" + match):
+        optical_flow_3d(ref, ref, spacing_mm=spacing)
+
+
+def test_flow_parameters_are_validated_and_round_trip():
+    params = FlowParameters.from_mapping({"window_sigma": 2.0, "iterations": [3, 2]})
+    assert params.iterations == (3, 2) and params.window_sigma == 2.0
+    assert FlowParameters.from_mapping(params.to_dict()) == params
+    assert params.iterations_for(4) == (3, 3, 3, 2)
+    with pytest.raises(InputError, match="window_sigma"):
+        FlowParameters(window_sigma=0.0)
+    with pytest.raises(InputError, match="gradient"):
+        FlowParameters(gradient="forward")
+
+
+def test_a_prepared_reference_gives_the_same_flow_for_every_frame():
+    ref = texture(seed=6)
+    shifts = [np.array([0.5, 0.2, -0.3]), np.array([-0.4, 0.0, 0.6])]
+    prepared = FlowReference(ref)
+    for shift in shifts:
+        deformed = warp_by(ref, np.broadcast_to(shift[:, None, None, None], (3, *ref.shape)))
+        np.testing.assert_array_equal(prepared.flow(deformed), optical_flow_3d(ref, deformed))

@@ -57,8 +57,10 @@ def sitk_demons(reference, deformed, shrink=(4, 2, 1), iterations=30, std=1.0):
 def opencv_farneback(reference, deformed):
     import cv2
 
-    ref = np.asarray(reference, np.float32)
-    dfm = np.asarray(deformed, np.float32)
+    def to_8bit(v):  # Farnebäck takes 8-bit single-channel images
+        return np.clip(np.asarray(v, np.float64) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+    ref, dfm = to_8bit(reference), to_8bit(deformed)
     nz, ny, nx = ref.shape
     flow = np.zeros((3, nz, ny, nx), np.float32)
     uz_count = np.zeros((nz, ny, nx), np.float32)

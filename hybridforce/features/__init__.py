@@ -21,6 +21,8 @@ from hybridforce.features.descriptors import (
     surface_descriptors,
 )
 from hybridforce.features.flow import FLOW_METHODS, flow_confidence, optical_flow_3d
+from hybridforce.features.flow_parameters import FlowParameters
+from hybridforce.features.flow_reference import FlowReference
 from hybridforce.features.inversion import LoadEstimate, boussinesq_inversion
 from hybridforce.features.surfaces import (
     indentation_map,
@@ -48,7 +50,8 @@ FEATURES = {
 
 __all__ = [
     "FEATURES", "FLOW_METHODS", "FLOW_FEATURE_NAMES", "SURFACE_FEATURE_NAMES",
-    "INVERSION_FEATURE_NAMES", "FeatureCache", "FlowFeatures", "HybridFeatures",
+    "INVERSION_FEATURE_NAMES", "FeatureCache", "FlowFeatures", "FlowParameters", "FlowReference",
+    "HybridFeatures",
     "InversionFeatures", "LoadEstimate", "SurfaceFeatures", "analyse_surfaces",
     "boussinesq_inversion", "feature_config_hash", "flow_confidence", "flow_descriptors",
     "indentation_map", "inversion_descriptors", "max_intensity_projection", "optical_flow_3d",

@@ -23,7 +23,7 @@ __all__ = ["FeatureCache", "feature_config_hash", "pair_keys"]
 logger = logging.getLogger(__name__)
 
 #: Bumped whenever a change to the feature code changes its values.
-FEATURES_VERSION = 2
+FEATURES_VERSION = 3
 
 _NOT_CONFIG = {"cache_dir", "device"}
 

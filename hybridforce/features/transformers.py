@@ -38,6 +38,8 @@ from hybridforce.features.descriptors import (
     surface_descriptors,
 )
 from hybridforce.features.flow import optical_flow_3d
+from hybridforce.features.flow_parameters import FlowParameters
+from hybridforce.features.flow_reference import FlowReference
 from hybridforce.features.surfaces import surface_depth_map
 from hybridforce.progress import progress
 
@@ -97,9 +99,11 @@ class _PairFeatures(TransformerMixin, BaseEstimator):
             look_up_option(family, FAMILIES, what="feature family")
         look_up_option(self._param("load"), _LOADS, what="load model")
         flow_params = self._param("flow_params")
-        if flow_params is not None and not isinstance(flow_params, dict):
+        if flow_params is not None and not isinstance(flow_params, (dict, FlowParameters)):
             raise InputError(f"flow_params must be a mapping of optical_flow_3d parameters, "
                              f"got {flow_params!r}")
+        if self._param("flow_method") == "hybridforce":
+            FlowParameters.from_mapping(flow_params)  # unknown keys name the nearest one
 
     def resolve_spacing(self, X) -> tuple[float, float, float]:
         """The spacing used for ``X``: ``spacing_mm``, the dataset's, or the paper's grid."""
@@ -156,10 +160,7 @@ class _PairFeatures(TransformerMixin, BaseEstimator):
         if "surface" in families:
             parts["surface"] = surface_descriptors(analysis)
         if "flow" in families or "inversion" in families:
-            flow, confidence = optical_flow_3d(
-                reference, deformed, method=self._param("flow_method"),
-                return_confidence=True, device=self._param("device"),
-                **(self._param("flow_params") or {}))
+            flow, confidence = self._flow(reference, deformed, spacing_mm)
             surface = (surface_depth_map(reference) if analysis is None
                        else analysis.reference_depth)
             if "flow" in families:
@@ -176,6 +177,59 @@ class _PairFeatures(TransformerMixin, BaseEstimator):
         return np.concatenate([parts[f] for f in families])
 
 
+    def _flow(self, reference, deformed, spacing_mm):
+        """Flow and confidence of one pair, in the pair's voxel spacing.
+
+        The reference side is prepared once (:class:`FlowReference`) and reused while the
+        same reference comes back (pairs that share a reference; the streaming engine's
+        :meth:`prepare_reference`).
+        """
+        if self._param("flow_method") != "hybridforce":
+            return optical_flow_3d(reference, deformed, spacing_mm=spacing_mm,
+                                   params=self._param("flow_params"),
+                                   method=self._param("flow_method"), return_confidence=True)
+        prepared = getattr(self, "_prepared_reference", None)
+        if prepared is None or not prepared.matches(reference, spacing_mm):
+            prepared = _PreparedReference(reference, spacing_mm, self._param("flow_params"),
+                                          self._param("device"))
+            self._prepared_reference = prepared
+        return prepared.flow.flow(deformed, return_confidence=True)
+
+    def prepare_reference(self, reference) -> None:
+        """Precompute the flow's reference side for :meth:`transform_deformed`."""
+        reference = np.asarray(reference, dtype=np.float32)
+        self._stream_reference = reference.copy()
+        spacing = self.resolve_spacing(reference[None, None].repeat(2, axis=1))
+        self._stream_spacing = spacing
+        if self._param("flow_method") == "hybridforce" and \
+                ("flow" in self.families_() or "inversion" in self.families_()):
+            self._prepared_reference = _PreparedReference(
+                self._stream_reference, spacing, self._param("flow_params"),
+                self._param("device"))
+
+    def transform_deformed(self, deformed) -> np.ndarray:
+        """Feature vector (1, n_features) of ``deformed`` against the prepared reference."""
+        if getattr(self, "_stream_reference", None) is None:
+            raise InputError("transform_deformed needs prepare_reference(reference) first")
+        pair = np.stack([self._stream_reference, np.asarray(deformed, dtype=np.float32)])
+        return self.pair_features(pair, self._stream_spacing)[None]
+
+
+class _PreparedReference:
+    """A :class:`FlowReference` with the reference and spacing it was made for."""
+
+    def __init__(self, reference, spacing_mm, params, device):
+        self.reference = np.array(reference, dtype=np.float32, copy=True)
+        self.spacing_mm = tuple(float(s) for s in spacing_mm)
+        self.flow = FlowReference(self.reference, spacing_mm=self.spacing_mm, params=params,
+                                  device=device)
+
+    def matches(self, reference, spacing_mm) -> bool:
+        return (tuple(float(s) for s in spacing_mm) == self.spacing_mm
+                and reference.shape == self.reference.shape
+                and np.array_equal(reference, self.reference))
+
+
 class FlowFeatures(_PairFeatures):
     """Displacement, strain and moment statistics of the 3D optical flow (see
     :data:`~hybridforce.features.descriptors.FLOW_FEATURE_NAMES`).
@@ -185,8 +239,10 @@ class FlowFeatures(_PairFeatures):
     spacing_mm : (dz, dy, dx), optional
         Voxel size in mm (default: see the module docstring).
     flow_method : {"hybridforce", "skimage_ilk", "skimage_tvl1"}
-    flow_params : dict, optional
-        Keyword arguments of :func:`~hybridforce.features.optical_flow_3d`.
+    flow_params : dict or FlowParameters, optional
+        :class:`~hybridforce.features.FlowParameters` of the flow (a YAML mapping; unknown
+        keys are refused with the nearest valid name). The flow runs in the resolved
+        ``spacing_mm``.
     device : str, optional
         Torch device of the flow (``"cpu"``, ``"cuda"``).
     cache_dir : str, optional
