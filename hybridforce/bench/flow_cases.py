@@ -115,7 +115,8 @@ def _field(family: str, extent_mm, lateral_pitch_mm: float):
         centre = tuple(0.5 * e for e in extent_mm)
         trial = Affine(1.0, (0.3, 0.5, 0.8), centre, (1.02, 0.99, 1.0))
         corners = np.array(np.meshgrid(*[(0.0, e) for e in extent_mm], indexing="ij"))
-        reach = np.abs(trial.matrix() @ (corners.reshape(3, -1) - np.asarray(centre)[:, None])).max()
+        offsets = corners.reshape(3, -1) - np.asarray(centre)[:, None]
+        reach = np.abs(trial.matrix() @ offsets).max()
         return Affine(3.0 * per64 / reach, (0.3, 0.5, 0.8), centre, (1.02, 0.99, 1.0))
     tilted = family == "tilted_load"
     # spread over a fraction of the box, but never narrower than a few lateral voxels

@@ -5,8 +5,10 @@ simulated (fixed seeds, so every run scores the same pairs) and each method —
 ``hybridforce`` (ours), ``skimage_ilk``, ``skimage_tvl1`` — is timed and scored in the same
 run. Records: ``time_ms_median`` (median wall time of one flow), ``epe_tissue_vox`` (mean
 end-point error, voxels, over tissue voxels: below the reference surface and outside the
-tool's shadow) and ``epe_contact_vox`` (over the contact zone: tissue voxels whose
-ground-truth |u| is at least a quarter of the largest one in the tissue).
+tool's shadow), ``epe_contact_vox`` (over the contact zone: tissue voxels whose
+ground-truth |u| is at least a quarter of the largest one in the tissue) and
+``epe_lateral_vox`` (the (uy, ux) part of the end-point error over the tissue). Our method is
+given the pairs' voxel spacing.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from hybridforce.features.flow import FLOW_METHODS, optical_flow_3d
 from hybridforce.features.surfaces import surface_depth_map, tool_shadow_mask
 from hybridforce.progress import progress
 
-__all__ = ["run", "evaluation_masks", "endpoint_errors"]
+__all__ = ["run", "evaluation_masks", "endpoint_errors", "lateral_endpoint_error"]
 
 logger = logging.getLogger(__name__)
 
@@ -50,6 +52,12 @@ def endpoint_errors(flow, displacement, tissue, contact) -> tuple[float, float]:
     return float(error[tissue].mean()), float(error[contact].mean())
 
 
+def lateral_endpoint_error(flow, displacement, tissue) -> float:
+    """Mean lateral (uy, ux) end-point error (voxels) over the tissue."""
+    error = np.linalg.norm(np.asarray(flow, np.float64)[1:] - displacement[1:], axis=0)
+    return float(error[tissue].mean())
+
+
 def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
     """Benchmark records for every size and method (see the module docstring).
 
@@ -71,13 +79,15 @@ def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
         pairs = [simulate_pair("phantom", shape=(size, size, size), seed=s) for s in SEEDS]
         masks = [evaluation_masks(p.reference, p.deformed, p.displacement) for p in pairs]
         for method in FLOW_METHODS:
-            kwargs = {"device": device} if method == "hybridforce" else {}
             n_runs = repeats if method == "hybridforce" else 1
-            times, tissue_epe, contact_epe = [], [], []
+            times, tissue_epe, contact_epe, lateral_epe = [], [], [], []
             if method == "hybridforce":  # warm-up (allocations, lazy imports)
-                optical_flow_3d(pairs[0].reference, pairs[0].deformed, **kwargs)
+                optical_flow_3d(pairs[0].reference, pairs[0].deformed, device=device,
+                                spacing_mm=pairs[0].meta["spacing_mm"])
             for pair, (tissue, contact) in progress(list(zip(pairs, masks)), total=len(pairs),
                                                     desc=f"flow {method} {size}"):
+                kwargs = ({"device": device, "spacing_mm": pair.meta["spacing_mm"]}
+                          if method == "hybridforce" else {})
                 for _ in range(n_runs):
                     start = time.perf_counter()
                     flow = optical_flow_3d(pair.reference, pair.deformed, method=method,
@@ -86,15 +96,17 @@ def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
                 t, c = endpoint_errors(flow, pair.displacement, tissue, contact)
                 tissue_epe.append(t)
                 contact_epe.append(c)
+                lateral_epe.append(lateral_endpoint_error(flow, pair.displacement, tissue))
             extra = {"device": device or "cpu"} if method == "hybridforce" else {}
             records += [
                 record(method, size, "time_ms_median", 1e3 * float(np.median(times)), "ms",
                        **extra),
                 record(method, size, "epe_tissue_vox", float(np.mean(tissue_epe)), "voxels"),
                 record(method, size, "epe_contact_vox", float(np.mean(contact_epe)), "voxels"),
+                record(method, size, "epe_lateral_vox", float(np.mean(lateral_epe)), "voxels"),
             ]
-            logger.info("flow %s %d³: %.1f ms, EPE tissue %.3f, contact %.3f", method, size,
-                        records[-3]["value"], records[-2]["value"], records[-1]["value"])
+            logger.info("flow %s %d³: %.1f ms, EPE tissue %.3f, contact %.3f, lateral %.3f",
+                        method, size, *(r["value"] for r in records[-4:]))
         zero = [endpoint_errors(np.zeros_like(p.displacement), p.displacement, *m)
                 for p, m in zip(pairs, masks)]
         records += [record("zero", size, "epe_tissue_vox", float(np.mean([z[0] for z in zero])),
