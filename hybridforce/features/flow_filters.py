@@ -13,8 +13,8 @@ from functools import lru_cache
 
 import numpy as np
 
-__all__ = ["gaussian_matrices", "window_matrices", "resample_matrices", "apply_separable",
-           "bfloat16_is_faster"]
+__all__ = ["gaussian_matrices", "window_matrices", "decimating_window_matrices",
+           "resample_matrices", "apply_separable", "bfloat16_is_faster"]
 
 logger = logging.getLogger(__name__)
 
@@ -28,6 +28,20 @@ def _gaussian_matrix_np(n: int, sigma: float) -> np.ndarray:
     d = i[:, None] - i[None, :]
     k = np.exp(-0.5 * (d / sigma) ** 2)
     k[np.abs(d) > 4.0 * sigma + 0.5] = 0.0
+    return (k / k.sum(axis=1, keepdims=True)).astype(np.float32)
+
+
+@lru_cache(maxsize=128)
+def _decimating_gaussian_np(n_out: int, n_in: int, factor: int, sigma: float) -> np.ndarray:
+    """(n_out, n_in) Gaussian window sums centred on the cells of a grid ``factor`` times
+    coarser (centres ``factor·i + (factor − 1)/2``), rows normalised."""
+    if factor == 1 and n_out == n_in:
+        return _gaussian_matrix_np(n_in, sigma)
+    centres = factor * np.arange(n_out, dtype=np.float64) + (factor - 1) / 2.0
+    d = centres[:, None] - np.arange(n_in, dtype=np.float64)[None, :]
+    s = max(sigma, 0.5 * factor)
+    k = np.exp(-0.5 * (d / s) ** 2)
+    k[np.abs(d) > 4.0 * s + 0.5] = 0.0
     return (k / k.sum(axis=1, keepdims=True)).astype(np.float32)
 
 
@@ -93,6 +107,19 @@ def window_matrices(shape, sigma, like, fast: bool):
     mats = gaussian_matrices(shape, sigma, like)
     if fast and bfloat16_is_faster(like.device.type):
         mats = [None if m is None else m.to(torch.bfloat16) for m in mats]
+    return mats
+
+
+def decimating_window_matrices(shape_out, shape_in, factors, sigma, like, fast: bool):
+    """Per-axis Gaussian window sums from a grid ``shape_in`` onto the ``factors`` times
+    coarser grid ``shape_out`` (``sigma`` in input voxels, one per axis)."""
+    import torch
+
+    sigmas = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (3,))
+    mats = [_to_device(_decimating_gaussian_np(int(o), int(i), int(f), round(float(s), 6)),
+                       like) for o, i, f, s in zip(shape_out, shape_in, factors, sigmas)]
+    if fast and bfloat16_is_faster(like.device.type):
+        mats = [m.to(torch.bfloat16) for m in mats]
     return mats
 
 

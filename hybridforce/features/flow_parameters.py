@@ -70,6 +70,11 @@ class FlowParameters:
     fine_reference_levels : int
         The finest levels that use the reference's gradient whatever ``gradient`` says (the
         field is close to the solution there; their tensors are computed once).
+    half_resolution_levels : int
+        On this many of the finest levels the field lives on the next coarser level's grid
+        while the data term uses the level's own volumes (window sums decimate onto that
+        grid; the field is interpolated back): most of those levels' cost saved at the
+        same accuracy (measured on the generalisation suite).
     trust_region : bool
         Undo, voxel by voxel, a step that raises the windowed residual energy (and halve
         that voxel's later steps).
@@ -81,7 +86,8 @@ class FlowParameters:
     max_levels : int
         Cap of the automatic level count.
     fast_sums : bool
-        Window and regularisation sums in bfloat16 where that is faster (CPUs with AMX).
+        Window and regularisation sums in bfloat16 where bfloat16 products are faster (CPUs
+        with AMX); off by default: the conversions cost more than they save at 64³.
     threads : int or None
         Torch intra-op threads on a CPU during the call; None = torch's current setting.
     """
@@ -99,12 +105,13 @@ class FlowParameters:
     gradient: str = "symmetric"
     level_texture: float = 0.1
     global_shift: bool = True
-    fine_reference_levels: int = 1
+    fine_reference_levels: int = 0
+    half_resolution_levels: int = 2
     trust_region: bool = True
     pyramid_sigma: float = 0.0
     min_coarse: int = 8
     max_levels: int = 6
-    fast_sums: bool = True
+    fast_sums: bool = False
     threads: int | None = None
 
     def __post_init__(self):
@@ -137,6 +144,7 @@ class FlowParameters:
             _check_int("threads", self.threads, 1)
         object.__setattr__(self, "fast_sums", bool(self.fast_sums))
         object.__setattr__(self, "trust_region", bool(self.trust_region))
+        _check_int("half_resolution_levels", self.half_resolution_levels, 0)
         object.__setattr__(self, "global_shift", bool(self.global_shift))
 
     @classmethod

@@ -33,6 +33,7 @@ from hybridforce.errors import InputError
 from hybridforce.features._validation import check_volume
 from hybridforce.features.flow_filters import (
     apply_separable,
+    decimating_window_matrices,
     gaussian_matrices,
     resample_matrices,
     window_matrices,
@@ -96,13 +97,14 @@ class FlowReference:
         with torch_threads(p.threads, self.device), torch.no_grad():
             r = torch.from_numpy(ref).to(self.device)
             self.levels = []
-            for level in self.plan:
+            for index, level in enumerate(self.plan):
                 if level.kernel != (1, 1, 1):
                     r = _pool(r, level.kernel, p.pyramid_sigma)
                 floor = self.levels[0].mean_trace if self.levels else 0.0
-                gradient = p.gradient if len(self.levels) >= p.fine_reference_levels \
-                    else "reference"
-                self.levels.append(_ReferenceLevel(r, level, p, floor, gradient))
+                gradient = p.gradient if index >= p.fine_reference_levels else "reference"
+                coarser = (self.plan[index + 1] if index < p.half_resolution_levels
+                           and index + 1 < len(self.plan) else None)
+                self.levels.append(_ReferenceLevel(r, level, p, floor, gradient, coarser))
 
     def flow(self, deformed, *, return_confidence: bool = False):
         """Displacement ``(3, Z, Y, X)`` float32 with ``reference(p) ≈ deformed(p + u(p))``.
@@ -126,19 +128,23 @@ class FlowReference:
             for level in self.plan[1:]:
                 pyramid.append(_pool(pyramid[-1], level.kernel, self.params.pyramid_sigma))
             flow = self._initial_flow(pyramid) if self.params.global_shift else None
+            units = self.levels[-1].shape  # the grid whose voxels the field is counted in
             confidence = None
             for index in range(len(self.plan) - 1, -1, -1):  # coarse to fine
                 ref_level = self.levels[index]
                 if flow is None:
-                    flow = torch.zeros((3, *ref_level.shape), dtype=torch.float32,
+                    flow = torch.zeros((3, *ref_level.field_shape), dtype=torch.float32,
                                        device=self.device)
-                elif flow.shape[1:] != ref_level.shape:
-                    flow = _upsample(flow, ref_level.shape)
+                else:
+                    flow = _to_grid(flow, units, ref_level.field_shape, ref_level.shape)
+                units = ref_level.shape
                 n_iter = self.iterations[len(self.plan) - 1 - index]
                 if ref_level.mean_trace < self.params.level_texture * self.levels[0].mean_trace:
                     n_iter = 0  # its texture averaged away: steps would follow noise
                 flow, confidence = ref_level.refine(pyramid[index], flow, n_iter,
-                                                    fill=index > 0 or n_iter > 0)
+                                                    fill=index > 0 or n_iter > 0,
+                                                    final_check=index > 0 or n_iter == 0)
+            flow = ref_level.to_data(flow)
             flow = torch.nan_to_num(flow, nan=0.0, posinf=0.0, neginf=0.0)
             out = flow.cpu().numpy().astype(np.float32, copy=False)
             if return_confidence:
@@ -147,12 +153,12 @@ class FlowReference:
 
 
     def _initial_flow(self, pyramid):
-        """The coarsest level's start: the phase-correlation shift of the finest level
-        (:mod:`~hybridforce.features.flow_global`) where it lowers the residual energy
+        """The coarsest level's start: the phase-correlation shift of the second-finest
+        level (:mod:`~hybridforce.features.flow_global`) where it lowers the residual energy
         there, else zero."""
         import torch
 
-        index = 0
+        index = min(1, len(self.levels) - 1)
         level = self.levels[index]
         shift = phase_correlation_shift(level.r, pyramid[index])
         field = shift[:, None, None, None].expand(3, *level.shape)
@@ -194,22 +200,29 @@ def _pool(volume, kernel, sigma: float):
     return F.avg_pool3d(volume[None, None], kernel)[0, 0]
 
 
-def _upsample(flow, shape):
-    """Flow on the next finer grid, scaled to its voxel size."""
+def _to_grid(flow, units, grid, new_units):
+    """A field counted in voxels of grid ``units`` resampled onto ``grid`` and counted in
+    voxels of grid ``new_units``."""
     import torch
 
-    old = flow.shape[1:]
-    ratio = torch.tensor([n / o for n, o in zip(shape, old)], device=flow.device,
+    if tuple(flow.shape[1:]) != tuple(grid):
+        flow = apply_separable(flow, resample_matrices(grid, flow.shape[1:], flow))
+    ratio = torch.tensor([n / o for n, o in zip(new_units, units)], device=flow.device,
                          dtype=torch.float32)
-    flow = apply_separable(flow, resample_matrices(shape, old, flow))
     return flow * ratio[:, None, None, None]
 
 
 class _ReferenceLevel:
-    """Everything one pyramid level needs from the reference (see the module docstring)."""
+    """Everything one pyramid level needs from the reference (see the module docstring).
+
+    The level's data live on its grid ``shape``; its field lives on ``field_shape``: the
+    same grid, or for the finest level with ``half_resolution_finest`` the next coarser
+    level's grid (the window sums then decimate onto it, which saves most of the finest
+    level's cost). Fields are counted in voxels of ``shape``.
+    """
 
     def __init__(self, r, level, p: FlowParameters, trace_floor: float = 0.0,
-                 gradient: str = "symmetric"):
+                 gradient: str = "symmetric", coarser=None):
         import torch
 
         self.r = r
@@ -217,21 +230,42 @@ class _ReferenceLevel:
         self.params = p
         self.gradient_kind = gradient
         fast = p.fast_sums
-        self.window = window_matrices(self.shape, level.voxels(p.window_sigma), r, fast)
-        self.smooth = (window_matrices(self.shape, level.voxels(p.smoothing_sigma), r, fast)
-                       if p.smoothing_sigma > 0 else None)
-        self.fill = (window_matrices(self.shape, level.voxels(p.fill_sigma), r, fast)
+        window = level.voxels(p.window_sigma)
+        if coarser is None:
+            self.field_shape, self.factors = self.shape, (1, 1, 1)
+            self.window = window_matrices(self.shape, window, r, fast)
+            field_voxels = level.voxels
+        else:
+            self.field_shape, self.factors = coarser.shape, coarser.kernel
+            self.window = decimating_window_matrices(self.field_shape, self.shape,
+                                                     self.factors, window, r, fast)
+
+            def field_voxels(length):
+                return tuple(v / k for v, k in zip(level.voxels(length), self.factors))
+        self.smooth = (window_matrices(self.field_shape, field_voxels(p.smoothing_sigma), r,
+                                       fast) if p.smoothing_sigma > 0 else None)
+        self.fill = (window_matrices(self.field_shape, field_voxels(p.fill_sigma), r, fast)
                      if p.fill_sigma > 0 else None)
-        signal_mats = self.smooth or gaussian_matrices(self.shape, 0.0, r)
+        self._to_data = resample_matrices(self.shape, self.field_shape, r)
+        signal_mats = (window_matrices(self.shape, level.voxels(p.smoothing_sigma), r, fast)
+                       if p.smoothing_sigma > 0 else [None] * 3)
         self.reference_weight = _signal_weight(r, p.signal_floor, signal_mats)
         self.max_step = torch.tensor(level.voxels(p.max_step), dtype=torch.float32,
                                      device=r.device)[:, None, None, None]
-        self.upper = [float(n - 1) for n in self.shape]
         self.warp = VolumeWarper(self.shape, r.device)
         self._tensor(r, self.reference_weight, p, trace_floor)
 
+    def to_data(self, field):
+        """A field on ``field_shape`` interpolated onto the data grid."""
+        return apply_separable(field, self._to_data) if self.field_shape != self.shape \
+            else field
+
+    def to_field(self, volume):
+        """A data-grid map (Z, Y, X) averaged onto the field grid."""
+        return volume if self.field_shape == self.shape else _pool(volume, self.factors, 0.0)
+
     def _tensor(self, r, weight, p, trace_floor):
-        """Gradient of the reference, its tensor's mean trace and the texture confidence.
+        """Gradient of the reference, its tensor's inverse and the texture confidence.
 
         The Tikhonov weight is relative to the larger of this level's mean tensor trace and
         ``trace_floor`` (the finest level's): a coarse level whose texture averaged away
@@ -245,8 +279,9 @@ class _ReferenceLevel:
         self.trace_floor = max(self.mean_trace, trace_floor)
         self.inverse = inverse
         scale = p.texture_floor * float(lam_min.mean())
-        self.texture_confidence = (lam_min / (lam_min + scale) if scale > 0
-                                   else torch.ones_like(lam_min))
+        texture = lam_min / (lam_min + scale) if scale > 0 else torch.ones_like(lam_min)
+        self.texture_field = texture
+        self.texture_confidence = self.to_data(texture[None])[0].clamp(0.0, 1.0)
 
     @staticmethod
     def _solve(inverse, rhs):
@@ -265,67 +300,98 @@ class _ReferenceLevel:
             self.reference_weight, _signal_weight(warped, self.params.signal_floor, None))
 
     def global_energy(self, d, flow) -> float:
-        """Signal-weighted mean squared residual of ``d`` warped by ``flow``."""
-        residual = self.r - self.warp(d, flow.contiguous())
+        """Signal-weighted mean squared residual of ``d`` warped by ``flow`` (data grid)."""
+        residual = self.r - self.warp(d, flow.contiguous())[0]
         return float((self.reference_weight * residual * residual).mean())
 
-    def refine(self, d, flow, n_iter: int, fill: bool = True):
-        """``n_iter`` Gauss–Newton steps on deformed level ``d``; returns flow, confidence.
+    def refine(self, d, flow, n_iter: int, fill: bool = True, final_check: bool = True):
+        """``n_iter`` Gauss–Newton steps on deformed level ``d`` for a field on
+        ``field_shape``; returns the field and the data-grid confidence.
 
-        A trust region per voxel: a step that raises the windowed residual energy of a
-        voxel is undone there and that voxel's step scale halved, so a level whose texture
-        is too weak to follow cannot drift.
+        A trust region per field node: a step that raises the windowed residual energy of
+        a node is undone there, that node skips the next step and its later steps are
+        halved, so a level whose texture is too weak to follow cannot drift. The energy,
+        the tensor and the right-hand side of a step come from one 10-channel window sum.
+        Without ``final_check`` the last step is not evaluated (no warp after it; the
+        confidence is the one before it): the finest level saves a full-resolution pass.
         """
         import torch
 
         previous = None
-        scale = None
+        scale = torch.ones(self.field_shape, dtype=torch.float32, device=self.r.device)
         for step in range(n_iter + 1):
-            warped = self.warp(d, flow)
+            warped, inside = self.warp(d, self.to_data(flow))
             residual = self.r - warped
-            energy = apply_separable((self.reference_weight * residual * residual)[None],
-                                     self.window)[0]
-            if previous is not None and self.params.trust_region:
-                worse = energy > previous[3]
-                if bool(worse.any()):
-                    flow = torch.where(worse, previous[0], flow)
-                    warped = torch.where(worse, previous[1], warped)
-                    residual = torch.where(worse, previous[2], residual)
-                    energy = torch.where(worse, previous[3], energy)
-                    scale = torch.where(worse, 0.5 * scale, scale)
             confidence = self._confidence(warped)
+            sums = self._window_sums(inside, warped, residual, confidence,
+                                     with_step=step < n_iter)
+            energy = sums[0]
+            keep = None
+            if previous is not None and self.params.trust_region:
+                worse = energy > previous[1]
+                flow = torch.where(worse, previous[0], flow)
+                energy = torch.where(worse, previous[1], energy)
+                scale = torch.where(worse, 0.5 * scale, scale)
+                keep = (~worse).to(scale.dtype)
             if step == n_iter:
                 break
-            if scale is None:
-                scale = torch.ones_like(energy)
-            previous = (flow, warped, residual, energy)
-            flow = self._step(flow, warped, residual, confidence, scale)
+            previous = (flow, energy)
+            flow = self._update(flow, sums[1:], confidence,
+                                scale if keep is None else scale * keep)
+            if step == n_iter - 1 and not final_check:
+                break
         if fill and self.fill is not None:
-            far = _normalised_convolution(flow, confidence, self.fill)
-            flow = confidence * flow + (1.0 - confidence) * far
+            field_confidence = self.to_field(confidence)
+            flow = _fill(flow, field_confidence, self.fill)
         return flow, confidence
 
-    def _step(self, flow, warped, residual, confidence, scale):
-        """One regularised Gauss–Newton update of the field."""
+    def _window_sums(self, inside, warped, residual, confidence, with_step: bool):
+        """Window sums on the field grid: residual energy, then (with a step) the structure
+        tensor's six entries (unless the reference's is used) and the right-hand side."""
         import torch
 
         p = self.params
-        weight = confidence * _inside(flow, self.upper)
+        wr = self.reference_weight
+        if not with_step:
+            return apply_separable((wr * residual * residual)[None], self.window)
+        full = self.gradient_kind != "reference"
+        out = torch.empty((10 if full else 4, *self.shape), dtype=residual.dtype,
+                          device=residual.device)
+        torch.mul(wr * residual, residual, out=out[0])
+        weight = confidence * inside
         if p.robust_scale > 0:
             weight = weight / (1.0 + (residual / p.robust_scale) ** 2)
-        gradient, inverse = self.gradient, self.inverse
-        if self.gradient_kind != "reference":
+        gradient = self.gradient
+        if full:
             gradient = torch.stack(_gradient(warped))
             if self.gradient_kind == "symmetric":
-                gradient = 0.5 * (gradient + self.gradient)
-            inverse = _inverse_tensor(gradient, self.reference_weight, self.window,
-                                      p.regularization, self.trace_floor)[0]
-        rhs = apply_separable(gradient * (weight * residual), self.window)
+                gradient = gradient.add_(self.gradient).mul_(0.5)
+            gz, gy, gx = gradient
+            wz, wy = gz * wr, gy * wr
+            torch.mul(wz, gz, out=out[1])
+            torch.mul(wy, gy, out=out[2])
+            torch.mul(gx * wr, gx, out=out[3])
+            torch.mul(wz, gy, out=out[4])
+            torch.mul(wz, gx, out=out[5])
+            torch.mul(wy, gx, out=out[6])
+        torch.mul(gradient, weight * residual, out=out[-3:])
+        return apply_separable(out, self.window)
+
+    def _update(self, flow, sums, confidence, scale):
+        """The field after one regularised Gauss–Newton step from the window sums."""
+        import torch
+
+        p = self.params
+        if self.gradient_kind != "reference":
+            inverse = _invert(sums[:6], p.regularization, self.trace_floor)[0]
+            rhs = sums[6:]
+        else:
+            inverse, rhs = self.inverse, sums
         update = self._solve(inverse, rhs)
         update = torch.maximum(torch.minimum(update, self.max_step), -self.max_step)
         flow = flow + scale * update
         if self.smooth is not None:
-            flow = _normalised_convolution(flow, confidence, self.smooth)
+            flow = _normalised_convolution(flow, self.to_field(confidence), self.smooth)
         return flow
 
 
@@ -345,10 +411,21 @@ def _inverse_tensor(gradient, weight, window, regularization, trace_floor):
 
     gz, gy, gx = gradient
     products = torch.stack([gz * gz, gy * gy, gx * gx, gz * gy, gz * gx, gy * gx]) * weight
-    a, b, c, d, e, f = apply_separable(products, window)  # zz, yy, xx, zy, zx, yx
+    sums = apply_separable(products, window)
     # mean over the voxels with signal: background does not dilute a level's texture
-    mean_trace = float((a + b + c).mean()) / max(float(weight.mean()), 1e-12)
-    lam = regularization * (max(mean_trace, trace_floor) + 1e-12) / 3.0
+    mean_trace = float((sums[0] + sums[1] + sums[2]).mean()) / max(float(weight.mean()),
+                                                                  1e-12)
+    inverse, lam_min = _invert(sums, regularization, max(mean_trace, trace_floor))
+    return inverse, lam_min, mean_trace
+
+
+def _invert(sums, regularization, trace):
+    """Inverse (6 unique entries) of the windowed tensor ``sums`` (zz, yy, xx, zy, zx, yx)
+    plus λI, λ = ``regularization`` × ``trace`` / 3, and its smallest-eigenvalue proxy."""
+    import torch
+
+    a, b, c, d, e, f = sums
+    lam = regularization * (trace + 1e-12) / 3.0
     a, b, c = a + lam, b + lam, c + lam
     c00, c01, c02 = b * c - f * f, e * f - d * c, d * f - b * e
     c11, c12, c22 = a * c - e * e, d * e - a * f, a * b - d * d
@@ -356,7 +433,7 @@ def _inverse_tensor(gradient, weight, window, regularization, trace_floor):
     inverse = torch.stack([c00, c11, c22, c01, c02, c12]) / det.clamp_min(1e-30)
     # det / (sum of principal 2x2 minors) = 1 / sum(1/λi): within a factor 3 of λmin
     lam_min = (det / (c00 + c11 + c22).clamp_min(1e-30)).clamp_min(0.0)
-    return inverse, lam_min, mean_trace
+    return inverse, lam_min
 
 
 def _signal_weight(volume, floor: float, mats):
@@ -369,23 +446,14 @@ def _signal_weight(volume, floor: float, mats):
     return ((level - floor) / floor).clamp(0.0, 1.0)
 
 
-def _inside(flow, upper):
-    """1 where ``p + flow(p)`` lies inside the volume, else 0, shape (Z, Y, X)."""
+def _normalised_convolution(flow, confidence, mats, eps=1e-6):
     import torch
 
-    inside = None
-    for axis in range(3):
-        n = flow.shape[axis + 1]
-        shape = [1, 1, 1]
-        shape[axis] = n
-        coord = torch.arange(n, dtype=flow.dtype, device=flow.device).reshape(shape)
-        target = coord + flow[axis]
-        ok = (target >= 0) & (target <= upper[axis])
-        inside = ok if inside is None else inside & ok
-    return inside.to(flow.dtype)
+    sums = apply_separable(torch.cat([flow * confidence, confidence[None]]), mats)
+    return sums[:3] / (sums[3:] + eps)
 
 
-def _normalised_convolution(flow, confidence, mats, eps=1e-6):
-    weighted = apply_separable(flow * confidence, mats)
-    weight = apply_separable(confidence[None], mats)
-    return weighted / (weight + eps)
+def _fill(flow, confidence, mats):
+    """Keep confident nodes, replace unconfident ones by their confident neighbourhood."""
+    far = _normalised_convolution(flow, confidence, mats)
+    return confidence * flow + (1.0 - confidence) * far

@@ -40,29 +40,36 @@ class VolumeWarper:
             self.scale = scale
 
     def __call__(self, volume, flow):
-        """``volume(p + flow(p))`` (Z, Y, X) for ``flow`` (3, Z, Y, X) in voxels."""
-        if self.use_cv:
-            return self._warp_cv(volume, flow)
+        """``volume(p + flow(p))`` (Z, Y, X) for ``flow`` (3, Z, Y, X) in voxels, and the
+        mask (float, 1 inside) of the voxels whose target ``p + flow(p)`` lies in the grid."""
         import torch
+
+        targets = [c + f for c, f in zip(self.coords, flow)]
+        inside = None
+        for t, n in zip(targets, self.shape):
+            ok = (t >= 0) & (t <= n - 1)
+            inside = ok if inside is None else inside & ok
+        inside = inside.to(flow.dtype)
+        if self.use_cv:
+            return self._warp_cv(volume, targets), inside
         import torch.nn.functional as F
 
         s = self.scale
         offset = torch.stack([flow[2] * s[2], flow[1] * s[1], flow[0] * s[0]], dim=-1)
         return F.grid_sample(volume[None, None], self.grid + offset, mode="bilinear",
-                             padding_mode="border", align_corners=True)[0, 0]
+                             padding_mode="border", align_corners=True)[0, 0], inside
 
-    def _warp_cv(self, volume, flow):
+    def _warp_cv(self, volume, targets):
         import cv2
         import torch
 
         nz, ny, nx = self.shape
-        cz, cy, cx = self.coords
-        z = (cz + flow[0]).clamp_(0.0, nz - 1.0)
+        z = targets[0].clamp_(0.0, nz - 1.0)
         z0 = z.floor().clamp_(max=nz - 2)
         a = z - z0
-        y = (cy + flow[1]).clamp_(0.0, ny - 1.0)
+        y = targets[1].clamp_(0.0, ny - 1.0)
         rows0 = (z0 * ny + y).numpy().reshape(nz * ny, nx)
-        cols = (cx + flow[2]).clamp_(0.0, nx - 1.0).expand(nz, ny, nx).contiguous()
+        cols = targets[2].clamp_(0.0, nx - 1.0).expand(nz, ny, nx).contiguous()
         cols = cols.numpy().reshape(nz * ny, nx)
         image = np.ascontiguousarray(volume.numpy()).reshape(nz * ny, nx)
         low = cv2.remap(image, cols, rows0, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
