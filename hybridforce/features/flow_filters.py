@@ -132,17 +132,21 @@ def resample_matrices(shape_out, shape_in, like):
 def apply_separable(x, mats):
     """``x`` (C, Z, Y, X) through per-axis matrices (Mz, My, Mx), each (n_out, n_in) or None.
 
-    With bfloat16 matrices the products run in bfloat16 and the result is float32.
+    The axes that shrink most go first (fewest operations). With bfloat16 matrices the
+    products run in bfloat16 and the result is float32.
     """
-    mz, my, mx = mats
     low = next((m.dtype for m in mats if m is not None), x.dtype)
     if low != x.dtype:
         return apply_separable(x.to(low), mats).to(x.dtype)
-    if mx is not None:
-        x = x @ mx.T
-    if my is not None:
-        x = my @ x
-    if mz is not None:
+    order = sorted((a for a in range(3) if mats[a] is not None),
+                   key=lambda a: (mats[a].shape[0] / mats[a].shape[1], -a))
+    for axis in order:
+        m = mats[axis]
         c, nz, ny, nx = x.shape
-        x = (mz @ x.reshape(c, nz, ny * nx)).reshape(c, mz.shape[0], ny, nx)
+        if axis == 2:
+            x = x @ m.T
+        elif axis == 1:
+            x = m @ x
+        else:
+            x = (m @ x.reshape(c, nz, ny * nx)).reshape(c, m.shape[0], ny, nx)
     return x

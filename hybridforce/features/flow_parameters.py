@@ -56,11 +56,13 @@ class FlowParameters:
         Intensity under which a voxel carries no signal (ramps to full weight at twice it).
     texture_floor : float
         Smallest tensor eigenvalue, relative to its mean, at which a voxel is half-confident.
-    gradient : {"symmetric", "warped", "reference"}
+    gradient : {"symmetric", "symmetric_axial", "warped", "reference"}
         Image gradient of the Gauss–Newton step: the mean of the reference's and the warped
-        deformed volume's (best convergence), the warped volume's, or the reference's alone
-        (its windowed tensor is then computed once per reference, the fastest, but it
-        converges only from close to the solution).
+        deformed volume's (best convergence), that mean along Z only with the reference's
+        lateral gradient (for lateral texture that the deformation decorrelates, such as
+        speckle between A-scans farther apart than the speckle), the warped volume's, or
+        the reference's alone (its windowed tensor is then computed once per reference,
+        the fastest, but it converges only from close to the solution).
     level_texture : float
         A coarse level whose mean tensor trace is below this fraction of the finest level's
         (its texture averaged away, e.g. fine speckle) takes no steps, only passes the field.
@@ -106,7 +108,7 @@ class FlowParameters:
     level_texture: float = 0.1
     global_shift: bool = True
     fine_reference_levels: int = 0
-    half_resolution_levels: int = 2
+    half_resolution_levels: int = 6
     trust_region: bool = True
     pyramid_sigma: float = 0.0
     min_coarse: int = 8
@@ -135,7 +137,7 @@ class FlowParameters:
                      "robust_scale",
                      "signal_floor", "texture_floor"):
             _check_float(name, getattr(self, name), positive=False)
-        look_up_option(self.gradient, ("symmetric", "warped", "reference"),
+        look_up_option(self.gradient, ("symmetric", "symmetric_axial", "warped", "reference"),
                        what="flow parameter gradient")
         _check_int("fine_reference_levels", self.fine_reference_levels, 0)
         _check_int("min_coarse", self.min_coarse, 2)

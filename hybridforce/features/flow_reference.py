@@ -6,18 +6,26 @@ the filter matrices and the warper — so that flowing a stream of deformed volu
 one reference (:meth:`FlowReference.flow`) pays only for the per-frame part: the deformed
 volume's pyramid, the warps and the Gauss–Newton updates.
 
-The method, per level from coarse to fine (levels from :func:`plan_pyramid`):
+The method (levels from :func:`plan_pyramid`; parameters :class:`FlowParameters`):
 
-1. warp the deformed level by the current field (:class:`VolumeWarper`, trilinear);
-2. solve the Gauss–Newton update ``T du = G * (w ∇R (R − D∘(p+u)))`` voxel-wise, where
-   ``T = G * (w_R ∇R ∇Rᵀ) + λI`` is the windowed structure tensor of the reference (Gaussian
-   window ``G`` isotropic in millimetres), ``w`` the confidence times a Lorentzian weight of
-   the residual, ``w_R`` the reference's signal weight; clamp the step per axis;
-3. regularise the field by normalised convolution with the confidence (texture term — the
-   smallest tensor eigenvalue relative to its mean — times the signal of both volumes: air
-   and the tool's shadow carry none);
-4. at the end of the level, voxels without confidence take the field of their confident
+0. start from the volumes' global translation (phase correlation on the second-finest
+   level, :mod:`~hybridforce.features.flow_global`) where it fits better than zero motion;
+1. per level, coarse to fine, warp the deformed level by the current field
+   (:class:`VolumeWarper`, trilinear) and solve the Gauss–Newton update
+   ``T du = G * (w g (R − D∘(p+u)))`` node-wise, ``T = G * (w_R g gᵀ) + λI``, with ``g`` the
+   mean of the reference's and the warped volume's gradients (symmetric: converges from
+   farther away than the reference's gradient alone), ``G`` a Gaussian window isotropic in
+   millimetres, ``w`` the confidence (texture × signal of both volumes: air and the tool's
+   shadow carry none), ``w_R`` the reference's signal weight; clamp the step per axis;
+2. keep a step only where it lowers the windowed residual energy (a per-node trust
+   region), then regularise the field by normalised convolution with the confidence;
+3. a coarse level whose texture averaged away (fine speckle) takes no steps;
+4. at the end of a level, unconfident nodes take the field of their confident
    neighbourhood, and the field is interpolated to the next finer grid.
+
+The field of a level lives on a coarser grid than its data (:func:`_field_level`): the
+window sums decimate onto it, which costs a fraction of full-resolution sums at the same
+accuracy (the window is wider than the field's node spacing).
 
 Convention: ``reference(p) ≈ deformed(p + u(p))``, ``u`` (uz, uy, ux) in voxels.
 """
@@ -102,9 +110,9 @@ class FlowReference:
                     r = _pool(r, level.kernel, p.pyramid_sigma)
                 floor = self.levels[0].mean_trace if self.levels else 0.0
                 gradient = p.gradient if index >= p.fine_reference_levels else "reference"
-                coarser = (self.plan[index + 1] if index < p.half_resolution_levels
-                           and index + 1 < len(self.plan) else None)
-                self.levels.append(_ReferenceLevel(r, level, p, floor, gradient, coarser))
+                field = (_field_level(self.plan, index) if index < p.half_resolution_levels
+                         else None)
+                self.levels.append(_ReferenceLevel(r, level, p, floor, gradient, field))
 
     def flow(self, deformed, *, return_confidence: bool = False):
         """Displacement ``(3, Z, Y, X)`` float32 with ``reference(p) ≈ deformed(p + u(p))``.
@@ -188,6 +196,20 @@ def torch_threads(threads, device):
         torch.set_num_threads(old)
 
 
+def _field_level(plan, index):
+    """The grid a level's field lives on: the next coarser level, and further ones while
+    they only coarsen axes finer than this level's coarsest voxel edge (an OCT grid's
+    oversampled axial axis), so the field's voxels stay about as fine as the level's
+    coarsest edge. None for the coarsest level."""
+    if index + 1 >= len(plan):
+        return None
+    top = max(plan[index].spacing)
+    j = index + 1
+    while j + 1 < len(plan) and max(plan[j + 1].spacing) <= np.sqrt(2.0) * top:
+        j += 1
+    return plan[j]
+
+
 def _pool(volume, kernel, sigma: float):
     """Anti-aliased halving: Gaussian blur of ``sigma`` voxels along the halved axes, then
     the average of each ``kernel`` block."""
@@ -216,8 +238,8 @@ class _ReferenceLevel:
     """Everything one pyramid level needs from the reference (see the module docstring).
 
     The level's data live on its grid ``shape``; its field lives on ``field_shape``: the
-    same grid, or for the finest level with ``half_resolution_finest`` the next coarser
-    level's grid (the window sums then decimate onto it, which saves most of the finest
+    same grid, or on the finest ``half_resolution_levels`` levels a coarser level's grid
+    (:func:`_field_level`; the window sums then decimate onto it, which saves most of the
     level's cost). Fields are counted in voxels of ``shape``.
     """
 
@@ -236,7 +258,9 @@ class _ReferenceLevel:
             self.window = window_matrices(self.shape, window, r, fast)
             field_voxels = level.voxels
         else:
-            self.field_shape, self.factors = coarser.shape, coarser.kernel
+            self.field_shape = coarser.shape
+            self.factors = tuple(int(round(c / f)) for c, f in zip(coarser.spacing,
+                                                                   level.spacing))
             self.window = decimating_window_matrices(self.field_shape, self.shape,
                                                      self.factors, window, r, fast)
 
@@ -366,6 +390,9 @@ class _ReferenceLevel:
             gradient = torch.stack(_gradient(warped))
             if self.gradient_kind == "symmetric":
                 gradient = gradient.add_(self.gradient).mul_(0.5)
+            elif self.gradient_kind == "symmetric_axial":
+                gradient[0].add_(self.gradient[0]).mul_(0.5)
+                gradient[1:] = self.gradient[1:]
             gz, gy, gx = gradient
             wz, wy = gz * wr, gy * wr
             torch.mul(wz, gz, out=out[1])
