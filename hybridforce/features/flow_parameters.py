@@ -43,6 +43,10 @@ class FlowParameters:
     smoothing_sigma : float
         Regularisation of the field after every step: normalised convolution with the
         confidence, Gaussian *[level voxels]*; 0 = none.
+    window_anisotropy : float
+        How the lengths above follow the voxel anisotropy: along an axis whose voxels are
+        ``r`` times finer than the coarsest, a length spans ``r**window_anisotropy`` times
+        as many voxels (1 = isotropic in mm, 0 = isotropic in voxels).
     fill_sigma : float
         Reach of the fill of unconfident voxels (air, shadow) at the end of a level
         *[level voxels]*.
@@ -53,12 +57,18 @@ class FlowParameters:
     robust_scale : float
         Residual scale of the Lorentzian data weight (intensity units); 0 = least squares.
     signal_floor : float
-        Intensity under which a voxel carries no signal (ramps to full weight at twice it).
+        Intensity, as a fraction of the reference's 99th percentile, under which a voxel
+        carries no signal (ramps to full weight at twice it).
     texture_floor : float
         Smallest tensor eigenvalue, relative to its mean, at which a voxel is half-confident.
-    gradient : {"symmetric", "symmetric_axial", "warped", "reference"}
-        Image gradient of the Gauss–Newton step: the mean of the reference's and the warped
-        deformed volume's (best convergence), that mean along Z only with the reference's
+    gradient : {"auto", "symmetric", "symmetric_axial", "warped", "reference"}
+        Image gradient of the Gauss–Newton step; ``"auto"`` is ``"symmetric"`` on (nearly)
+        cubic voxels and ``"symmetric_axial"`` where the axial voxels are finer than the
+        lateral ones by more than √2 (OCT: A-scans farther apart than the lateral speckle,
+        so the deformed volume's lateral texture is not the material's). The others: the
+        mean of the reference's and the warped deformed volume's gradients (best
+        convergence on texture that moves with the material), that mean along Z only with
+        the reference's
         lateral gradient (for lateral texture that the deformation decorrelates, such as
         speckle between A-scans farther apart than the speckle), the warped volume's, or
         the reference's alone (its windowed tensor is then computed once per reference,
@@ -77,9 +87,18 @@ class FlowParameters:
         while the data term uses the level's own volumes (window sums decimate onto that
         grid; the field is interpolated back): most of those levels' cost saved at the
         same accuracy (measured on the generalisation suite).
-    trust_region : bool
-        Undo, voxel by voxel, a step that raises the windowed residual energy (and halve
-        that voxel's later steps).
+    trust_region : bool or None
+        Undo, node by node, a step that raises the windowed residual energy (and halve
+        that node's later steps); None = on for (nearly) cubic voxels, off on the
+        anisotropic grids of ``gradient="auto"`` (there it refuses good lateral steps:
+        measured on simulated sequences) ...
+    tensor_weight : {"signal", "confidence"}
+        Weight of the structure tensor's products: the reference's signal, or the full
+        confidence of the step (which also leaves out where the warped volume has none).
+    trust_free_levels : int
+        ... except on this many of the finest levels, where the field is already close
+        and the residual of texture that the deformation decorrelates (speckle between
+        distant A-scans) would refuse good lateral steps.
     pyramid_sigma : float
         Anti-aliasing blur before each halving, in voxels of the finer level along the halved
         axes; 0 = plain block averages.
@@ -98,18 +117,21 @@ class FlowParameters:
     iterations: int | tuple[int, ...] = (4, 4, 3, 1)
     window_sigma: float = 2.5
     smoothing_sigma: float = 2.0
+    window_anisotropy: float = 0.5
     fill_sigma: float = 4.0
     max_step: float = 2.0
     regularization: float = 0.02
     robust_scale: float = 0.0
-    signal_floor: float = 0.12
+    signal_floor: float = 0.13
     texture_floor: float = 0.1
-    gradient: str = "symmetric"
+    gradient: str = "auto"
     level_texture: float = 0.1
     global_shift: bool = True
     fine_reference_levels: int = 0
     half_resolution_levels: int = 6
-    trust_region: bool = True
+    trust_region: bool | None = None
+    trust_free_levels: int = 0
+    tensor_weight: str = "signal"
     pyramid_sigma: float = 0.0
     min_coarse: int = 8
     max_levels: int = 6
@@ -133,19 +155,25 @@ class FlowParameters:
         for name in ("window_sigma", "max_step"):
             _check_float(name, getattr(self, name), positive=True)
         for name in ("smoothing_sigma", "fill_sigma", "pyramid_sigma", "regularization",
+                     "window_anisotropy",
                      "level_texture",
                      "robust_scale",
                      "signal_floor", "texture_floor"):
             _check_float(name, getattr(self, name), positive=False)
-        look_up_option(self.gradient, ("symmetric", "symmetric_axial", "warped", "reference"),
+        look_up_option(self.gradient, ("auto", "symmetric", "symmetric_axial", "warped",
+                                        "reference"),
                        what="flow parameter gradient")
         _check_int("fine_reference_levels", self.fine_reference_levels, 0)
+        _check_int("trust_free_levels", self.trust_free_levels, 0)
+        look_up_option(self.tensor_weight, ("signal", "confidence"),
+                       what="flow parameter tensor_weight")
         _check_int("min_coarse", self.min_coarse, 2)
         _check_int("max_levels", self.max_levels, 1)
         if self.threads is not None:
             _check_int("threads", self.threads, 1)
         object.__setattr__(self, "fast_sums", bool(self.fast_sums))
-        object.__setattr__(self, "trust_region", bool(self.trust_region))
+        if self.trust_region is not None:
+            object.__setattr__(self, "trust_region", bool(self.trust_region))
         _check_int("half_resolution_levels", self.half_resolution_levels, 0)
         object.__setattr__(self, "global_shift", bool(self.global_shift))
 
@@ -175,6 +203,17 @@ class FlowParameters:
         """Plain values (tuples as lists), e.g. for a YAML file or a cache key."""
         return {k: (list(v) if isinstance(v, tuple) else v)
                 for k, v in dataclasses.asdict(self).items()}
+
+    def resolved_for(self, spacing) -> FlowParameters:
+        """``gradient`` and ``trust_region`` with ``"auto"`` / None resolved for a spacing."""
+        anisotropic = max(spacing) > np.sqrt(2.0) * min(spacing)
+        gradient = self.gradient
+        if gradient == "auto":
+            gradient = "symmetric_axial" if anisotropic else "symmetric"
+        trust = self.trust_region
+        if trust is None:
+            trust = not (anisotropic and self.gradient == "auto")
+        return dataclasses.replace(self, gradient=gradient, trust_region=trust)
 
     def iterations_for(self, levels: int) -> tuple[int, ...]:
         """Steps per level (coarse to fine) for ``levels`` levels."""

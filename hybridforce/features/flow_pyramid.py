@@ -25,10 +25,16 @@ class PyramidLevel:
     spacing: tuple[float, float, float]
     kernel: tuple[int, int, int]
 
-    def voxels(self, length: float) -> tuple[float, float, float]:
-        """A length in units of this level's coarsest voxel edge, in voxels per axis."""
+    def voxels(self, length: float, anisotropy: float = 1.0) -> tuple[float, float, float]:
+        """A length in units of this level's coarsest voxel edge, in voxels per axis.
+
+        Along an axis whose voxels are ``r`` times finer than the coarsest it spans
+        ``length · r**anisotropy`` voxels: 1 = the same millimetres on every axis, 0 = the
+        same number of voxels, in between a compromise (fine axial sampling resolves
+        finer axial detail than the lateral one).
+        """
         top = max(self.spacing)
-        return tuple(float(length) * top / s for s in self.spacing)
+        return tuple(float(length) * (top / s) ** anisotropy for s in self.spacing)
 
 
 def plan_pyramid(shape, spacing, levels: int | None, min_coarse: int, max_levels: int):

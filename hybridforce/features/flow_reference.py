@@ -88,7 +88,7 @@ class FlowReference:
 
         ref = check_volume(reference, name="reference")
         self.spacing_mm = check_flow_spacing(spacing_mm, ref.ndim)
-        self.params = FlowParameters.from_mapping(params)
+        self.params = FlowParameters.from_mapping(params).resolved_for(self.spacing_mm)
         self.device = torch.device(device or "cpu")
         p = self.params
         if min(ref.shape) < _MIN_EDGE:
@@ -104,6 +104,8 @@ class FlowReference:
         self.iterations = p.iterations_for(len(self.plan))
         with torch_threads(p.threads, self.device), torch.no_grad():
             r = torch.from_numpy(ref).to(self.device)
+            # the signal floor scales with the volume's bright end (99th percentile)
+            self.signal_floor = p.signal_floor * max(_bright_end(ref), 1e-6)
             self.levels = []
             for index, level in enumerate(self.plan):
                 if level.kernel != (1, 1, 1):
@@ -112,7 +114,8 @@ class FlowReference:
                 gradient = p.gradient if index >= p.fine_reference_levels else "reference"
                 field = (_field_level(self.plan, index) if index < p.half_resolution_levels
                          else None)
-                self.levels.append(_ReferenceLevel(r, level, p, floor, gradient, field))
+                self.levels.append(_ReferenceLevel(r, level, p, floor, gradient, field,
+                                                   self.signal_floor, index))
 
     def flow(self, deformed, *, return_confidence: bool = False):
         """Displacement ``(3, Z, Y, X)`` float32 with ``reference(p) ≈ deformed(p + u(p))``.
@@ -196,6 +199,13 @@ def torch_threads(threads, device):
         torch.set_num_threads(old)
 
 
+def _bright_end(volume: np.ndarray) -> float:
+    """99th percentile of the intensities (of every 7th voxel: fast, plenty of samples)."""
+    sample = volume.ravel()[::7]
+    k = int(0.99 * (sample.size - 1))
+    return float(np.partition(sample, k)[k])
+
+
 def _field_level(plan, index):
     """The grid a level's field lives on: the next coarser level, and further ones while
     they only coarsen axes finer than this level's coarsest voxel edge (an OCT grid's
@@ -244,19 +254,24 @@ class _ReferenceLevel:
     """
 
     def __init__(self, r, level, p: FlowParameters, trace_floor: float = 0.0,
-                 gradient: str = "symmetric", coarser=None):
+                 gradient: str = "symmetric", coarser=None, signal_floor: float = 0.0,
+                 level_index: int = 0):
         import torch
 
         self.r = r
         self.shape = tuple(r.shape)
         self.params = p
         self.gradient_kind = gradient
+        self.trust = p.trust_region and level_index >= p.trust_free_levels
         fast = p.fast_sums
-        window = level.voxels(p.window_sigma)
+        def voxels(length):
+            return level.voxels(length, p.window_anisotropy)
+
+        window = voxels(p.window_sigma)
         if coarser is None:
             self.field_shape, self.factors = self.shape, (1, 1, 1)
             self.window = window_matrices(self.shape, window, r, fast)
-            field_voxels = level.voxels
+            field_voxels = voxels
         else:
             self.field_shape = coarser.shape
             self.factors = tuple(int(round(c / f)) for c, f in zip(coarser.spacing,
@@ -265,15 +280,16 @@ class _ReferenceLevel:
                                                      self.factors, window, r, fast)
 
             def field_voxels(length):
-                return tuple(v / k for v, k in zip(level.voxels(length), self.factors))
+                return tuple(v / k for v, k in zip(voxels(length), self.factors))
         self.smooth = (window_matrices(self.field_shape, field_voxels(p.smoothing_sigma), r,
                                        fast) if p.smoothing_sigma > 0 else None)
         self.fill = (window_matrices(self.field_shape, field_voxels(p.fill_sigma), r, fast)
                      if p.fill_sigma > 0 else None)
         self._to_data = resample_matrices(self.shape, self.field_shape, r)
-        signal_mats = (window_matrices(self.shape, level.voxels(p.smoothing_sigma), r, fast)
+        signal_mats = (window_matrices(self.shape, voxels(p.smoothing_sigma), r, fast)
                        if p.smoothing_sigma > 0 else [None] * 3)
-        self.reference_weight = _signal_weight(r, p.signal_floor, signal_mats)
+        self.signal_floor = signal_floor
+        self.reference_weight = _signal_weight(r, signal_floor, signal_mats)
         self.max_step = torch.tensor(level.voxels(p.max_step), dtype=torch.float32,
                                      device=r.device)[:, None, None, None]
         self.warp = VolumeWarper(self.shape, r.device)
@@ -321,7 +337,7 @@ class _ReferenceLevel:
         import torch
 
         return self.texture_confidence * torch.minimum(
-            self.reference_weight, _signal_weight(warped, self.params.signal_floor, None))
+            self.reference_weight, _signal_weight(warped, self.signal_floor, None))
 
     def global_energy(self, d, flow) -> float:
         """Signal-weighted mean squared residual of ``d`` warped by ``flow`` (data grid)."""
@@ -351,7 +367,7 @@ class _ReferenceLevel:
                                      with_step=step < n_iter)
             energy = sums[0]
             keep = None
-            if previous is not None and self.params.trust_region:
+            if previous is not None and self.trust:
                 worse = energy > previous[1]
                 flow = torch.where(worse, previous[0], flow)
                 energy = torch.where(worse, previous[1], energy)
@@ -394,10 +410,11 @@ class _ReferenceLevel:
                 gradient[0].add_(self.gradient[0]).mul_(0.5)
                 gradient[1:] = self.gradient[1:]
             gz, gy, gx = gradient
-            wz, wy = gz * wr, gy * wr
+            wt = weight if p.tensor_weight == "confidence" else wr
+            wz, wy = gz * wt, gy * wt
             torch.mul(wz, gz, out=out[1])
             torch.mul(wy, gy, out=out[2])
-            torch.mul(gx * wr, gx, out=out[3])
+            torch.mul(gx * wt, gx, out=out[3])
             torch.mul(wz, gy, out=out[4])
             torch.mul(wz, gx, out=out[5])
             torch.mul(wy, gx, out=out[6])
