@@ -177,3 +177,23 @@ def test_a_prepared_reference_gives_the_same_flow_for_every_frame():
     for shift in shifts:
         deformed = warp_by(ref, np.broadcast_to(shift[:, None, None, None], (3, *ref.shape)))
         np.testing.assert_array_equal(prepared.flow(deformed), optical_flow_3d(ref, deformed))
+
+
+def test_the_gradient_and_trust_region_follow_the_spacing():
+    cubic = FlowParameters().resolved_for((0.05, 0.05, 0.05))
+    oct_like = FlowParameters().resolved_for((0.04, 0.16, 0.16))
+    assert (cubic.gradient, cubic.trust_region) == ("symmetric", True)
+    assert (oct_like.gradient, oct_like.trust_region) == ("symmetric_axial", False)
+    chosen = FlowParameters(gradient="symmetric", trust_region=True).resolved_for(
+        (0.04, 0.16, 0.16))
+    assert (chosen.gradient, chosen.trust_region) == ("symmetric", True)
+
+
+def test_anisotropic_spacing_recovers_a_translation():
+    """Axial voxels four times finer: a shift of (2.0, 0.4, -0.3) voxels is found."""
+    ref = texture(shape=(32, 24, 24), sigma=(2.0, 1.2, 1.2), seed=7)
+    shift = np.array([2.0, 0.4, -0.3])
+    u = np.broadcast_to(shift[:, None, None, None], (3, *ref.shape))
+    flow = optical_flow_3d(ref, warp_by(ref, u), spacing_mm=(0.025, 0.1, 0.1))
+    np.testing.assert_allclose(np.median(interior(flow, 5).reshape(3, -1), axis=1), shift,
+                               atol=0.1)
