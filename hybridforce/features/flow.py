@@ -14,8 +14,14 @@ one reference in a data set), prepare the reference once with
 :class:`~hybridforce.features.FlowReference`: its pyramid and structure tensors are reused.
 
 The defaults were chosen by measurement on the generalisation suite
-(``hybridforce.bench.flow_generalisation``: analytic fields on speckle and real needle
-volumes) and on simulator pairs (``hybridforce bench flow``).
+(``hybridforce.bench.flow_generalisation``: analytic fields with exact truth on complex
+speckle and real needle volumes) and on simulator pairs and sequences (``hybridforce bench
+flow``, the streaming study). On cubic voxels the Gauss–Newton steps use the symmetric
+gradient and a per-node trust region (best on texture that moves with the material); where
+the axial voxels are finer than the lateral ones (OCT) the lateral gradient is the
+reference's alone and there is no trust region (the simulator's lateral texture changes
+under deformation, and the symmetric lateral gradient lost the lateral displacement's
+correlation with the force there).
 
 Convention (ARCHITECTURE.md): the result ``u`` of shape ``(3, Z, Y, X)``, components
 ``(uz, uy, ux)`` in voxels, satisfies ``reference(p) ≈ deformed(p + u(p))``. The scikit-image
