@@ -339,6 +339,9 @@ def _add_bench(sub):
     p.add_argument("--device", default=None, help="torch device for cnn/stream (cpu, cuda)")
     p.add_argument("--samples", type=_positive_int, nargs="+", default=None,
                    help="estimators: training-set sizes (default: 5000)")
+    p.add_argument("--suite", choices=["simulator", "generalisation"], default=None,
+                   help="flow: the simulator's pairs (default) or the generalisation suite "
+                   "(analytic fields on speckle and real needle textures, every peer)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_bench)
 
@@ -346,11 +349,15 @@ def _add_bench(sub):
 def _cmd_bench(args):
     from hybridforce.bench import format_benchmark, run_benchmark
 
+    from hybridforce.errors import InputError
+
     options = {"samples": args.samples} if args.samples else {}
     if options and args.name != "estimators":
-        from hybridforce.errors import InputError
-
         raise InputError("--samples is an option of the estimators benchmark only")
+    if args.suite is not None:
+        if args.name != "flow":
+            raise InputError("--suite is an option of the flow benchmark only")
+        options["suite"] = args.suite
     result = run_benchmark(args.name, sizes=args.sizes, repeats=args.repeats,
                            device=args.device, **options)
     if args.json:
