@@ -348,7 +348,6 @@ def _add_bench(sub):
 
 def _cmd_bench(args):
     from hybridforce.bench import format_benchmark, run_benchmark
-
     from hybridforce.errors import InputError
 
     options = {"samples": args.samples} if args.samples else {}
