@@ -16,12 +16,12 @@ that size: ``epe_tissue_vox_mean``, ``epe_contact_vox_mean`` and ``time_ms_media
 from __future__ import annotations
 
 import logging
-import time
 
 import numpy as np
 
 from hybridforce.bench.flow_cases import FAMILIES, TEXTURES, generalisation_cases
 from hybridforce.bench.flow_peers import PEERS, peer_available
+from hybridforce.timing import time_calls
 
 __all__ = ["run", "suite_grids", "case_records", "OURS"]
 
@@ -54,18 +54,26 @@ def _ours(case, repeats, device):
     from hybridforce.features import optical_flow_3d
 
     kwargs = dict(spacing_mm=case.spacing_mm, device=device)
-    flow = optical_flow_3d(case.reference, case.deformed, **kwargs)  # warm-up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        flow = optical_flow_3d(case.reference, case.deformed, **kwargs)
-        times.append(time.perf_counter() - start)
-    return flow, float(np.median(times))
+    flows = []
+
+    def flow_once():
+        flows.append(optical_flow_3d(case.reference, case.deformed, **kwargs))
+
+    times_ms = time_calls(flow_once, repeats, warmup=1)     # the warm-up call is not timed
+    return flows[-1], float(np.median(times_ms)) / 1e3
+
+
+def _peer(method: str, case):
+    """A peer's flow of one case and its wall time (s), run once."""
+    flows = []
+    seconds = time_calls(lambda: flows.append(PEERS[method](case.reference, case.deformed)),
+                         1, warmup=0)[0] / 1e3
+    return flows[-1], seconds
 
 
 def case_records(case, methods, repeats: int = 3, device=None) -> list[dict]:
     """Records of every method on one case (see the module docstring)."""
-    from hybridforce.benchmarks import record
+    from hybridforce.bench.records import record
 
     extra = dict(family=case.family, texture=case.texture, anisotropy=case.anisotropy,
                  shape=list(case.shape), case=case.name)
@@ -75,9 +83,7 @@ def case_records(case, methods, repeats: int = 3, device=None) -> list[dict]:
         if method == OURS:
             flow, seconds = _ours(case, repeats, device)
         else:
-            start = time.perf_counter()
-            flow = PEERS[method](case.reference, case.deformed)
-            seconds = time.perf_counter() - start
+            flow, seconds = _peer(method, case)
         error = np.linalg.norm(np.asarray(flow, np.float64) - case.displacement, axis=0)
         out += [record(method, size, "epe_tissue_vox", float(error[case.tissue].mean()),
                        "voxels", **extra),
@@ -93,7 +99,7 @@ def case_records(case, methods, repeats: int = 3, device=None) -> list[dict]:
 
 
 def _summaries(records) -> list[dict]:
-    from hybridforce.benchmarks import record
+    from hybridforce.bench.records import record
 
     out = []
     keys = sorted({(r["name"], r["size"], r["family"]) for r in records})

@@ -14,6 +14,8 @@ told the voxel spacing (they work on the voxel grid, as their users call them).
 
 from __future__ import annotations
 
+import importlib.util
+
 import numpy as np
 
 __all__ = ["PEERS", "peer_available"]
@@ -90,8 +92,4 @@ PEERS = {"skimage_ilk": skimage_ilk, "skimage_tvl1": skimage_tvl1,
 def peer_available(name: str) -> bool:
     """Whether the peer's backend imports here (SimpleITK is an optional extra)."""
     module = {"sitk_demons": "SimpleITK", "opencv_farneback": "cv2"}.get(name, "skimage")
-    try:
-        __import__(module)
-    except ImportError:
-        return False
-    return True
+    return importlib.util.find_spec(module) is not None

@@ -143,8 +143,8 @@ def _flow_statistics(u, tissue, depth_mm, spacing, z0: int) -> list[float]:
     else:
         contact = tissue
     uc = u[:, contact]
-    out = list(uc.mean(axis=1)) if uc.size else [0.0] * 3
-    out += list(uc.std(axis=1)) if uc.size else [0.0] * 3
+    out = list(uc.mean(axis=1, dtype=np.float64)) if uc.size else [0.0] * 3
+    out += list(uc.std(axis=1, dtype=np.float64)) if uc.size else [0.0] * 3
     out.append(int(np.count_nonzero(contact)) * voxel_mm3)
     depth_tissue = depth_mm[tissue]
     band = sum((depth_tissue >= lo).astype(np.intp) for lo, _ in DEPTH_BANDS_MM[1:])
@@ -158,11 +158,11 @@ def _flow_statistics(u, tissue, depth_mm, spacing, z0: int) -> list[float]:
     top_band = tissue & (depth_mm >= DEPTH_BANDS_MM[0][0]) & (depth_mm < DEPTH_BANDS_MM[0][1])
     slices = np.flatnonzero(top_band.any(axis=(1, 2)))
     if slices.size:
-        per_slice = np.where(top_band, u[0], 0.0).sum(axis=(1, 2))[slices]
+        per_slice = np.where(top_band, u[0], 0.0).sum(axis=(1, 2), dtype=np.float64)[slices]
         out.append(float(per_slice.mean() * spacing[1] * spacing[2]))
     else:
         out.append(0.0)
-    out += list(u_tissue.sum(axis=1) * voxel_mm3)
+    out += list(u_tissue.sum(axis=1, dtype=np.float64) * voxel_mm3)
     out += _centroid_and_moments(u, magnitude, contact, spacing, z0, voxel_mm3)
     out += _strain_statistics(u, spacing, contact)
     return out
@@ -180,8 +180,8 @@ def _percentile(values, q: float) -> float:
 
 def _marginals(volume) -> list[np.ndarray]:
     """Sums of a (Z, Y, X) array over all axes but one, for each axis (two passes)."""
-    zy = volume.sum(axis=2)
-    return [zy.sum(axis=1), zy.sum(axis=0), volume.sum(axis=(0, 1))]
+    zy = volume.sum(axis=2, dtype=np.float64)
+    return [zy.sum(axis=1), zy.sum(axis=0), volume.sum(axis=(0, 1), dtype=np.float64)]
 
 
 def _centroid_and_moments(u, magnitude, contact, spacing, z0: int, voxel_mm3: float):
@@ -189,7 +189,7 @@ def _centroid_and_moments(u, magnitude, contact, spacing, z0: int, voxel_mm3: fl
     coords = [(np.arange(n, dtype=np.float32) + (z0 if a == 0 else 0)) * s
               for a, (n, s) in enumerate(zip(contact.shape, spacing))]
     weight = np.where(contact, magnitude, np.float32(0.0))
-    total = float(weight.sum())
+    total = float(weight.sum(dtype=np.float64))
     centroid = ([float((m * coords[a]).sum() / total) for a, m in enumerate(_marginals(weight))]
                 if total > 0 else [0.0, 0.0, 0.0])
     out = list(centroid)
