@@ -41,6 +41,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
 def _port(text: str) -> int:
     try:
         value = int(text)
@@ -293,7 +303,7 @@ def _add_stream(sub):
                    "stdout)")
     p.add_argument("--max-frames", type=_positive_int, default=None,
                    help="stop after this many frames")
-    p.add_argument("--idle-timeout", type=float, default=None, metavar="S",
+    p.add_argument("--idle-timeout", type=_positive_float, default=None, metavar="S",
                    help="folder/tcp sources: stop after S seconds without a frame")
     p.add_argument("--rebaseline-after", type=_positive_int, default=None, metavar="N",
                    help="take a new reference after N frames without contact")
@@ -303,9 +313,11 @@ def _add_stream(sub):
     p.add_argument("--predict-to", default=None, metavar="delivery|SECONDS",
                    help="latency compensation: also give each estimate predicted for the "
                    "moment it is delivered, or SECONDS ahead")
-    p.add_argument("--rate", type=float, default=None, metavar="HZ",
+    p.add_argument("--rate", type=_positive_float, default=None, metavar="HZ",
                    help="publish estimates at this fixed rate (e.g. 1000 for a haptic loop), "
                    "predicted between volumes and flagged measured/predicted")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing --out recording")
     p.add_argument("--display", type=_port, nargs="?", const=0, default=None, metavar="PORT",
                    help="serve a live force page on http://127.0.0.1:PORT/ while streaming "
                    "(no PORT or 0: any free port; the URL is logged)")
@@ -323,9 +335,15 @@ def _cmd_stream(args):
                          idle_timeout_s=args.idle_timeout,
                          rebaseline_after=args.rebaseline_after, queue_size=args.queue_size,
                          predict_to=args.predict_to, rate_hz=args.rate,
-                         display=args.display, display_host=args.display_host)
+                         display=args.display, display_host=args.display_host,
+                         overwrite=args.force)
     print(format_summary(summary), file=sys.stderr)
     print(json.dumps({"summary": summary}, default=str), file=sys.stderr)
+    if summary.get("interrupted"):
+        print("error: interrupted (the estimates so far and the summary are kept)",
+              file=sys.stderr)
+        return 130
+    return 0
 
 
 # --- bench ----------------------------------------------------------------------------------

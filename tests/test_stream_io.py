@@ -64,12 +64,12 @@ def test_frame_round_trip_through_a_socket_pair():
         a.sendall(encode_frame((vol * 255).astype(np.uint8), 1.5))
         from hybridforce.stream.protocol import read_frame
 
-        header, got = read_frame(b)
+        header, got, _ = read_frame(b)
         assert header["t"] == 1.25 and header["reference"] is True
         assert header["force_N"] == [0.1, 0.2, 0.3]
         assert header["spacing_mm"] == (0.04, 0.15, 0.15)
         np.testing.assert_array_equal(got, vol)
-        header, got = read_frame(b)
+        header, got, _ = read_frame(b)
         assert "spacing_mm" not in header
         # uint8 is scaled to [0, 1] by 255
         np.testing.assert_allclose(got, np.floor(vol * 255) / 255, atol=1e-6)
@@ -140,7 +140,7 @@ def test_tcp_source_rejects_bad_clients_and_keeps_serving():
 
 @pytest.mark.network
 def test_tcp_source_drops_a_sender_stalled_mid_frame_but_not_an_idle_one():
-    source = TcpSource("127.0.0.1", 0, connection_timeout_s=0.3).start()
+    source = TcpSource("127.0.0.1", 0, frame_timeout_s=0.3).start()
     try:
         got, thread = _collect(source, 1)
         idle = socket.create_connection(source.address)       # connected, sends nothing
@@ -149,7 +149,8 @@ def test_tcp_source_drops_a_sender_stalled_mid_frame_but_not_an_idle_one():
         assert _wait_for(lambda: source.connections == 2)
         time.sleep(0.6)
         stalled.settimeout(2)
-        assert stalled.recv(100) == b""                         # closed by the server
+        reply = b"".join(iter(lambda: stalled.recv(4096), b""))  # told why, then closed
+        assert b"frame not complete in time" in reply
         idle.sendall(encode_frame(_volume(4), 1.0))             # the idle one still works
         thread.join(10)
         assert len(got) == 1 and got[0].t == 1.0

@@ -52,14 +52,20 @@ import numpy as np
 
 from hybridforce.errors import InputError
 from hybridforce.grid import format_spacing, same_spacing
+from hybridforce.limits import STREAM_TIME_JUMP_SECONDS
 from hybridforce.stream.protocol import Frame
 from hybridforce.stream.sources import as_source
 from hybridforce.stream.summary import StreamSummary
 from hybridforce.stream.types import EstimateSink, ForceModel, FrameSource
 
-__all__ = ["StreamEngine", "FrameQueue"]
+__all__ = ["StreamEngine", "FrameQueue", "RESYNC_FRAMES"]
 
 logger = logging.getLogger(__name__)
+
+#: Refused time stamps in a row, in order among themselves, that resynchronise the clock.
+RESYNC_FRAMES = 3
+#: What :meth:`FrameQueue.get` returns when it waited in vain (the stream goes on).
+WAITING = object()
 
 
 class FrameQueue:
@@ -99,12 +105,13 @@ class FrameQueue:
             self._items.append(frame)
             self._cond.notify()
 
-    def get(self, timeout: float | None = None) -> Frame | None:
-        """The oldest waiting frame; None once :meth:`finish` was called and it is empty."""
+    def get(self, timeout: float | None = None):
+        """The oldest waiting frame; None once :meth:`finish` was called and it is empty;
+        :data:`WAITING` when ``timeout`` seconds passed without a frame."""
         with self._cond:
             while not self._items and not self._done:
                 if not self._cond.wait(timeout):
-                    return None
+                    return WAITING
             return self._items.popleft() if self._items else None
 
     def finish(self) -> None:
@@ -188,6 +195,7 @@ class StreamEngine:
         self.spacing_mm = model.contract.spacing_mm
         self.predict_to = _check_predict_to(predict_to)
         self._lock = threading.Lock()          # the live filter is read by other threads
+        self._doubted: list[float] = []
         self._clock: tuple[float, float] | None = None
         self.reference: np.ndarray | None = None
         self.summary = StreamSummary()
@@ -301,11 +309,44 @@ class StreamEngine:
     def _frame_problem(self, volume: np.ndarray, spacing_mm, t: float) -> str | None:
         """Why a frame cannot be estimated (volume, spacing, time stamp), or None."""
         reason = self._check_volume(volume, spacing_mm=spacing_mm)
-        if reason is None and not np.isfinite(t):
-            reason = f"timestamp {t} is not finite"
-        if reason is None and self._last_t is not None and t <= self._last_t:
-            reason = f"timestamp {t:.6f} s not after the last one ({self._last_t:.6f} s)"
-        return reason
+        if reason is not None:
+            return reason
+        if not np.isfinite(t):
+            return f"timestamp {t} is not finite"
+        return self._time_problem(t)
+
+    def _time_problem(self, t: float) -> str | None:
+        """A time stamp must follow the last one. One that jumps more than
+        :data:`~hybridforce.limits.STREAM_TIME_JUMP_SECONDS` ahead is taken, but the filter
+        starts a new sequence there (its state is meaningless after such a gap). One at or
+        before the last is refused — unless :data:`RESYNC_FRAMES` such stamps in a row are
+        in order among themselves: then the source's clock went back (a restart, or the
+        last accepted stamp was a far-future outlier) and the filter restarts on them."""
+        if self._last_t is None:
+            return None
+        if t > self._last_t:
+            self._doubted.clear()
+            if t > self._last_t + STREAM_TIME_JUMP_SECONDS.value():
+                self._resync(f"the time stamp jumped {t - self._last_t:.3g} s ahead")
+            return None
+        doubted = self._doubted
+        if doubted and not doubted[-1] < t:
+            doubted.clear()
+        doubted.append(t)
+        if len(doubted) >= RESYNC_FRAMES:
+            self._resync(f"{RESYNC_FRAMES} time stamps in a row went back before "
+                         f"{self._last_t:.6f} s")
+            return None
+        return f"timestamp {t:.6f} s not after the last one ({self._last_t:.6f} s)"
+
+    def _resync(self, why: str) -> None:
+        """Restart the filter as a new sequence (the source's clock jumped)."""
+        logger.warning("%s: the filter starts a new sequence", why)
+        with self._lock:
+            self.filter.reset()
+            self._state, self._last_t, self._clock = None, None, None
+        self._doubted.clear()
+        self.summary.resyncs += 1
 
     def _raw_estimate(self, frame: Frame, volume: np.ndarray):
         """``(raw, raw_std, reason)`` from the model; a failure becomes the reason."""
@@ -426,7 +467,7 @@ class StreamEngine:
             publisher = FixedRatePublisher(self, sink, rate_hz).start()
         n = 0
         try:
-            for frame in self._frames_of(source, queue, stop):
+            for frame in self._frames_of(source, queue, stop, self.summary):
                 estimate = self.process(frame)
                 n += 1
                 if estimate is not None:
@@ -438,6 +479,9 @@ class StreamEngine:
                         on_estimate(estimate)
                 if max_frames is not None and n >= max_frames:
                     break
+        except KeyboardInterrupt:               # mid-frame: that frame is lost, nothing else
+            logger.warning("interrupted: ending the stream")
+            self.summary.interrupted = True
         finally:
             stop.set()
             source.close()
@@ -453,10 +497,12 @@ class StreamEngine:
         return summary
 
     @staticmethod
-    def _frames_of(source: FrameSource, queue: FrameQueue | None, stop: threading.Event):
-        """The source's frames: pulled on demand, or read by a thread into ``queue``."""
+    def _frames_of(source: FrameSource, queue: FrameQueue | None, stop: threading.Event,
+                   summary: StreamSummary):
+        """The source's frames: pulled on demand, or read by a thread into ``queue``. A
+        Ctrl-C ends the stream like its end (the summary says ``interrupted``)."""
         if queue is None:
-            return iter(source)
+            return _until_interrupted(iter(source), summary)
 
         def produce():
             try:
@@ -470,4 +516,16 @@ class StreamEngine:
                 queue.finish()
 
         threading.Thread(target=produce, name="hybridforce-stream-source", daemon=True).start()
-        return iter(lambda: queue.get(), None)
+        return _until_interrupted(iter(lambda: queue.get(timeout=0.2), None), summary)
+
+
+def _until_interrupted(frames, summary: StreamSummary):
+    """The frames until they end or Ctrl-C; an interrupt is recorded, not raised."""
+    try:
+        for frame in frames:
+            if frame is WAITING:
+                continue
+            yield frame
+    except KeyboardInterrupt:
+        logger.warning("interrupted: ending the stream")
+        summary.interrupted = True

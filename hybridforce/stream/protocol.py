@@ -239,9 +239,8 @@ def _recv_exact(sock: socket.socket, n: int, deadline: float | None = None,
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise FrameError(f"frame not complete in time ({got} of {n} bytes of this "
-                                 "part received): a sender must finish a frame within "
-                                 f"{STREAM_FRAME_SECONDS.value()} s "
-                                 f"({STREAM_FRAME_SECONDS.variable})")
+                                 "part received; the time for one frame is "
+                                 f"{STREAM_FRAME_SECONDS.variable})")
             sock.settimeout(min(remaining, 30.0))
         try:
             k = sock.recv_into(view[got:], n - got)
@@ -256,7 +255,8 @@ def _recv_exact(sock: socket.socket, n: int, deadline: float | None = None,
 
 
 def read_frame(sock: socket.socket, *, max_frame_bytes: int | None = None,
-               budget: ByteBudget | None = None) -> tuple[dict, np.ndarray, int] | None:
+               budget: ByteBudget | None = None, frame_seconds: float | None = None
+               ) -> tuple[dict, np.ndarray, int] | None:
     """Read one frame from a connected socket, within the time limit of one frame.
 
     Parameters
@@ -267,6 +267,9 @@ def read_frame(sock: socket.socket, *, max_frame_bytes: int | None = None,
     budget : ByteBudget, optional
         Shared by the source's connections; the frame's bytes are reserved before its
         payload is read (the caller releases them, see the returned count).
+    frame_seconds : float, optional
+        Time allowed from the frame's first byte to its last (default
+        :data:`~hybridforce.limits.STREAM_FRAME_SECONDS`).
 
     Returns
     -------
@@ -286,7 +289,8 @@ def read_frame(sock: socket.socket, *, max_frame_bytes: int | None = None,
     prefix = _recv_exact(sock, _PREFIX.size, None, started=False)
     if prefix is None:
         return None
-    deadline = time.monotonic() + STREAM_FRAME_SECONDS.value()
+    seconds = STREAM_FRAME_SECONDS.value() if frame_seconds is None else float(frame_seconds)
+    deadline = time.monotonic() + seconds
     magic, hlen = _PREFIX.unpack(prefix)
     if magic != MAGIC:
         raise FrameError(f"bad frame magic {magic!r} (expected {MAGIC!r})")

@@ -22,7 +22,7 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
                idle_timeout_s: float | None = None, rebaseline_after: int | None = None,
                queue_size: int = 2, predict_to: str | float | None = None,
                rate_hz: float | None = None, display: int | None = None,
-               display_host: str = "127.0.0.1") -> dict:
+               display_host: str = "127.0.0.1", overwrite: bool = False) -> dict:
     """Stream force estimates from ``source`` to ``out`` with a pipeline of a finished study.
 
     The pipeline's input contract (grid, voxel spacing) is checked against the source
@@ -35,9 +35,10 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
     source : str
         ``dataset:PATH[:SEQUENCE]``, ``folder:DIR``, ``tcp:HOST:PORT``, ``igtl:HOST:PORT``
         or ``igtl-client:HOST:PORT``.
-    realtime, out : optional
+    realtime, out, overwrite : optional
         Replay a dataset at its recorded rate; the sink (``FILE.csv``, ``FILE.jsonl``,
-        ``tcp:HOST:PORT`` or ``igtl:HOST:PORT``; default JSON lines on stdout).
+        ``tcp:HOST:PORT`` or ``igtl:HOST:PORT``; default JSON lines on stdout), an existing
+        file replaced only with ``overwrite``.
     max_frames, idle_timeout_s : optional
         Stop after this many frames, or (live sources) after this long without one (s).
     rebaseline_after : int, optional
@@ -81,7 +82,7 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
     except InputError:
         src.close()
         raise
-    sink = open_sink(out, fixed_rate=rate_hz is not None)
+    sink = open_sink(out, fixed_rate=rate_hz is not None, overwrite=overwrite)
     shown, src = _open_display(engine, src, sink, display, display_host, pipe.name)
     logger.info("streaming %s with %s", source, pipe)
     try:

@@ -153,7 +153,17 @@ class TcpPublisher:
             self._clients = []
 
 
-def open_sink(spec: str | None, *, fixed_rate: bool = False):
+def _check_output_file(path: Path, overwrite: bool) -> None:
+    """Refuse to replace a recording (or write into a folder) before the stream starts."""
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder; give a file name for the recording")
+    if path.exists() and not overwrite:
+        raise InputError(f"{path}: exists; use --force to replace the recording")
+    if not path.parent.is_dir() and str(path.parent) not in ("", "."):
+        raise InputError(f"{path}: its folder {path.parent} does not exist")
+
+
+def open_sink(spec: str | None, *, fixed_rate: bool = False, overwrite: bool = False):
     """``None`` -> JSON lines on stdout; ``FILE.csv``; ``FILE.jsonl``; ``tcp:HOST:PORT``.
 
     ``fixed_rate``: the records are those of a fixed-rate publisher (CSV columns
@@ -176,6 +186,8 @@ def open_sink(spec: str | None, *, fixed_rate: bool = False):
 
         return IgtlPublisher(host or "127.0.0.1", int(port))
     suffix = Path(spec).suffix.lower()
+    if suffix in (".csv", ".jsonl", ".json", ".ndjson"):
+        _check_output_file(Path(spec), overwrite)
     if suffix == ".csv":
         return CsvSink(spec, FIXED_RATE_CSV_COLUMNS if fixed_rate else CSV_COLUMNS)
     if suffix in (".jsonl", ".json", ".ndjson"):

@@ -36,8 +36,14 @@ import numpy as np
 
 from hybridforce.errors import InputError, look_up_option
 from hybridforce.grid import check_spacing
+from hybridforce.limits import (
+    STREAM_BUFFER_BYTES,
+    STREAM_CONNECTIONS,
+    STREAM_FRAME_BYTES,
+    STREAM_FRAME_SECONDS,
+)
 from hybridforce.stream.protocol import (
-    DEFAULT_MAX_FRAME_BYTES,
+    ByteBudget,
     Frame,
     FrameError,
     read_frame,
@@ -169,8 +175,44 @@ class DatasetSource:
         self.dataset.close()
 
 
+def _npy_nbytes(handle) -> int:
+    """Bytes of the array a ``.npy`` stream holds, from its header alone."""
+    version = np.lib.format.read_magic(handle)
+    read = {(1, 0): np.lib.format.read_array_header_1_0,
+            (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+    if read is None:
+        raise InputError(f".npy format version {version} is not supported")
+    shape, _, dtype = read(handle)
+    return int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+
+
+def check_volume_file(path: Path) -> None:
+    """Refuse a volume file whose arrays would exceed
+    :data:`~hybridforce.limits.STREAM_FRAME_BYTES` once loaded, before reading them: the
+    ``.npy`` header's shape, the uncompressed sizes of an ``.npz``'s members (a small
+    compressed file may unpack to gigabytes)."""
+    limit = STREAM_FRAME_BYTES
+    try:
+        if path.suffix == ".npy":
+            with path.open("rb") as handle:
+                limit.check(_npy_nbytes(handle), f"{path}: its volume")
+            return
+        with zipfile.ZipFile(path) as archive:
+            members = archive.infolist()
+            limit.check(sum(m.file_size for m in members), f"{path}: its arrays, unpacked")
+            for member in members:
+                if member.filename == "volume.npy":
+                    with archive.open(member) as handle:
+                        limit.check(_npy_nbytes(handle), f"{path}: its volume")
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(f"{path}: not a readable volume file ({exc})") from None
+
+
 def _load_volume_file(path: Path) -> tuple[np.ndarray, dict]:
     """Read a ``.npy`` or ``.npz`` volume without unpickling; returns (volume, extras)."""
+    check_volume_file(path)
     extras: dict = {}
     if path.suffix == ".npy":
         volume = np.load(path, allow_pickle=False)
@@ -239,7 +281,7 @@ class FolderSource:
         if not self.directory.is_dir():
             raise InputError(f"{self.directory}: no such folder to watch")
         self.poll_s = float(poll_s)
-        self.idle_timeout_s = idle_timeout_s
+        self.idle_timeout_s = check_idle_timeout(idle_timeout_s)
         self.rejected = 0
         self._seen: set[str] = set()
         self._pending: dict[str, tuple[int, int]] = {}
@@ -308,25 +350,66 @@ class FolderSource:
         self._closed.set()
 
 
+def _refuse(conn: socket.socket, reason: str) -> None:
+    """Tell a sender why (one JSON line) and close its connection."""
+    try:
+        conn.sendall((json.dumps({"error": reason}) + "\n").encode())
+    except OSError:
+        pass
+    finally:
+        conn.close()
+
+
+def check_port(port, what: str) -> int:
+    """``port`` as an int in 0..65535 (0: any free port), else InputError naming ``what``."""
+    try:
+        value = int(port)
+    except (TypeError, ValueError):
+        value = -1
+    if not 0 <= value <= 65535:
+        raise InputError(f"{what}: port must be a number in 0..65535, got {port!r}")
+    return value
+
+
+def check_idle_timeout(seconds) -> float | None:
+    """None, or a positive number of seconds, else InputError."""
+    if seconds is None:
+        return None
+    try:
+        value = float(seconds)
+    except (TypeError, ValueError):
+        value = float("nan")
+    if not (value > 0 and np.isfinite(value)):
+        raise InputError(f"idle timeout must be a positive number of seconds, got {seconds!r}")
+    return value
+
+
 class TcpSource:
     """Receive volumes from an acquisition computer over TCP (see :mod:`.protocol`).
 
     The server binds to ``host:port`` (``127.0.0.1`` unless told otherwise; port 0 picks a
     free one, read it from :attr:`address` after :meth:`start`), accepts several senders,
-    and rejects any frame that breaks the protocol: the offending connection gets a one-line
-    JSON ``{"error": ...}`` and is closed, the server goes on.
+    and rejects any frame that breaks the protocol or the limits: the offending connection
+    gets a one-line JSON ``{"error": ...}`` and is closed, the server goes on. Resources are
+    bounded (:mod:`hybridforce.limits`): at most ``max_connections`` senders at once (more
+    are refused on arrival), at most ``max_buffered_bytes`` held by all connections while
+    frames arrive and wait for the engine, and each frame must arrive completely within
+    ``frame_timeout_s`` of its first byte (a sender trickling bytes is dropped; between
+    frames a sender may stay silent as long as it likes).
 
     Parameters
     ----------
     host : str
     port : int
-    max_frame_bytes : int
-        Largest payload accepted.
+    max_frame_bytes : int, optional
+        Largest payload accepted (default :data:`~hybridforce.limits.STREAM_FRAME_BYTES`).
     idle_timeout_s : float, optional
         Stop when no frame arrived for this long (default: serve until closed).
-    connection_timeout_s : float
-        A sender silent this long in the middle of a frame is disconnected (between
-        frames it may stay silent as long as it likes).
+    frame_timeout_s : float, optional
+        Time for one frame (default :data:`~hybridforce.limits.STREAM_FRAME_SECONDS`).
+    max_connections, max_buffered_bytes : int, optional
+        Defaults :data:`~hybridforce.limits.STREAM_CONNECTIONS` and
+        :data:`~hybridforce.limits.STREAM_BUFFER_BYTES`.
     """
 
     live = True
@@ -335,16 +418,25 @@ class TcpSource:
     shape = None
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, *,
-                 max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES,
-                 idle_timeout_s: float | None = None, connection_timeout_s: float = 30.0):
+                 max_frame_bytes: int | None = None, idle_timeout_s: float | None = None,
+                 frame_timeout_s: float | None = None, max_connections: int | None = None,
+                 max_buffered_bytes: int | None = None):
         self.host = host
-        self.port = int(port)
-        self.max_frame_bytes = int(max_frame_bytes)
-        self.idle_timeout_s = idle_timeout_s
-        self.connection_timeout_s = float(connection_timeout_s)
+        self.port = check_port(port, f"tcp:{host}:{port}")
+        self.max_frame_bytes = (STREAM_FRAME_BYTES.value() if max_frame_bytes is None
+                                else int(max_frame_bytes))
+        self.idle_timeout_s = check_idle_timeout(idle_timeout_s)
+        self.frame_timeout_s = (float(STREAM_FRAME_SECONDS.value()) if frame_timeout_s is None
+                                else float(frame_timeout_s))
+        self.max_connections = (STREAM_CONNECTIONS.value() if max_connections is None
+                                else int(max_connections))
+        self.budget = ByteBudget(STREAM_BUFFER_BYTES.value() if max_buffered_bytes is None
+                                 else int(max_buffered_bytes))
         self.address: tuple[str, int] | None = None
         self.rejected = 0
         self.connections = 0
+        self.refused_connections = 0
+        self._active = 0
         self._frames: queue.Queue = queue.Queue()
         self._closed = threading.Event()
         self._server: socket.socket | None = None
@@ -362,7 +454,8 @@ class TcpSource:
         try:
             self._server = socket.create_server((self.host, self.port))
         except OSError as exc:
-            raise InputError(f"tcp:{self.host}:{self.port}: cannot listen: {exc}") from None
+            raise InputError(f"tcp:{self.host}:{self.port}: cannot listen: "
+                             f"{exc.strerror or exc}") from None
         self._server.settimeout(0.2)
         self.address = self._server.getsockname()[:2]
         logger.info("listening for volumes on %s:%d", *self.address)
@@ -378,7 +471,17 @@ class TcpSource:
                 continue
             except OSError:
                 return
-            self.connections += 1
+            with self._lock:
+                full = self._active >= self.max_connections
+                if not full:
+                    self._active += 1
+                    self.connections += 1
+                else:
+                    self.refused_connections += 1
+            if full:
+                _refuse(conn, f"too many senders ({self.max_connections} connected; "
+                              f"{STREAM_CONNECTIONS.variable})")
+                continue
             threading.Thread(target=self._serve, args=(conn, peer), daemon=True,
                              name=f"hybridforce-tcp-{peer[1]}").start()
 
@@ -395,54 +498,67 @@ class TcpSource:
         return False
 
     def _serve(self, conn: socket.socket, peer) -> None:
-        with conn:
-            while self._wait_for_data(conn):
-                conn.settimeout(self.connection_timeout_s)
-                try:
-                    got = read_frame(conn, max_frame_bytes=self.max_frame_bytes)
-                except FrameError as exc:
-                    with self._lock:
-                        self.rejected += 1
-                    logger.warning("rejected frame from %s:%d: %s", peer[0], peer[1], exc)
-                    try:
-                        conn.sendall((json.dumps({"error": str(exc)}) + "\n").encode())
-                    except OSError:
-                        pass
-                    return
-                except OSError as exc:  # timeouts, resets
-                    logger.warning("connection from %s:%d dropped: %s", peer[0], peer[1], exc)
-                    return
-                if got is None:
-                    return
-                header, volume = got
-                with self._lock:
-                    index = self._count
-                    self._count += 1
-                force = header.get("force_N")
-                self._frames.put(Frame(volume, t=float(header["t"]), index=index,
-                                       reference=bool(header.get("reference", False)),
-                                       force_N=None if force is None else np.asarray(force),
-                                       received=time.perf_counter(),
-                                       meta={"peer": f"{peer[0]}:{peer[1]}"},
-                                       spacing_mm=header.get("spacing_mm")))
+        try:
+            with conn:
+                while self._wait_for_data(conn):
+                    if not self._receive(conn, peer):
+                        return
+        finally:
+            with self._lock:
+                self._active -= 1
+
+    def _receive(self, conn: socket.socket, peer) -> bool:
+        """Read one frame into the queue; False when the connection is to be closed."""
+        try:
+            got = read_frame(conn, max_frame_bytes=self.max_frame_bytes, budget=self.budget,
+                             frame_seconds=self.frame_timeout_s)
+        except FrameError as exc:
+            with self._lock:
+                self.rejected += 1
+            logger.warning("rejected frame from %s:%d: %s", peer[0], peer[1], exc)
+            _refuse(conn, str(exc))
+            return False
+        except OSError as exc:  # resets
+            logger.warning("connection from %s:%d dropped: %s", peer[0], peer[1], exc)
+            return False
+        if got is None:
+            return False
+        header, volume, reserved = got
+        with self._lock:
+            index = self._count
+            self._count += 1
+        force = header.get("force_N")
+        frame = Frame(volume, t=float(header["t"]), index=index,
+                      reference=bool(header.get("reference", False)),
+                      force_N=None if force is None else np.asarray(force),
+                      received=time.perf_counter(), meta={"peer": f"{peer[0]}:{peer[1]}"},
+                      spacing_mm=header.get("spacing_mm"))
+        self._frames.put((frame, reserved))
+        return True
 
     def __iter__(self) -> Iterator[Frame]:
         self.start()
         last_arrival = time.monotonic()
         while not self._closed.is_set():
             try:
-                frame = self._frames.get(timeout=0.05)
+                frame, reserved = self._frames.get(timeout=0.05)
             except queue.Empty:
                 if (self.idle_timeout_s is not None
                         and time.monotonic() - last_arrival > self.idle_timeout_s):
                     logger.info("no frame for %.1f s: stopping", self.idle_timeout_s)
                     return
                 continue
+            self.budget.release(reserved)      # the frame is the engine's from here on
             last_arrival = time.monotonic()
             yield frame
 
     def close(self) -> None:
         self._closed.set()
+        while True:                             # frames never taken give their bytes back
+            try:
+                self.budget.release(self._frames.get_nowait()[1])
+            except queue.Empty:
+                break
         if self._server is not None:
             self._server.close()
 
@@ -475,6 +591,8 @@ def open_source(spec: str, *, realtime: bool = False, **options):
     if kind in ("igtl", "igtl-client"):
         from hybridforce.stream.igtl import IgtlSource
 
-        return IgtlSource(host or "127.0.0.1", int(port), connect=kind == "igtl-client",
-                          **options)
-    return TcpSource(host or "127.0.0.1", int(port), **options)
+        check_port(port, spec)
+        source = IgtlSource(host or "127.0.0.1", int(port), connect=kind == "igtl-client",
+                            **options)
+        return source if kind == "igtl-client" else source.start()   # bind now
+    return TcpSource(host or "127.0.0.1", int(port), **options).start()   # bind now

@@ -78,6 +78,8 @@ class StreamSummary:
         self.references = 0
         self.rejected = 0
         self.dropped = 0
+        self.resyncs = 0
+        self.interrupted = False
         self.wall_s = 0.0
         self.n_estimates = 0
         self.n_invalid = 0
@@ -147,6 +149,8 @@ class StreamSummary:
             "dropped": self.dropped,
             "rejected": self.rejected,
             "references": self.references,
+            "resyncs": self.resyncs,
+            "interrupted": self.interrupted,
             "wall_s": round(self.wall_s, 3),
             "rate_hz": (self.n_estimates / self.wall_s) if self.wall_s > 0 else None,
             "latency_ms_p50": _percentile(lat, 50),
