@@ -21,11 +21,21 @@ own cost, no queueing):
     and how white the raw errors are (:func:`~hybridforce.stream.summary.error_whiteness`):
     ``raw_error_lag1_autocorrelation``, ``raw_error_rms_mN``, ``raw_error_white_rms_mN``,
     ``smoothing_ratio_bound`` (the rms ratio of an ideal smoother that removes all of the
-    frame-to-frame error).
+    frame-to-frame error); latency compensation, per motion phase (press, hold, release,
+    rest, all): ``delivery_hold_last_mN_<phase>`` and ``delivery_predicted_mN_<phase>``, the
+    error of holding the last raw estimate and of the Kalman prediction while each estimate
+    is in use (:mod:`hybridforce.stream.evaluation`), and their ``delivery_ratio_<phase>``;
+    and a smoothing check on estimates with added white noise
+    (:func:`smoothing_with_added_noise`): ``noisy_smoothing_ratio_rms``,
+    ``noisy_smoothing_ratio_bound`` and their ``noisy_bound_gap``.
 ``siamcnn``
     :class:`~hybridforce.estimators.nets.CNNForceEstimator` at the paper's layout, trained
     for one epoch only (its latency does not depend on its weights): ``latency_ms_p50``,
     ``latency_ms_p95``, ``estimator_ms_p50``, ``filter_ms_p50``, ``cpu_ms_p50``.
+
+``yardstick_optical_flow_ilk``
+    ``time_ms`` of scikit-image's ``optical_flow_ilk`` (radius 7) on one 64³ pair, timed in
+    the same run: latencies are compared as ratios to it.
 
 Every record carries ``load_avg`` (the machine's 1-minute load average at the end of the
 run): latencies measured on a shared machine are only comparable at similar load.
@@ -207,7 +217,7 @@ def _latency_records(name, size, summary, **extra) -> list[dict]:
 
 def _flow_gp_kalman(ds, size, repeats) -> list[dict]:
     fit, sequence = split_sequences(ds)
-    pipeline, _ = fit_flow_gp_kalman(ds, fit)
+    pipeline, folds = fit_flow_gp_kalman(ds, fit)
     engine = StreamEngine(PipelineModel(pipeline), pipeline.smoother)
     estimates: list[dict] = []
     summary = _stream(engine, ds, sequence, repeats, estimates)
@@ -232,7 +242,74 @@ def _flow_gp_kalman(ds, size, repeats) -> list[dict]:
             records.append(record("flow_gp_kalman", size, metric, summary[metric], unit,
                                   **extra))
     records += _delivery_records(ds, sequence, estimates, pipeline.smoother, size, **extra)
+    records += _noise_records(ds, fit, folds, pipeline, estimates, size, **extra)
     return records
+
+
+#: Std (N) of the white noise added to every estimate for the smoothing check.
+ADDED_NOISE_N = 0.010
+
+
+def smoothing_with_added_noise(smoother_template, folds, fit_y, fit_t, fit_groups,
+                               raw, raw_std, truth, t, *, noise_N: float = ADDED_NOISE_N,
+                               seed: int = 0) -> dict:
+    """How close a calibrated smoother comes to the ideal on estimates with white noise.
+
+    White noise of ``noise_N`` is added to the out-of-fold estimates the smoother is
+    calibrated on and to the streamed sequence's raw estimates (fresh draws), whose
+    variances grow by ``noise_N²``; the sequence is then filtered causally. Returns the
+    rms ratio smoothed / raw against the truth and the bound of an ideal smoother that
+    removes every frame-to-frame error (:func:`~hybridforce.stream.summary.error_whiteness`).
+    """
+    from sklearn.base import clone
+
+    from hybridforce.stream.summary import error_whiteness
+
+    rng = np.random.default_rng(seed)
+    mean, std = folds
+    smoother = clone(smoother_template)
+    noisy_fit = mean + rng.normal(0.0, noise_N, mean.shape)
+    smoother.calibrate(noisy_fit, fit_y, Rs=(std if std is not None else 0.0) ** 2 + noise_N**2,
+                       ts=fit_t, groups=fit_groups)
+    noisy = raw + rng.normal(0.0, noise_N, raw.shape)
+    variance = (raw_std if raw_std is not None else 0.0) ** 2 + noise_N**2
+    smoothed, _ = smoother.filter(noisy, np.broadcast_to(variance, noisy.shape), t)
+
+    def rms(x):
+        return float(np.sqrt(np.mean(x ** 2)))
+
+    ratio = rms(smoothed - truth) / rms(noisy - truth)
+    bound = error_whiteness(noisy - truth).get("smoothing_ratio_bound")
+    return {"noisy_smoothing_ratio_rms": ratio, "noisy_smoothing_ratio_bound": bound,
+            "noisy_bound_gap": None if bound is None else ratio - bound}
+
+
+def _noise_records(ds, fit, folds, pipeline, estimates, size, **extra) -> list[dict]:
+    valid = [e for e in estimates if e["valid"] and e.get("true_force_N") is not None]
+    if folds is None or len(valid) < 4:
+        return []
+    raw = np.array([e["raw_force_N"] for e in valid])
+    raw_std = np.array([e["raw_std_N"] for e in valid]) if valid[0]["raw_std_N"] else None
+    out = smoothing_with_added_noise(
+        pipeline.smoother, folds, ds.forces[fit], ds.times_s[fit], ds.sequences[fit], raw,
+        raw_std, np.array([e["true_force_N"] for e in valid]), np.array([e["t"] for e in valid]))
+    return [record("flow_gp_kalman", size, metric, value, "1",
+                   added_noise_mN=1e3 * ADDED_NOISE_N, **extra)
+            for metric, value in out.items() if value is not None]
+
+
+def yardstick_records(size: int = 64) -> list[dict]:
+    """scikit-image's ``optical_flow_ilk`` (radius 7) on one simulated pair of ``size``³,
+    timed in the same run as the stream: the machine's speed, for ratios."""
+    from skimage.registration import optical_flow_ilk
+
+    from hybridforce.sim import simulate_pair
+    from hybridforce.timing import time_calls
+
+    pair = simulate_pair("phantom", shape=(size,) * 3, seed=0)
+    ms = time_calls(lambda: optical_flow_ilk(pair.reference, pair.deformed, radius=7), 1,
+                    warmup=0)
+    return [record("yardstick_optical_flow_ilk", size, "time_ms", float(ms[0]), "ms")]
 
 
 def _siamcnn(ds, size, repeats, device) -> list[dict]:
@@ -257,7 +334,7 @@ def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
     ``repeats`` is the number of passes over the replayed sequence (default 1).
     """
     repeats = int(repeats or 1)
-    records = []
+    records = yardstick_records(64)           # the machine's speed, once per run
     with tempfile.TemporaryDirectory(prefix="hybridforce-stream-bench-") as tmp:
         for size in sizes:
             ds = simulate_sequences(Path(tmp) / f"sequence_{size}.h5", int(size))
