@@ -61,11 +61,9 @@ __all__ = ["run", "STREAM_FLOW_PARAMS", "simulate_sequences", "split_sequences",
 
 logger = logging.getLogger(__name__)
 
-#: Flow parameters of the streaming pipeline (on top of the flow's defaults): Gauss–Newton
-#: steps on the two coarse pyramid levels only, the finest two are interpolated. At 64³
-#: this costs about a third of the default iteration schedule with an end-point error in
-#: the contact zone within 5 % of it (measured on simulated phantom pairs).
-STREAM_FLOW_PARAMS: dict = {"levels": 4, "iterations": (4, 4, 0, 0)}
+#: Flow parameters of the streaming pipeline on top of the flow's defaults: none — the
+#: pipeline streamed is the one a study fits (``features: [flow]``).
+STREAM_FLOW_PARAMS: dict = {}
 _N_PAIRS = {16: 200, 32: 240, 64: 160}
 
 
@@ -192,12 +190,13 @@ def _flow_breakdown(ds, sequence, transformer, n: int = 20) -> tuple[float, floa
     idx = np.flatnonzero(ds.sequences == sequence)[:n]
     pair = np.empty((2, *ds.shape), dtype=np.float32)
     pair[0] = ds.reference(ds.reference_index[idx[0]])
-    params = transformer.flow_params or {}
+    params = transformer.flow_params
     flow_ms, rest_ms = [], []
     for i in idx:
         pair[1] = ds.deformed(i)
         t0 = time.perf_counter()
-        optical_flow_3d(pair[0], pair[1], return_confidence=True, **params)
+        optical_flow_3d(pair[0], pair[1], spacing_mm=ds.spacing_mm, params=params,
+                        return_confidence=True)
         t1 = time.perf_counter()
         transformer.pair_features(pair, ds.spacing_mm)
         t2 = time.perf_counter()
@@ -259,7 +258,9 @@ def smoothing_with_added_noise(smoother_template, folds, fit_y, fit_t, fit_group
     calibrated on and to the streamed sequence's raw estimates (fresh draws), whose
     variances grow by ``noise_N²``; the sequence is then filtered causally. Returns the
     rms ratio smoothed / raw against the truth and the bound of an ideal smoother that
-    removes every frame-to-frame error (:func:`~hybridforce.stream.summary.error_whiteness`).
+    removes every frame-to-frame error (:func:`~hybridforce.stream.summary.error_whiteness`),
+    which no causal filter reaches (it must trade lag for noise), and the ratio of the best
+    causal filter in hindsight (noise levels chosen on the streamed sequence itself).
     """
     from sklearn.base import clone
 
@@ -278,10 +279,17 @@ def smoothing_with_added_noise(smoother_template, folds, fit_y, fit_t, fit_group
     def rms(x):
         return float(np.sqrt(np.mean(x ** 2)))
 
-    ratio = rms(smoothed - truth) / rms(noisy - truth)
+    raw_rms = rms(noisy - truth)
+    ratio = rms(smoothed - truth) / raw_rms
     bound = error_whiteness(noisy - truth).get("smoothing_ratio_bound")
+    # the best causal filter in hindsight: its noise levels chosen on this very sequence
+    oracle = min(rms(clone(smoother_template).set_params(
+        process_noise=q, measurement_noise_scale=1.0, fit_measurement_scale=False).filter(
+        noisy, np.broadcast_to(variance, noisy.shape), t)[0] - truth) / raw_rms
+        for q in np.logspace(-8, 2, 41))
     return {"noisy_smoothing_ratio_rms": ratio, "noisy_smoothing_ratio_bound": bound,
-            "noisy_bound_gap": None if bound is None else ratio - bound}
+            "noisy_bound_gap": None if bound is None else ratio - bound,
+            "noisy_smoothing_ratio_oracle": oracle, "noisy_oracle_gap": ratio - oracle}
 
 
 def _noise_records(ds, fit, folds, pipeline, estimates, size, **extra) -> list[dict]:
