@@ -203,8 +203,10 @@ def pipeline_cell(spec: dict) -> dict:
     traceback goes to the log), so one broken pipeline does not stop a study.
     """
     t_start = time.perf_counter()
+    _check_dataset(spec)
     try:
         entry = _run_pipeline(spec)
+        _check_dataset(spec)  # the file may have changed while the cell read it
     except DatasetChangedError:
         raise
     except Exception as exc:  # noqa: BLE001 - a cell reports any failure in its entry

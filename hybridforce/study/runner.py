@@ -284,7 +284,7 @@ def _cell_spec(study: _Study, p, repeat: int, seed: int, files, subset=None) -> 
         split["train"] = study.train_order[:subset].tolist()
     spec = {
         "run": run, "out": str(study.out), "dataset": str(study.ds_path),
-        "pipeline": description, "seed": seed,
+        "dataset_identity": study.identity, "pipeline": description, "seed": seed,
         "contract": study.contract.to_dict(),
         "split": split,
         "feature_files": [files[_stage_key(s, ds)] for s in p.features or []],
