@@ -287,3 +287,106 @@ def test_dataset_and_pairs_pickle_to_a_worker_process(tmp_path):
         pid, total = pool.apply(_sum_in_worker, (X,))
     assert pid != os.getpid()
     assert total == pytest.approx(expected, rel=1e-12)
+
+
+# --- named targets ----------------------------------------------------------------------------
+POSE_NAMES = ("tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg")
+POSE_UNITS = ("mm", "mm", "mm", "deg", "deg", "deg")
+
+
+def test_without_named_targets_the_targets_are_the_forces(tmp_path):
+    d = _write(tmp_path / "f.h5")
+    ds = load_dataset(tmp_path / "f.h5")
+    np.testing.assert_array_equal(ds.targets, d["forces"])
+    assert ds.target_names == ("fx_N", "fy_N", "fz_N") and ds.target_units == ("N",) * 3
+    assert "targets" not in ds[0].meta
+
+
+def test_named_targets_round_trip_with_names_units_and_nan_where_unknown(tmp_path):
+    path = tmp_path / "pose.h5"
+    poses = np.random.default_rng(3).uniform(0, 1, (4, 6))
+    with DatasetWriter(path, shape=SHAPE, spacing_mm=SPACING, n_references=1, n_samples=4,
+                       target_names=POSE_NAMES, target_units=POSE_UNITS) as w:
+        w.write_reference(0, _volumes(1)[0])
+        for i in range(4):
+            w.write_sample(i, reference_index=0, deformed=_volumes(1, i)[0],
+                           force=np.full(3, np.nan), targets=None if i == 3 else poses[i])
+    ds = load_dataset(path)
+    assert ds.target_names == POSE_NAMES and ds.target_units == POSE_UNITS
+    np.testing.assert_array_equal(ds.targets[:3], poses[:3])
+    assert np.isnan(ds.targets[3]).all() and np.isnan(ds.forces).all()
+    assert ds[1].meta["targets"] == dict(zip(POSE_NAMES, poses[1].tolist()))
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"target_names": POSE_NAMES}, "both"),
+    ({"target_names": ("a", "a"), "target_units": ("mm", "mm")}, "distinct"),
+    ({"target_names": ("a", "b"), "target_units": ("mm",)}, "one unit per name"),
+])
+def test_bad_target_labels_are_input_errors(tmp_path, kwargs, message):
+    with pytest.raises(InputError, match=message):
+        DatasetWriter(tmp_path / "x.h5", shape=SHAPE, spacing_mm=SPACING, n_references=1,
+                      n_samples=1, **kwargs)
+
+
+def test_a_target_row_of_the_wrong_length_is_refused(tmp_path):
+    w = DatasetWriter(tmp_path / "x.h5", shape=SHAPE, spacing_mm=SPACING, n_references=1,
+                      n_samples=1, target_names=("a", "b"), target_units=("mm", "mm")).open()
+    with pytest.raises(InputError, match="3 target values for 2"):
+        w.write_sample(0, reference_index=0, deformed=_volumes(1)[0], force=np.zeros(3),
+                       targets=[1.0, 2.0, 3.0])
+    w.close(finalize=False)
+
+
+# --- compression ------------------------------------------------------------------------------
+@pytest.mark.parametrize("compression", ["zstd", "gzip", "lzf", "none"])
+@pytest.mark.parametrize("volume_dtype", ["float16", "uint8"])
+def test_every_filter_is_lossless_and_named_in_the_file(tmp_path, compression, volume_dtype):
+    path = tmp_path / "c.h5"
+    _write(path, volume_dtype=volume_dtype, displacement=True, compression=compression)
+    plain = tmp_path / "plain.h5"
+    _write(plain, volume_dtype=volume_dtype, displacement=True, compression="none")
+    ds, reference = load_dataset(path), load_dataset(plain)
+    assert ds.compression == compression
+    for i in range(len(ds)):
+        np.testing.assert_array_equal(ds.deformed(i), reference.deformed(i))
+        np.testing.assert_array_equal(ds.displacement(i), reference.displacement(i))
+    np.testing.assert_array_equal(ds.reference(1), reference.reference(1))
+    with h5py.File(path) as f:
+        assert f["deformed"].chunks == (1, *SHAPE)
+        assert f.attrs["compression"] == compression
+
+
+def test_mostly_empty_volumes_compress_and_the_ratio_is_raw_over_stored(tmp_path):
+    path = tmp_path / "sparse.h5"
+    volume = np.zeros((64, 32, 32), np.float32)
+    volume[30:34, 8:20, 8:20] = 1.0
+    with DatasetWriter(path, shape=volume.shape, spacing_mm=SPACING, n_references=1,
+                       n_samples=3, volume_dtype="uint8") as w:
+        w.write_reference(0, volume)
+        for i in range(3):
+            w.write_sample(i, reference_index=0, deformed=np.roll(volume, i, 0), force=[0, 0, 0])
+    storage = load_dataset(path).volume_storage()
+    assert storage["raw_bytes"] == 4 * volume.size
+    with h5py.File(path) as f:
+        stored = f["references"].id.get_storage_size() + f["deformed"].id.get_storage_size()
+    assert storage["stored_bytes"] == stored
+    assert storage["ratio"] == pytest.approx(storage["raw_bytes"] / stored)
+    assert storage["ratio"] > 20
+
+
+def test_a_file_of_the_layout_before_compression_and_targets_still_reads(tmp_path):
+    path = tmp_path / "old.h5"
+    d = _write(path, compression="none")
+    with h5py.File(path, "r+") as f:            # what earlier versions wrote
+        del f.attrs["compression"]
+    ds = load_dataset(path)
+    assert ds.compression == "none" and ds.volume_storage()["ratio"] == 1.0
+    np.testing.assert_allclose(ds.deformed(2), d["deformed"][2], atol=2.5e-4)
+    assert ds.target_names == ("fx_N", "fy_N", "fz_N")
+
+
+def test_an_unknown_compression_is_an_input_error():
+    with pytest.raises(InputError, match="compression must be one of"):
+        DatasetWriter("x.h5", shape=SHAPE, spacing_mm=SPACING, n_references=1, n_samples=1,
+                      compression="bzip2")

@@ -11,16 +11,24 @@ Layout of a file (``format = "hybridforce-dataset"``, ``format_version = 1``)::
     /samples/reference_index  (N,) int64   row of /references the sample pairs with
     /samples/force            (N, 3) float64  sensor label (Fx, Fy, Fz), newtons
     /samples/force_clean      (N, 3) float64  noise-free force, newtons (NaN if unknown)
-    /samples/pose             (N, 4) float64  tool θx, θy, θz (degrees), depth d (mm)
+    /samples/pose             (N, 4) float64  simulated tool θx, θy, θz (degrees), depth d (mm)
     /samples/subject          (N,) int64   subject id (0 when there is one)
     /samples/roi              (N,) int64   region of interest id (one per reference)
     /samples/sequence         (N,) int64   sequence id, -1 for independent pairs
     /samples/time_s           (N,) float64 acquisition time (s), NaN for pairs
     /samples/written          (N,) bool    which rows are filled (resumable writing)
-    /samples/extra/<name>     (N, ...) float64  optional per-sample values of an importer
-                          (e.g. ``hexapod_pose`` (N, 6)), NaN where unknown
+    /samples/targets          (N, K) float64  optional named targets, attrs ``names`` and
+                          ``units`` (JSON lists of K strings), NaN where unknown; without it
+                          the targets are the force columns (``fx_N, fy_N, fz_N`` in N)
+    /samples/extra/<name>     (N, ...) float64  optional per-sample values of an importer,
+                          NaN where unknown
     /samples/name             (N,) str     optional source file of each deformed volume
     /reference_names          (M,) str     optional source file of each reference volume
+
+Volumes (and the displacement) are chunked one sample per chunk and compressed with a
+lossless HDF5 filter (:data:`COMPRESSIONS`; Zstandard from ``hdf5plugin`` by default, the
+attribute ``compression`` names it); files written before compression existed, and files
+written with ``compression="none"``, are read the same way.
 
 A file is written as ``PATH.partial`` and renamed to ``PATH`` only when every sample is
 written, so a killed run never leaves a file that reads as complete; ``DatasetWriter``
@@ -46,7 +54,8 @@ import numpy as np
 from hybridforce.errors import InputError
 
 __all__ = ["Pair", "Dataset", "PairArray", "DatasetWriter", "load_dataset",
-           "check_output_path", "FORMAT", "FORMAT_VERSION"]
+           "check_output_path", "FORMAT", "FORMAT_VERSION", "COMPRESSIONS",
+           "FORCE_TARGET_NAMES", "FORCE_TARGET_UNITS"]
 
 logger = logging.getLogger(__name__)
 
@@ -64,10 +73,45 @@ _SAMPLE_FIELDS = {
 }
 
 
+#: Names and units of the targets of a dataset without ``/samples/targets``: its forces.
+FORCE_TARGET_NAMES = ("fx_N", "fy_N", "fz_N")
+FORCE_TARGET_UNITS = ("N", "N", "N")
+
+#: Lossless filters for the volumes, by the name :class:`DatasetWriter` takes. Measured on
+#: the 1,000 real needle volumes (uint8, 512 x 64 x 64, mostly background): Zstandard level
+#: 3 stores them 77x smaller and reads a volume as fast as uncompressed (2.4 vs 2.6 ms);
+#: gzip level 1 gives 50x but reads 1.9x slower, lzf 35x and 3.2x slower. Simulated speckle
+#: (float16) compresses about 1.5x with the byte shuffle, which only multi-byte types get.
+COMPRESSIONS = ("zstd", "gzip", "lzf", "none")
+_ZSTD_LEVEL = 3
+_GZIP_LEVEL = 1
+
+
 def _h5py():
     import h5py
 
+    try:                  # registers the Zstandard filter with HDF5 (reading and writing)
+        import hdf5plugin  # noqa: F401
+    except ImportError:   # pragma: no cover - a dependency; uncompressed files still read
+        pass
     return h5py
+
+
+def _filter_options(compression: str, dtype: np.dtype) -> dict:
+    """Keyword arguments of ``h5py.create_dataset`` for a lossless filter."""
+    shuffle = np.dtype(dtype).itemsize > 1
+    if compression == "zstd":
+        try:
+            import hdf5plugin
+        except ImportError:
+            raise InputError("compression 'zstd' needs the hdf5plugin package: pip install "
+                             "hdf5plugin (or choose compression 'gzip')") from None
+        return {"shuffle": shuffle, **hdf5plugin.Zstd(clevel=_ZSTD_LEVEL)}
+    if compression == "gzip":
+        return {"shuffle": shuffle, "compression": "gzip", "compression_opts": _GZIP_LEVEL}
+    if compression == "lzf":
+        return {"shuffle": shuffle, "compression": "lzf"}
+    return {}
 
 
 def _encode(volume: np.ndarray, dtype: np.dtype) -> np.ndarray:
@@ -142,6 +186,8 @@ class Dataset:
             self._samples = {name: g[name][()] for name in _SAMPLE_FIELDS}
             self.extra = ({name: g["extra"][name][()] for name in g["extra"]}
                           if "extra" in g else {})
+            self._targets = _read_targets(g)
+            self.compression = _compression_of(f["deformed"])
             self.n_references = int(f["references"].shape[0])
             self.names = _strings(g["name"]) if "name" in g else None
             self.reference_names = (_strings(f["reference_names"]) if "reference_names" in f
@@ -221,8 +267,39 @@ class Dataset:
 
     @property
     def poses(self) -> np.ndarray:
-        """ndarray of shape (n, 4): tool θx, θy, θz (degrees) and depth d (mm)."""
+        """ndarray of shape (n, 4): simulated tool θx, θy, θz (degrees), depth d (mm)."""
         return self._samples["pose"]
+
+    @property
+    def targets(self) -> np.ndarray:
+        """ndarray of shape (n, k): the named targets (NaN where unknown).
+
+        ``/samples/targets`` when the file has it, else the force columns (Fx, Fy, Fz, N).
+        """
+        return self.forces if self._targets is None else self._targets[0]
+
+    @property
+    def target_names(self) -> tuple[str, ...]:
+        """Names of the columns of :attr:`targets` (``fx_N, fy_N, fz_N`` for forces)."""
+        return FORCE_TARGET_NAMES if self._targets is None else self._targets[1]
+
+    @property
+    def target_units(self) -> tuple[str, ...]:
+        """Units of the columns of :attr:`targets` (``N`` for forces)."""
+        return FORCE_TARGET_UNITS if self._targets is None else self._targets[2]
+
+    def volume_storage(self) -> dict[str, Any]:
+        """How the volumes are stored: ``compression`` (a :data:`COMPRESSIONS` name, or the
+        HDF5 filter's), ``stored_bytes`` and ``raw_bytes`` of the reference, deformed and
+        displacement arrays, and their ``ratio`` (raw / stored; 1 uncompressed)."""
+        f = self._open()
+        stored = raw = 0
+        for key in ("references", "deformed", "displacement"):
+            if key in f:
+                stored += int(f[key].id.get_storage_size())
+                raw += int(f[key].size) * f[key].dtype.itemsize
+        return {"compression": self.compression, "stored_bytes": stored, "raw_bytes": raw,
+                "ratio": raw / stored if stored else 1.0}
 
     @property
     def fingerprint(self) -> str:
@@ -230,19 +307,28 @@ class Dataset:
         return f"{self.uid}-{len(self)}"
 
     # -- volumes -----------------------------------------------------------------------
+    def _read_volume(self, key: str, i: int) -> np.ndarray:
+        try:
+            return self._open()[key][int(i)]
+        except OSError as exc:     # a filter HDF5 cannot apply, or a damaged chunk
+            hint = ("; the volumes are Zstandard-compressed: pip install hdf5plugin"
+                    if self.compression == "zstd" else "")
+            raise InputError(f"{self.path}: cannot read /{key}[{int(i)}] ({exc}){hint}") \
+                from None
+
     def reference(self, j: int, out: np.ndarray | None = None) -> np.ndarray:
         """Reference volume ``j`` as float32 (Z, Y, X), written into ``out`` when given."""
-        return _decode(self._open()["references"][int(j)], out)
+        return _decode(self._read_volume("references", j), out)
 
     def deformed(self, i: int, out: np.ndarray | None = None) -> np.ndarray:
         """Deformed volume of sample ``i`` as float32 (Z, Y, X), into ``out`` when given."""
-        return _decode(self._open()["deformed"][int(i)], out)
+        return _decode(self._read_volume("deformed", i), out)
 
     def displacement(self, i: int) -> np.ndarray | None:
         """Ground-truth displacement of sample ``i``, float32 (3, Z, Y, X), or None."""
         if not self.has_displacement:
             return None
-        return self._open()["displacement"][int(i)].astype(np.float32)
+        return self._read_volume("displacement", i).astype(np.float32)
 
     def meta(self, i: int) -> dict[str, Any]:
         """Metadata of sample ``i`` as plain Python values (plus ``extra`` when stored)."""
@@ -259,6 +345,8 @@ class Dataset:
         }
         if self.names is not None:
             meta["name"] = self.names[i]
+        if self._targets is not None:
+            meta["targets"] = dict(zip(self.target_names, self._targets[0][i].tolist()))
         if self.extra:
             meta["extra"] = {name: np.asarray(v[i]).tolist() for name, v in self.extra.items()}
         return meta
@@ -357,6 +445,40 @@ class PairArray:
 
 def _strings(dataset) -> list[str]:
     return [v.decode() if isinstance(v, bytes) else str(v) for v in dataset[()]]
+
+
+def _read_targets(samples_group):
+    """``(values, names, units)`` from ``/samples/targets``, or None when it is absent."""
+    if "targets" not in samples_group:
+        return None
+    d = samples_group["targets"]
+    values = np.asarray(d[()], dtype=np.float64)
+    names = tuple(json.loads(d.attrs["names"]))
+    units = tuple(json.loads(d.attrs["units"]))
+    if values.ndim != 2 or len(names) != values.shape[1] or len(units) != values.shape[1]:
+        raise ValueError(f"/samples/targets has shape {values.shape} with {len(names)} names "
+                         f"and {len(units)} units")
+    return values, names, units
+
+
+def _compression_of(dataset) -> str:
+    """The :data:`COMPRESSIONS` name of an HDF5 dataset's filter (or the filter's id)."""
+    filters = dataset.id.get_create_plist()
+    ids = [filters.get_filter(k)[0] for k in range(filters.get_nfilters())]
+    names = {1: "gzip", 32000: "lzf", 32015: "zstd"}
+    found = [names.get(i, f"filter {i}") for i in ids if i != 2]    # 2 is the byte shuffle
+    return found[0] if found else "none"
+
+
+def _check_target_labels(names, units, n_columns=None) -> tuple[tuple[str, ...], ...]:
+    names = tuple(str(n) for n in names)
+    units = tuple(str(u) for u in units)
+    if not names or len(names) != len(units) or len(set(names)) != len(names):
+        raise InputError(f"targets need one unit per name and distinct names, got names "
+                         f"{list(names)} and units {list(units)}")
+    if n_columns is not None and n_columns != len(names):
+        raise InputError(f"{n_columns} target values for {len(names)} target names")
+    return names, units
 
 
 def _open_checked(path: Path):
@@ -459,8 +581,14 @@ class DatasetWriter:
         Keep the source file name of every volume (``/samples/name``, ``/reference_names``),
         given by the ``name=`` arguments of the write methods.
     extra_fields : dict of str to tuple of int, optional
-        Additional per-sample float64 values, by name and trailing shape (``{"hexapod_pose":
-        (6,)}``), stored under ``/samples/extra`` and filled by ``write_sample(extra=...)``.
+        Additional per-sample float64 values, by name and trailing shape (``{"artefact":
+        (4,)}``), stored under ``/samples/extra`` and filled by ``write_sample(extra=...)``.
+    target_names, target_units : sequence of str, optional
+        Store named targets ``/samples/targets`` (n_samples, k), e.g. a pose
+        (``tx_mm, ..., rz_deg`` with units ``mm, ..., deg``), filled by
+        ``write_sample(targets=...)``. Without them the targets are the forces.
+    compression : {"zstd", "gzip", "lzf", "none"}
+        Lossless filter of the volume and displacement chunks (see :data:`COMPRESSIONS`).
     flush_every : int
         Flush to disk (and record the flushed samples as written) after this many samples
         or references; a kill loses at most the samples since the last flush.
@@ -468,7 +596,8 @@ class DatasetWriter:
 
     def __init__(self, path, *, shape, spacing_mm, n_references, n_samples, config=None,
                  source="", store_displacement=False, volume_dtype="float16", resume=False,
-                 store_names=False, extra_fields=None, flush_every=16):
+                 store_names=False, extra_fields=None, target_names=None, target_units=None,
+                 compression="zstd", flush_every=16):
         self.path = Path(path)
         if self.path.suffix.lower() not in (".h5", ".hdf5"):
             raise InputError(f"{self.path}: a dataset file is HDF5; name it with .h5 or .hdf5 "
@@ -498,6 +627,16 @@ class DatasetWriter:
         self.store_names = bool(store_names)
         self.extra_fields = {str(name): tuple(int(n) for n in np.atleast_1d(tail))
                              for name, tail in (extra_fields or {}).items()}
+        if (target_names is None) != (target_units is None):
+            raise InputError("give both target_names and target_units, or neither")
+        self.target_names = self.target_units = None
+        if target_names is not None:
+            self.target_names, self.target_units = _check_target_labels(target_names,
+                                                                        target_units)
+        if compression not in COMPRESSIONS:
+            raise InputError(f"compression must be one of {', '.join(COMPRESSIONS)}, got "
+                             f"{compression!r}")
+        self.compression = compression
 
     # -- lifecycle ------------------------------------------------------------------------
     def __enter__(self):
@@ -571,18 +710,26 @@ class DatasetWriter:
         a["uid"] = uuid.uuid4().hex
         a["n_samples"] = self.n_samples
         a["n_references"] = self.n_references
-        chunk = (1, *self.shape)
+        a["compression"] = self.compression
+        chunk = (1, *self.shape)                       # one volume per chunk: lazy reads
+        volume_filter = _filter_options(self.compression, self.volume_dtype)
         f.create_dataset("references", (self.n_references, *self.shape),
-                         dtype=self.volume_dtype, chunks=chunk)
+                         dtype=self.volume_dtype, chunks=chunk, **volume_filter)
         f.create_dataset("references_written", data=np.zeros(self.n_references, bool))
         f.create_dataset("deformed", (self.n_samples, *self.shape), dtype=self.volume_dtype,
-                         chunks=chunk)
+                         chunks=chunk, **volume_filter)
         if self.store_displacement:
             f.create_dataset("displacement", (self.n_samples, 3, *self.shape),
-                             dtype=np.float16, chunks=(1, 3, *self.shape))
+                             dtype=np.float16, chunks=(1, 3, *self.shape),
+                             **_filter_options(self.compression, np.float16))
         g = f.create_group("samples")
         for name, (tail, dtype, fill) in _SAMPLE_FIELDS.items():
             g.create_dataset(name, data=np.full((self.n_samples, *tail), fill, dtype=dtype))
+        if self.target_names is not None:
+            d = g.create_dataset("targets", data=np.full((self.n_samples,
+                                                          len(self.target_names)), np.nan))
+            d.attrs["names"] = json.dumps(list(self.target_names))
+            d.attrs["units"] = json.dumps(list(self.target_units))
         g.create_dataset("written", data=np.zeros(self.n_samples, dtype=bool))
         if self.store_names:
             text = _h5py().string_dtype()
@@ -641,12 +788,13 @@ class DatasetWriter:
     def write_sample(self, i: int, *, reference_index: int, deformed: np.ndarray, force,
                      force_clean=None, pose=None, subject: int = 0, roi: int | None = None,
                      sequence: int = -1, time_s: float = float("nan"),
-                     displacement: np.ndarray | None = None, extra=None,
+                     displacement: np.ndarray | None = None, extra=None, targets=None,
                      name: str | None = None) -> None:
         """Store sample ``i``; see the module docstring for the meaning of each field.
 
-        ``extra`` maps names declared in ``extra_fields`` to this sample's values; ``name``
-        is the source file of the deformed volume (kept when ``store_names``).
+        ``extra`` maps names declared in ``extra_fields`` to this sample's values;
+        ``targets`` holds one value per ``target_names`` (in their units); ``name`` is the
+        source file of the deformed volume (kept when ``store_names``).
         """
         i = int(i)
         if not 0 <= i < self.n_samples:
@@ -677,6 +825,13 @@ class DatasetWriter:
                 raise ValueError(f"extra field {key!r} was not declared in extra_fields")
             g["extra"][key][i] = np.asarray(value, dtype=np.float64).reshape(
                 self.extra_fields[key])
+        if targets is not None:
+            if self.target_names is None:
+                raise ValueError("this dataset stores no named targets: pass target_names= "
+                                 "and target_units= to DatasetWriter")
+            row = np.asarray(targets, dtype=np.float64).reshape(-1)
+            _check_target_labels(self.target_names, self.target_units, row.size)
+            g["targets"][i] = row
         if self.store_names and name is not None:
             g["name"][i] = str(name)
         for key, value in values.items():

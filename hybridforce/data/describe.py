@@ -1,4 +1,4 @@
-"""What a dataset file holds: counts, grid, force statistics (``hybridforce info``)."""
+"""What a dataset file holds: counts, grid, storage, target statistics (``hybridforce info``)."""
 
 from __future__ import annotations
 
@@ -47,7 +47,10 @@ def describe_dataset(path: str | os.PathLike) -> dict[str, Any]:
         independent pairs, excluded); ``time_s_range``; ``force_N`` and ``force_clean_N``
         (``n_known``, per-component ``mean``/``std``/``min``/``max`` over (Fx, Fy, Fz), in
         newtons, None when no force is known); ``force_magnitude_N`` (``min``, ``max``,
-        ``mean`` of |F|); ``extra_fields``; ``config``.
+        ``mean`` of |F|); ``targets`` (``names``, ``units``, and ``n_known`` and per-column
+        ``mean``/``std``/``min``/``max`` in those units; the force columns unless the file
+        stores named targets); ``storage`` (``compression``, ``stored_mb``, ``raw_mb`` of
+        the volumes and ``ratio`` = raw / stored); ``extra_fields``; ``config``.
 
     Raises
     ------
@@ -85,18 +88,52 @@ def describe_dataset(path: str | os.PathLike) -> dict[str, Any]:
             "force_clean_N": _stats(np.asarray(ds.forces_clean, dtype=np.float64)),
             "force_magnitude_N": ({"min": float(magnitude.min()), "max": float(magnitude.max()),
                                    "mean": float(magnitude.mean())} if magnitude.size else None),
+            "targets": {"names": list(ds.target_names), "units": list(ds.target_units),
+                        **_stats(np.asarray(ds.targets, dtype=np.float64))},
+            "storage": _storage(ds),
             "extra_fields": sorted(ds.extra),
             "config": ds.config,
         }
+
+
+def _storage(ds) -> dict[str, Any]:
+    storage = ds.volume_storage()
+    return {"compression": storage["compression"],
+            "stored_mb": round(storage["stored_bytes"] / 2**20, 3),
+            "raw_mb": round(storage["raw_bytes"] / 2**20, 3),
+            "ratio": round(storage["ratio"], 2)}
 
 
 def _row(label: str, values) -> str:
     return f"  {label:<5}" + "".join(f"{v:>11.4f}" for v in values)
 
 
+def _target_lines(info: dict[str, Any]) -> list[str]:
+    """Statistics of named targets other than the force (which has its own lines)."""
+    targets = info["targets"]
+    if targets["names"] == ["fx_N", "fy_N", "fz_N"]:
+        return []
+    if not targets["n_known"]:
+        return [f"targets      {', '.join(targets['names'])}: no labels (NaN)"]
+    lines = [f"targets      {targets['n_known']} of {info['n_samples']} samples labelled",
+             "  " + " " * 5 + "".join(f"{name:>11}" for name in targets["names"])]
+    for key in ("mean", "std", "min", "max"):
+        lines.append(_row(key, targets[key]))
+    return lines
+
+
 def _list(ids: list[int], limit: int = 12) -> str:
     shown = ", ".join(map(str, ids[:limit]))
     return shown + (f", ... ({len(ids)} in all)" if len(ids) > limit else "")
+
+
+def _storage_line(storage) -> str:
+    if not storage:
+        return "storage      unknown"
+    if storage["compression"] == "none":
+        return f"storage      uncompressed, {storage['raw_mb']:.1f} MB of volumes"
+    return (f"storage      {storage['compression']}, ratio {storage['ratio']:.1f} "
+            f"({storage['stored_mb']:.1f} MB for {storage['raw_mb']:.1f} MB of volumes)")
 
 
 def format_description(info: dict[str, Any]) -> str:
@@ -109,6 +146,7 @@ def format_description(info: dict[str, Any]) -> str:
         f"samples      {info['n_samples']} ({info['n_references']} reference volumes, "
         f"{info['n_rois']} ROIs)",
         f"grid         {z} x {y} x {x} (Z, Y, X), {info['volume_dtype']}",
+        _storage_line(info.get("storage")),
         f"spacing      {dz:.4g} x {dy:.4g} x {dx:.4g} mm  (FOV {fz:.3g} x {fy:.3g} x {fx:.3g} mm)",
         f"subjects     {info['n_subjects']}: {_list(info['subject_ids'])}",
         f"sequences    {info['n_sequences']}"
@@ -128,6 +166,8 @@ def format_description(info: dict[str, Any]) -> str:
         lines.append(f"  |F|  {mag['min']:.4f} .. {mag['max']:.4f} N (mean {mag['mean']:.4f})")
     else:
         lines.append("force        no labels (NaN)")
+    if "targets" in info:
+        lines.extend(_target_lines(info))
     if info["extra_fields"]:
         lines.append(f"extra        {', '.join(info['extra_fields'])}")
     return "\n".join(lines)
