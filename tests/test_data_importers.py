@@ -10,8 +10,9 @@ import pytest
 from hybridforce.cli import main
 from hybridforce.data import load_dataset
 from hybridforce.data.importers import (
-    NEEDLE_POSES_ARTEFACT_ROWS,
     NEEDLE_POSES_SPACING_MM,
+    NEEDLE_POSES_TARGET_NAMES,
+    NEEDLE_POSES_TARGET_UNITS,
     import_dataset,
     import_folder,
     read_forces_csv,
@@ -249,27 +250,62 @@ def test_thorlabs_archives_without_header_or_with_short_data_are_input_errors(tm
 
 
 # --- the 3DOCT 6-DoF needle-pose files ------------------------------------------------------
-def test_needle_pose_npz_files_import_with_nan_forces_and_the_hexapod_pose(tmp_path):
-    rng = np.random.default_rng(5)
-    data = rng.integers(0, 256, (3, 64, 8, 8), dtype=np.uint8)   # (512, 64, 64) in the real set
-    pos = rng.normal(0, 1, (3, 6))
-    names = ["2019-01-01_120000.npz", "2019-01-01_120001.npz", "2019-01-01_120002.npz"]
-    for k in (2, 0, 1):                                            # written out of order
-        np.savez(tmp_path / names[k], data=data[k], pos=pos[k])
-    ds = load_dataset(import_dataset("needle_poses", [tmp_path], tmp_path / "needle.h5"))
+def _needle_files(folder, n=3, shape=(64, 8, 8), seed=5):
+    """Needle-pose archives named by time stamps (s), written out of order."""
+    rng = np.random.default_rng(seed)
+    data = rng.integers(0, 256, (n, *shape), dtype=np.uint8)   # (512, 64, 64) in the real set
+    pos = rng.uniform(0, 1, (n, 6))
+    stamps = 1565077565.25 + 80.0 * np.arange(n)
+    names = [f"{t:.4f}.npz" for t in stamps]
+    for k in reversed(range(n)):
+        np.savez_compressed(folder / names[k], data=data[k], pos=pos[k])
+    return data, pos, names, stamps
+
+
+def test_needle_pose_files_import_as_named_pose_targets_bit_for_bit(tmp_path):
+    data, pos, names, stamps = _needle_files(tmp_path)
+    ds = load_dataset(import_dataset("needle-poses", [tmp_path], tmp_path / "needle.h5"))
     assert len(ds) == 3 and ds.shape == (64, 8, 8) and ds.volume_dtype == "uint8"
-    assert ds.spacing_mm == NEEDLE_POSES_SPACING_MM
+    assert ds.spacing_mm == NEEDLE_POSES_SPACING_MM and ds.compression == "zstd"
     assert ds.names == names and ds.reference_names == [names[0]]
-    assert np.all(np.isnan(ds.forces))
-    np.testing.assert_array_equal(ds.extra["hexapod_pose"], pos)
-    rows = NEEDLE_POSES_ARTEFACT_ROWS
-    for k in range(3):   # uint8 survives bit for bit below the blanked artefact rows
-        stored = np.round(ds.deformed(k) * 255).astype(np.uint8)
-        np.testing.assert_array_equal(stored[rows:], data[k, rows:])
-        assert not stored[:rows].any()
+    assert ds.target_names == NEEDLE_POSES_TARGET_NAMES == (
+        "tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg")
+    assert ds.target_units == NEEDLE_POSES_TARGET_UNITS == ("mm",) * 3 + ("deg",) * 3
+    np.testing.assert_array_equal(ds.targets, pos)
+    assert np.isnan(ds.forces).all() and np.isnan(ds.poses).all()
+    np.testing.assert_allclose(ds.times_s, stamps - stamps[0])
+    assert ds.config["time_origin_unix_s"] == stamps[0]
+    assert ds.config["artefact_rows"] == "keep"
+    for k in range(3):     # the artefact rows too: the volumes are the files' bytes
+        np.testing.assert_array_equal(np.round(ds.deformed(k) * 255).astype(np.uint8), data[k])
     np.testing.assert_array_equal(ds[2].reference, ds.deformed(0))
     with pytest.raises(InputError, match="carry no forces"):
         import_dataset("needle_poses", tmp_path, tmp_path / "x.h5", forces_csv="f.csv")
+
+
+def test_needle_pose_artefact_bands_are_zeroed_on_request_at_their_rows(tmp_path):
+    data, _, _, _ = _needle_files(tmp_path, shape=(512, 4, 4))
+    ds = load_dataset(import_dataset("needle_poses", tmp_path, tmp_path / "z.h5",
+                                     artefact_rows="zero"))
+    stored = np.round(ds.deformed(1) * 255).astype(np.uint8)
+    zeroed = np.zeros(512, bool)
+    zeroed[0:8] = zeroed[20:24] = True
+    assert not stored[zeroed].any()
+    np.testing.assert_array_equal(stored[~zeroed], data[1][~zeroed])
+    assert ds.config["artefact_bands"] == [[0, 8], [20, 24]]
+
+
+def test_needle_pose_import_rejects_unknown_options_and_bad_archives(tmp_path):
+    _needle_files(tmp_path)
+    with pytest.raises(InputError, match="no option 'artefacts'"):
+        import_dataset("needle_poses", tmp_path, tmp_path / "x.h5", artefacts="zero")
+    with pytest.raises(InputError, match="artefact_rows"):
+        import_dataset("needle_poses", tmp_path, tmp_path / "x.h5", artefact_rows="drop")
+    np.savez(tmp_path / "9999999999.0.npz", data=np.zeros((64, 8, 8), np.uint8),
+             pos=np.zeros(5))
+    with pytest.raises(InputError, match="expected 6"):
+        import_dataset("needle_poses", tmp_path, tmp_path / "x.h5")
+    assert not (tmp_path / "x.h5").exists() and not (tmp_path / "x.h5.partial").exists()
 
 
 def test_a_working_grid_below_four_voxels_is_refused_before_any_file_is_read(folder, tmp_path):

@@ -115,6 +115,10 @@ def _filter_options(compression: str, dtype: np.dtype) -> dict:
 
 
 def _encode(volume: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """Intensities in [0, 1] to the storage type; uint8 input to uint8 storage is kept as is
+    (its value / 255 is the intensity), bit for bit."""
+    if dtype == np.uint8 and getattr(volume, "dtype", None) == np.uint8:
+        return np.asarray(volume)
     volume = np.asarray(volume, dtype=np.float32)
     if dtype == np.uint8:
         return np.round(np.clip(volume, 0.0, 1.0) * 255.0).astype(np.uint8)
@@ -777,7 +781,8 @@ class DatasetWriter:
         return self._ref_written.copy()
 
     def write_reference(self, j: int, volume: np.ndarray, *, name: str | None = None) -> None:
-        """Store reference volume ``j``, shape (Z, Y, X), intensities in [0, 1]."""
+        """Store reference volume ``j``, shape (Z, Y, X), intensities in [0, 1] (or uint8,
+        value / 255, stored bit for bit in a uint8 dataset)."""
         self._check_volume(volume, f"reference {j}")
         self._file["references"][int(j)] = _encode(volume, self.volume_dtype)
         if self.store_names and name is not None:

@@ -24,8 +24,10 @@ Every importer writes through :class:`~hybridforce.data.container.DatasetWriter`
 from __future__ import annotations
 
 import csv
+import inspect
 import logging
 import os
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,14 +42,25 @@ from hybridforce.progress import progress
 
 __all__ = ["IMPORTERS", "import_dataset", "import_folder", "import_thorlabs",
            "import_recording4d", "import_needle_poses", "read_forces_csv", "ForceRow",
-           "NEEDLE_POSES_SPACING_MM", "NEEDLE_POSES_ARTEFACT_ROWS"]
+           "NEEDLE_POSES_SPACING_MM", "NEEDLE_POSES_MEASURED_SPACING_MM",
+           "NEEDLE_POSES_ARTEFACT_BANDS", "NEEDLE_POSES_TARGET_NAMES",
+           "NEEDLE_POSES_TARGET_UNITS"]
 
 logger = logging.getLogger(__name__)
 
-#: Voxel spacing of the needle-pose volumes: 512 x 64 x 64 voxels over about 3 x 3 x 3 mm.
+#: Nominal voxel spacing (dz, dy, dx) of the needle-pose volumes: 512 x 64 x 64 voxels over
+#: about 3 x 3 x 3 mm (the data set's description).
 NEEDLE_POSES_SPACING_MM = (3.0 / 512, 3.0 / 64, 3.0 / 64)
-#: Depth rows of the needle-pose volumes that hold the device's reflection artefact.
-NEEDLE_POSES_ARTEFACT_ROWS = 8
+#: Spacing with the Y pitch measured on the 1,000 shared volumes: the needle's Y motion in
+#: voxels per hexapod millimetre is 0.61 of what 3 mm / 64 predicts (76.5 µm per voxel).
+NEEDLE_POSES_MEASURED_SPACING_MM = (3.0 / 512, 0.0765, 3.0 / 64)
+#: Depth rows of the native 512-row grid: 0-7 (reflection at zero delay) and 20-23 (a second
+#: saturated band); measured in every one of the 1,000 shared files, as [start, stop).
+NEEDLE_POSES_ARTEFACT_BANDS = ((0, 8), (20, 24))
+NEEDLE_POSES_NATIVE_ROWS = 512
+#: Target names and units of a needle-pose data set, in the order of the hexapod's ``pos``.
+NEEDLE_POSES_TARGET_NAMES = ("tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg")
+NEEDLE_POSES_TARGET_UNITS = ("mm", "mm", "mm", "deg", "deg", "deg")
 
 _REQUIRED_COLUMNS = ("file", "fx", "fy", "fz")
 _OPTIONAL_COLUMNS = ("t", "subject", "reference", "sequence")
@@ -168,32 +181,54 @@ def _to_grid(volume: np.ndarray, target) -> np.ndarray:
 def _write_dataset(output, *, kind: str, references: list, reference_names: list[str],
                    samples: list[_Sample], load: Callable[[object], np.ndarray], shape,
                    spacing_mm, target_shape=None, config: dict, volume_dtype="float16",
-                   extra_fields=None) -> Path:
+                   extra_fields=None, targets=None, compression="zstd") -> Path:
+    """Write the import plan.
+
+    ``load(source)`` returns the volume, or ``(volume, target values)`` when ``targets`` is
+    given as ``(names, units)`` (one read per file).
+    """
     grid, spacing = _target_grid(shape, spacing_mm, target_shape)
-    if target_shape is not None and tuple(grid) != tuple(shape):
+    resample = target_shape is not None and tuple(grid) != tuple(shape)
+    if resample:
         volume_dtype = "float16"
 
     def checked(source, name):
         volume = load(source)
+        if targets is not None:
+            volume, values = volume
+            return checked_grid(volume, name), values
+        return checked_grid(volume, name)
+
+    def checked_grid(volume, name):
         if tuple(volume.shape) != tuple(shape):
             raise InputError(f"{name}: volume shape {tuple(volume.shape)} differs from the "
                              f"reference's {tuple(shape)}")
+        if not resample:
+            return volume          # uint8 stays bit for bit, floats are clipped by the reader
+        if volume.dtype == np.uint8:
+            volume = volume.astype(np.float32) / 255.0
         return _to_grid(volume, grid)
 
     config = {"importer": kind, "native_shape": list(shape), **config}
+    names, units = targets if targets is not None else (None, None)
     writer = DatasetWriter(output, shape=grid, spacing_mm=spacing,
                            n_references=len(references), n_samples=len(samples),
                            config=config, source=f"import:{kind}", volume_dtype=volume_dtype,
-                           store_names=True, extra_fields=extra_fields)
+                           store_names=True, extra_fields=extra_fields, target_names=names,
+                           target_units=units, compression=compression)
     try:
         with writer:
             for j, (source, name) in enumerate(zip(references, reference_names)):
-                writer.write_reference(j, checked(source, name), name=name)
+                volume = checked(source, name)
+                writer.write_reference(j, volume[0] if targets is not None else volume,
+                                       name=name)
             for i, s in enumerate(progress(samples, total=len(samples), desc=f"import {kind}")):
-                writer.write_sample(i, reference_index=s.reference,
-                                    deformed=checked(s.source, s.name), force=s.force,
-                                    subject=s.subject, sequence=s.sequence, time_s=s.time_s,
-                                    extra=s.extra, name=s.name)
+                volume, values = checked(s.source, s.name) if targets is not None else \
+                    (checked(s.source, s.name), None)
+                writer.write_sample(i, reference_index=s.reference, deformed=volume,
+                                    force=s.force, subject=s.subject, sequence=s.sequence,
+                                    time_s=s.time_s, extra=s.extra, name=s.name,
+                                    targets=values)
     except BaseException:
         if writer.partial.is_file():               # an import is not resumable: leave nothing
             writer.partial.unlink()
@@ -300,7 +335,7 @@ def _subject_ids(labels: list[str]) -> dict[str, int]:
 
 # --- the kinds ------------------------------------------------------------------------------
 def import_folder(sources, output, *, forces_csv=None, spacing_mm=None, reference=None,
-                  shape=None) -> Path:
+                  shape=None, compression="zstd") -> Path:
     """Import a folder of volumes (or a list of volume files) labelled by a forces CSV.
 
     Parameters
@@ -333,13 +368,13 @@ def import_folder(sources, output, *, forces_csv=None, spacing_mm=None, referenc
         output, kind="folder", references=ref_paths,
         reference_names=[p.name for p in ref_paths], samples=samples,
         load=lambda p: read_volume(p)[0], shape=first.shape, spacing_mm=spacing,
-        target_shape=shape,
+        target_shape=shape, compression=compression,
         config={"sources": [str(s) for s in np.atleast_1d(sources)],
                 "forces_csv": str(forces_csv), "subject_labels": labels})
 
 
 def import_thorlabs(sources, output, *, forces_csv=None, spacing_mm=None, reference=None,
-                    shape=None) -> Path:
+                    shape=None, compression="zstd") -> Path:
     """Import Thorlabs ``.oct`` archives labelled by a forces CSV (as :func:`import_folder`).
 
     dB intensities are mapped to [0, 1] through one window for all files, set by the first
@@ -361,7 +396,7 @@ def import_thorlabs(sources, output, *, forces_csv=None, spacing_mm=None, refere
     return _write_dataset(
         output, kind="thorlabs", references=ref_paths,
         reference_names=[p.name for p in ref_paths], samples=samples, load=load,
-        shape=first.data.shape, spacing_mm=spacing, target_shape=shape,
+        shape=first.data.shape, spacing_mm=spacing, target_shape=shape, compression=compression,
         config={"sources": [str(s) for s in np.atleast_1d(sources)],
                 "forces_csv": str(forces_csv), "subject_labels": labels,
                 "db_window": None if window is None else list(window)})
@@ -380,7 +415,7 @@ def _recording_volume(vols, t: int, what: str) -> np.ndarray:
 
 
 def import_recording4d(sources, output, *, forces_csv=None, spacing_mm=None, reference=None,
-                       shape=None) -> Path:
+                       shape=None, compression="zstd") -> Path:
     """Import HDF5 recordings of the 4D follow-up, one sequence per file.
 
     How the keys are read:
@@ -460,7 +495,7 @@ def import_recording4d(sources, output, *, forces_csv=None, spacing_mm=None, ref
     return _write_dataset(
         output, kind="recording4d", references=references,
         reference_names=[f"{p.name}:{t}" for p, t in references], samples=samples, load=load,
-        shape=native_shape, spacing_mm=spacing, target_shape=shape,
+        shape=native_shape, spacing_mm=spacing, target_shape=shape, compression=compression,
         config={"sources": [str(p) for p in files]})
 
 
@@ -482,67 +517,124 @@ def _reference_frames(indices: np.ndarray, n_frames: int, path: Path) -> np.ndar
 
 
 def import_needle_poses(sources, output, *, forces_csv=None, spacing_mm=None, reference=None,
-                        shape=None) -> Path:
-    """Import the 3DOCT 6-DoF needle-pose ``.npz`` files: real volumes, no forces.
+                        shape=None, artefact_rows="keep", compression="zstd") -> Path:
+    """Import the 3DOCT 6-DoF needle-pose ``.npz`` files: real volumes labelled by a pose.
 
     Each file holds ``data`` (uint8, (512, 64, 64), depth first: taken as (Z, Y, X)) and
     ``pos`` (6,), the hexapod pose (three translations in mm, three rotations in degrees).
-    Files are taken in name order (their names are acquisition timestamps); the reference
-    is ``reference`` or the first file (the zero pose). Every file is a sample paired with
-    the reference, forces NaN (unknown), the hexapod pose in ``ds.extra["hexapod_pose"]``
-    and ``meta["extra"]``. Volumes are stored as uint8, bit for bit, except the first
-    :data:`NEEDLE_POSES_ARTEFACT_ROWS` depth rows: they hold the device's reflection
-    artefact, brighter than the needle, which would capture every argmax along Z (surface
-    depth maps, projections), so they are set to 0. Spacing: ``spacing_mm`` or
-    :data:`NEEDLE_POSES_SPACING_MM`.
+    Files are taken in name order (their names are acquisition time stamps in seconds, so
+    this is acquisition order); the reference is ``reference`` or the first file (the zero
+    pose). Every file is a sample paired with the reference, with
+
+    - targets :data:`NEEDLE_POSES_TARGET_NAMES` (``pos`` in its order) in
+      :data:`NEEDLE_POSES_TARGET_UNITS`; forces NaN (unknown); ``/samples/pose`` (the
+      simulator's tool pose) NaN;
+    - ``time_s``: seconds since the first file's time stamp (NaN when a name is not a
+      number); the first file's time stamp is ``config["time_origin_unix_s"]``;
+    - the volume as uint8, bit for bit, except where ``artefact_rows="zero"``.
+
+    Parameters
+    ----------
+    sources : path or sequence of paths
+        Folder(s) of ``.npz`` files, or the files.
+    output : path
+        Dataset file to write.
+    spacing_mm : sequence of 3 float, optional
+        ``(dz, dy, dx)`` in mm; default :data:`NEEDLE_POSES_SPACING_MM`, the nominal
+        3 x 3 x 3 mm field of view. Measured on the 1,000 shared volumes, the needle moves
+        0.61 times as many Y voxels per hexapod millimetre as the nominal 47 µm pitch
+        predicts, i.e. an apparent Y pitch of about 77 µm
+        (:data:`NEEDLE_POSES_MEASURED_SPACING_MM`); pass that spacing to register the
+        needle in true millimetres.
+    reference : str, optional
+        File name of the reference volume (default: the first file).
+    shape : sequence of 3 int, optional
+        Resample to this working grid (the volumes become float16).
+    artefact_rows : {"keep", "zero"}
+        The two saturated bands of the device's own reflections in every file,
+        :data:`NEEDLE_POSES_ARTEFACT_BANDS` (rows 0-7 and 20-23), brighter than the needle.
+        ``"keep"`` (default) stores them untouched: their intensity follows the slow drift
+        of the set-up over the recording (the needle's apparent depth moves by 20-35 µm
+        and the band intensity with it), so pose features read their statistics, and
+        skip those rows when they look for the needle. ``"zero"`` sets them to 0, for
+        pipelines that take the brightest voxel of each A-scan as the surface.
+    compression : {"zstd", "gzip", "lzf", "none"}
+        Filter of the stored volumes (see :data:`~hybridforce.data.container.COMPRESSIONS`).
     """
     if forces_csv is not None:
         raise InputError("the needle-pose data carry no forces; use the 'folder' importer "
                          "to label .npz volumes with a forces CSV")
+    artefact_rows = look_up_option(artefact_rows, ("keep", "zero"), what="artefact_rows")
     volumes = _list_volumes(sources, [".npz"], "needle-pose .npz files")
     ref_path = volumes[Path(reference).name] if reference is not None and \
         Path(reference).name in volumes else None
     if reference is not None and ref_path is None:
         raise InputError(f"--reference {reference!r}: not among the {len(volumes)} .npz files")
     ref_path = ref_path or next(iter(volumes.values()))
-    poses = {}
-    native_shape = None
-    for name, path in volumes.items():
-        try:
-            with np.load(path, allow_pickle=False) as archive:
-                if "data" not in archive.files or "pos" not in archive.files:
-                    raise InputError(f"{path}: expected arrays 'data' and 'pos', found "
-                                     f"{archive.files}")
-                pos = np.asarray(archive["pos"], dtype=np.float64).reshape(-1)
-                shape_here = archive["data"].shape
-        except (OSError, ValueError, EOFError) as exc:
-            if isinstance(exc, InputError):
-                raise
-            raise InputError(f"{path}: not a readable .npz archive ({exc})") from None
-        if pos.shape != (6,):
-            raise InputError(f"{path}: 'pos' has {pos.size} values, expected 6 (x, y, z mm; "
-                             "three rotations, degrees)")
-        if native_shape is None:
-            native_shape = shape_here
-        poses[name] = pos
-    spacing = _spacing_or_error(NEEDLE_POSES_SPACING_MM if spacing_mm is None else spacing_mm,
-                                None, "")
-    samples = [_Sample(source=path, reference=0, force=np.full(3, np.nan), name=name,
-                       extra={"hexapod_pose": poses[name]}) for name, path in volumes.items()]
+    native_shape = _needle_native_shape(next(iter(volumes.values())))
+    stamps = np.array([_time_stamp(name) for name in volumes])
+    origin = float(stamps[0]) if np.isfinite(stamps[0]) else float("nan")
+    bands = _artefact_bands(native_shape[0])
 
     def load(path):
-        volume = read_volume(path)[0]
-        volume[:NEEDLE_POSES_ARTEFACT_ROWS] = 0.0
-        return volume
+        volume, pos = _read_needle_npz(path, native_shape)
+        if artefact_rows == "zero":
+            for start, stop in bands:
+                volume[start:stop] = 0
+        return volume, pos
 
+    samples = [_Sample(source=path, reference=0, force=np.full(3, np.nan), name=name,
+                       time_s=float(stamp - origin))
+               for (name, path), stamp in zip(volumes.items(), stamps)]
     return _write_dataset(
         output, kind="needle_poses", references=[ref_path], reference_names=[ref_path.name],
-        samples=samples, load=load, shape=tuple(native_shape),
-        spacing_mm=spacing, target_shape=shape, volume_dtype="uint8",
-        extra_fields={"hexapod_pose": (6,)},
+        samples=samples, load=load, shape=native_shape, spacing_mm=_spacing_or_error(
+            NEEDLE_POSES_SPACING_MM if spacing_mm is None else spacing_mm, None, ""),
+        target_shape=shape, volume_dtype="uint8", compression=compression,
+        targets=(NEEDLE_POSES_TARGET_NAMES, NEEDLE_POSES_TARGET_UNITS),
         config={"sources": [str(s) for s in np.atleast_1d(sources)],
-                "hexapod_pose_units": "x, y, z (mm), three rotations (degrees)",
-                "artefact_rows_zeroed": NEEDLE_POSES_ARTEFACT_ROWS})
+                "artefact_rows": artefact_rows, "artefact_bands": [list(b) for b in bands],
+                "time_origin_unix_s": origin,
+                "pose": "hexapod pos: tx, ty, tz (mm), rx, ry, rz (degrees)"})
+
+
+def _artefact_bands(n_rows: int) -> list[tuple[int, int]]:
+    """:data:`NEEDLE_POSES_ARTEFACT_BANDS` on a grid of ``n_rows`` depth rows."""
+    scale = n_rows / NEEDLE_POSES_NATIVE_ROWS
+    return [(int(np.floor(a * scale)), int(np.ceil(b * scale)))
+            for a, b in NEEDLE_POSES_ARTEFACT_BANDS]
+
+
+def _time_stamp(name: str) -> float:
+    try:
+        return float(Path(name).stem)
+    except ValueError:
+        return float("nan")
+
+
+def _read_needle_npz(path: Path, shape=None) -> tuple[np.ndarray, np.ndarray]:
+    """``(data, pos)`` of one needle-pose archive: the uint8 volume and the 6 pose values."""
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            if "data" not in archive.files or "pos" not in archive.files:
+                raise InputError(f"{path}: expected arrays 'data' and 'pos', found "
+                                 f"{archive.files}")
+            data, pos = archive["data"], np.asarray(archive["pos"], np.float64).reshape(-1)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise InputError(f"{path}: not a readable .npz archive ({exc})") from None
+    if pos.shape != (6,):
+        raise InputError(f"{path}: 'pos' has {pos.size} values, expected 6 (x, y, z mm; three "
+                         "rotations, degrees)")
+    if data.ndim != 3 or (shape is not None and data.shape != tuple(shape)):
+        raise InputError(f"{path}: 'data' has shape {data.shape}, expected "
+                         f"{tuple(shape) if shape is not None else '(Z, Y, X)'}")
+    if data.dtype != np.uint8:
+        data = np.round(to_unit_intensity(data, what=str(path)) * 255).astype(np.uint8)
+    return data, pos
+
+
+def _needle_native_shape(path: Path) -> tuple[int, int, int]:
+    return tuple(int(n) for n in _read_needle_npz(path)[0].shape)
 
 
 #: Importers by kind (``hybridforce import KIND``).
@@ -555,13 +647,15 @@ IMPORTERS: dict[str, Callable[..., Path]] = {
 
 
 def import_dataset(kind: str, sources, output, *, forces_csv=None, spacing_mm=None,
-                   reference=None, shape=None, overwrite: bool = False) -> Path:
+                   reference=None, shape=None, overwrite: bool = False, compression="zstd",
+                   **options) -> Path:
     """Import real data of ``kind`` (one of :data:`IMPORTERS`) into a dataset file.
 
     Parameters
     ----------
     kind : str
-        ``folder``, ``thorlabs``, ``recording4d`` or ``needle_poses``.
+        ``folder``, ``thorlabs``, ``recording4d`` or ``needle_poses`` (``-`` may stand for
+        ``_``: ``needle-poses``).
     sources : path or sequence of paths
         Input folder(s) or file(s).
     output : path
@@ -577,14 +671,22 @@ def import_dataset(kind: str, sources, output, *, forces_csv=None, spacing_mm=No
         :data:`~hybridforce.data.preprocess.MIN_GRID_EDGE` voxels along every axis.
     overwrite : bool
         Replace an existing ``output`` (otherwise an existing file is an InputError).
+    compression : {"zstd", "gzip", "lzf", "none"}
+        Lossless filter of the stored volumes.
+    **options
+        Options of one kind only, e.g. ``artefact_rows`` of :func:`import_needle_poses`.
 
     Returns
     -------
     Path
     """
-    kind = look_up_option(kind, IMPORTERS, what="importer")
+    kind = look_up_option(str(kind).replace("-", "_"), IMPORTERS, what="importer")
+    importer = IMPORTERS[kind]
+    unknown = sorted(set(options) - set(inspect.signature(importer).parameters))
+    if unknown:
+        raise InputError(f"the {kind} importer has no option {unknown[0]!r}")
     if shape is not None:
         shape = check_grid_shape(shape)   # before any file is read
     check_output_path(output, overwrite=overwrite)
-    return IMPORTERS[kind](sources, output, forces_csv=forces_csv, spacing_mm=spacing_mm,
-                           reference=reference, shape=shape)
+    return importer(sources, output, forces_csv=forces_csv, spacing_mm=spacing_mm,
+                    reference=reference, shape=shape, compression=compression, **options)
