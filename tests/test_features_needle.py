@@ -18,7 +18,10 @@ from hybridforce.features.needle import (
     geometry_feature_names,
     needle_depth_layers,
     needle_geometry_descriptors,
+    needle_moment_descriptors,
     needle_points,
+    moment_feature_names,
+    principal_axes,
     register_needle,
 )
 
@@ -124,6 +127,37 @@ def test_geometry_follows_whole_voxel_moves_of_the_needle(sample_volumes):
         assert moved_xy[at[name]] == pytest.approx(base[at[name]], abs=1e-9), name
 
 
+def test_principal_axes_of_a_line_and_a_plane_are_their_directions():
+    t = np.linspace(-1.0, 1.0, 201)
+    direction = np.array([0.48, 0.8, 0.36])
+    line = np.outer(t, direction) + [0.1, 0.2, 0.3]
+    centroid, axes, std = principal_axes(line)
+    np.testing.assert_allclose(centroid, [0.1, 0.2, 0.3], atol=1e-12)
+    np.testing.assert_allclose(axes[0], direction, atol=1e-9)      # signed along +y
+    assert std[0] == pytest.approx(t.std()) and std[1] < 1e-9
+    np.testing.assert_allclose(np.abs(axes @ axes.T), np.eye(3), atol=1e-9)
+
+
+def test_moments_follow_whole_voxel_moves_and_keep_their_shape(sample_volumes):
+    volumes, _ = sample_volumes
+    volume = volumes[10]
+    faint = volume[26:] >= 0.25
+    assert not (faint[:, :, :4].any() or faint[:, -2:].any() or faint[-7:].any())
+    moved = np.zeros_like(volume)                     # shifted; nothing bright is cut off
+    moved[:26] = volume[:26]
+    moved[33:, 2:, :-4] = volume[26:-7, :-2, 4:]
+    base = needle_moment_descriptors(volume, SPACING)
+    after = needle_moment_descriptors(moved, SPACING)
+    at = {n: i for i, n in enumerate(moment_feature_names())}
+    dz, dy, dx = SPACING
+    for name, shift in (("voxels_centroid_x_mm", -4 * dx), ("voxels_centroid_y_mm", 2 * dy),
+                        ("voxels_centroid_z_mm", 7 * dz), ("weighted_centroid_z_mm", 7 * dz)):
+        assert after[at[name]] == pytest.approx(base[at[name]] + shift, abs=1e-9), name
+    shape = [n for n in at if "axis" in n or "std" in n or "_m3_" in n or "_cov_" in n]
+    np.testing.assert_allclose(after[[at[n] for n in shape]], base[[at[n] for n in shape]],
+                               atol=1e-9)
+
+
 def test_artefact_statistics_are_the_band_intensities(sample_volumes):
     volumes, _ = sample_volumes
     values = artefact_descriptors(volumes[0])
@@ -145,7 +179,8 @@ def test_the_transformer_reads_a_dataset_and_tracks_the_hexapod_depth(tmp_path):
     features = NeedlePoseFeatures(cache_dir=str(tmp_path / "cache"))
     F = features.fit_transform(X)
     names = list(features.get_feature_names_out())
-    assert F.shape == (25, 75) and len(names) == 75 == len(set(names))
+    assert F.shape == (25, 146) and len(names) == 146 == len(set(names))
+    assert np.isfinite(F).all()
     np.testing.assert_allclose(F[0, names.index("icp_tx_mm"):names.index("icp_rz_deg") + 1],
                                0.0, atol=1e-9)                  # sample 0 is the reference
     tz = ds.targets[X.indices, ds.target_names.index("tz_mm")]

@@ -13,7 +13,8 @@ Pure functions, each ``f(volume or depth layers, *, spacing_mm, ...) -> values``
   bands (sub-voxel, odd lines corrected): the needle's surfaces as depth maps;
 - :func:`needle_points` — those surfaces as points (x, y, z) in mm;
 - :func:`needle_geometry_descriptors` — centroid, second moments, principal axes, plane of
-  each layer, the tip, the outline of the footprint;
+  each layer, quadrics of the bevel's rim and of the lumen, the tip, the outline;
+- :func:`needle_moment_descriptors` — moments up to third order of the bright voxels;
 - :func:`register_needle` — open3d point-to-plane ICP of a needle onto a reference needle;
 - :func:`registration_descriptors` — the ICP transform as numbers (translation, rotation);
 - :func:`artefact_descriptors` — intensity statistics of the artefact bands, which follow
@@ -45,6 +46,7 @@ from hybridforce.progress import progress
 
 __all__ = ["ODD_LINE_SHIFT_ROWS", "ODD_LINE_SHIFT_Y_VOX", "NEEDLE_FAMILIES",
            "needle_depth_layers", "needle_points", "needle_geometry_descriptors",
+           "needle_moment_descriptors", "principal_axes", "AXIS_ORIENTATION",
            "register_needle", "NeedleRegistration", "registration_descriptors",
            "artefact_descriptors", "NeedlePoseFeatures"]
 
@@ -177,13 +179,62 @@ _SURFACE_JUMP_MM = 0.047      # neighbouring A-scans on one surface differ by le
 _TIP_POINTS = 5
 
 
+#: Directions of the needle in the volumes of this data set (x, y, z): along the shaft
+#: towards the tip, across it, down the beam. Each principal axis is signed to point along
+#: its direction (over the 1,000 shared volumes no axis comes closer than 80 degrees to
+#: flipping).
+AXIS_ORIENTATION = ((0.4, 0.9, 0.2), (0.9, -0.4, 0.0), (0.0, 0.0, 1.0))
+_AXES_NAMES = tuple(f"axis{k}_{c}" for k in (1, 2, 3) for c in "xyz") + tuple(
+    f"std{k}_mm" for k in (1, 2, 3))
+_AXES_SETS = ("surface", "upper", "lower")
+
+
 def geometry_feature_names() -> list[str]:
     """Names of :func:`needle_geometry_descriptors`' values, in order."""
     names = [f"footprint_{n}" for n in _FOOTPRINT_NAMES]
     names += [f"layer{k}_{n}" for k in (0, 1) for n in _LAYER_NAMES]
     names += [f"{s}_surface_{n}" for s in ("upper", "lower") for n in _SURFACE_NAMES]
     names += [f"outline_{n}" for n in _OUTLINE_NAMES]
+    names += [f"{s}_points_{n}" for s in _AXES_SETS for n in _AXES_NAMES]
     return names
+
+
+def principal_axes(points, *, weights=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centroid, principal axes and the spread along them of a point set.
+
+    Parameters
+    ----------
+    points : ndarray of shape (n, 3)
+        x, y, z in mm.
+    weights : ndarray of shape (n,), optional
+        Non-negative weights (e.g. intensities).
+
+    Returns
+    -------
+    centroid : ndarray of shape (3,)
+    axes : ndarray of shape (3, 3)
+        Unit axes as rows, longest spread first, each signed along
+        :data:`AXIS_ORIENTATION`.
+    std_mm : ndarray of shape (3,)
+        Standard deviation of the points along each axis.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    w = np.ones(len(points)) if weights is None else np.asarray(weights, dtype=np.float64)
+    centroid = (w[:, None] * points).sum(axis=0) / w.sum()
+    d = points - centroid
+    cov = (w[:, None, None] * d[:, :, None] * d[:, None, :]).sum(axis=0) / w.sum()
+    values, vectors = np.linalg.eigh(cov)
+    axes = vectors[:, ::-1].T.copy()
+    signs = np.sign(np.einsum("ij,ij->i", axes, np.asarray(AXIS_ORIENTATION)))
+    axes *= np.where(signs == 0, 1.0, signs)[:, None]
+    return centroid, axes, np.sqrt(np.maximum(values[::-1], 0.0))
+
+
+def _axes_descriptors(points) -> np.ndarray:
+    if len(points) < 10:
+        return np.full(len(_AXES_NAMES), np.nan)
+    _, axes, std = principal_axes(points)
+    return np.r_[axes.ravel(), std]
 
 
 def _layer_descriptors(points: np.ndarray) -> np.ndarray:
@@ -248,15 +299,19 @@ def _quadric(x, y, z) -> np.ndarray:
     return np.r_[coef, np.sqrt(np.mean(residual[keep] ** 2))]
 
 
-def _surface_descriptors(depth, spacing, centre_vox) -> np.ndarray:
+def _upper_and_lower(depth, spacing) -> list[np.ndarray]:
+    """Masks of the upper (rim) and lower (lumen) regions of the first-edge map, or []."""
+    labels = _surface_labels(depth, _SURFACE_JUMP_MM / spacing[0])
+    regions = [labels == k for k in (0, 1) if (labels == k).sum() >= 6]
+    if len(regions) < 2:
+        return []
+    return sorted(regions, key=lambda m: np.mean(depth[m]))
+
+
+def _surface_descriptors(depth, regions, spacing, centre_vox) -> np.ndarray:
     """Quadrics of the upper (rim) and lower (lumen) surfaces of the first-edge map."""
     dz, dy, dx = spacing
-    labels = _surface_labels(depth, _SURFACE_JUMP_MM / dz)
-    regions = [labels == k for k in (0, 1) if (labels == k).sum() >= 6]
     out = np.full(2 * len(_SURFACE_NAMES), np.nan)
-    if len(regions) < 2:
-        return out
-    regions.sort(key=lambda m: np.mean(depth[m]))
     for k, region in enumerate(regions):
         yy, xx = np.nonzero(region)
         fit = _quadric((xx - centre_vox[1]) * dx, (yy - centre_vox[0]) * dy, depth[region] * dz)
@@ -292,7 +347,10 @@ def needle_geometry_descriptors(layers, spacing_mm) -> np.ndarray:
       rim and the lumen seen through its opening, each fitted by a robust quadric
       ``z = c0 + cx x + cy y + cxx x^2 + cxy x y + cyy y^2`` about the field's centre (mm);
     - ``outline_*``: lines ``x = a + b y`` through the left and right edges of the
-      footprint, and the y of its last and first rows.
+      footprint, and the y of its last and first rows;
+    - ``{surface,upper,lower}_points_*``: :func:`principal_axes` of all surface points and
+      of the upper and lower regions: the three axes (unit vectors, x y z) and the spread
+      along them (mm).
 
     Parameters
     ----------
@@ -313,9 +371,78 @@ def needle_geometry_descriptors(layers, spacing_mm) -> np.ndarray:
     centre = ((layers.shape[1] - 1) / 2.0, (layers.shape[2] - 1) / 2.0)
     parts = [_footprint_descriptors(points[layer == 0, :2])]
     parts += [_layer_descriptors(points[layer == k]) for k in (0, 1)]
-    parts.append(_surface_descriptors(layers[0], spacing, centre))
+    regions = _upper_and_lower(layers[0], spacing)
+    parts.append(_surface_descriptors(layers[0], regions, spacing, centre))
     parts.append(_outline_descriptors(footprint, spacing, centre))
+    first = points[layer == 0]
+    yy, xx = np.nonzero(footprint)                   # the order of needle_points' layer 0
+    parts.append(_axes_descriptors(points))
+    for region in regions or [np.zeros_like(footprint)] * 2:
+        parts.append(_axes_descriptors(first[region[yy, xx]]))
     return np.concatenate(parts)
+
+
+# --- moments of the needle's bright voxels ----------------------------------------------------
+_THIRD_ORDER = tuple((a, b, c) for a in range(3) for b in range(a, 3) for c in range(b, 3))
+
+
+def moment_feature_names() -> list[str]:
+    """Names of :func:`needle_moment_descriptors`' values."""
+    names = ["voxels_n", "voxels_centroid_x_mm", "voxels_centroid_y_mm", "voxels_centroid_z_mm"]
+    names += [f"voxels_{n}" for n in _AXES_NAMES]
+    names += [f"voxels_m3_{'uvw'[a]}{'uvw'[b]}{'uvw'[c]}_mm3" for a, b, c in _THIRD_ORDER]
+    names += [f"weighted_centroid_{c}_mm" for c in "xyz"]
+    names += [f"weighted_cov_{'xyz'[i]}{'xyz'[j]}_mm2" for i in range(3) for j in range(i, 3)]
+    return names
+
+
+def _voxel_points(volume, spacing, threshold):
+    """Voxels at or above ``threshold`` below the bands, odd lines corrected: (points mm,
+    intensities)."""
+    nz = volume.shape[0]
+    top = first_needle_row(nz)
+    zz, yy, xx = np.nonzero(volume[top:] >= threshold)
+    odd = yy % 2 == 1
+    z = zz + top + np.where(odd, ODD_LINE_SHIFT_ROWS * _native_scale(nz), 0.0)
+    y = yy + np.where(odd, ODD_LINE_SHIFT_Y_VOX, 0.0)
+    dz, dy, dx = spacing
+    return np.stack([xx * dx, y * dy, z * dz], axis=1), volume[top:][zz, yy, xx]
+
+
+def needle_moment_descriptors(volume, spacing_mm, *, threshold: float = 0.5) -> np.ndarray:
+    """Moments of the needle's bright voxels (:func:`moment_feature_names`).
+
+    Every voxel below the artefact bands at or above ``threshold`` is a point (odd lines
+    placed as in :func:`needle_points`): their number, centroid, :func:`principal_axes`
+    and the ten third-order central moments in the principal frame (u, v, w along the
+    axes; the needle's asymmetries, e.g. the bevel's side); then the intensity-weighted
+    centroid and covariance of the voxels at or above ``threshold / 2``.
+
+    Parameters
+    ----------
+    volume : ndarray of shape (Z, Y, X)
+    spacing_mm : (dz, dy, dx)
+    threshold : float
+
+    Returns
+    -------
+    ndarray of shape (35,)
+    """
+    vol = check_volume(volume)
+    spacing = check_spacing(spacing_mm)
+    points, _ = _voxel_points(vol, spacing, threshold)
+    n_out = len(moment_feature_names())
+    if len(points) < 10:
+        return np.full(n_out, np.nan)
+    centroid, axes, std = principal_axes(points)
+    q = (points - centroid) @ axes.T
+    third = [np.mean(q[:, a] * q[:, b] * q[:, c]) for a, b, c in _THIRD_ORDER]
+    faint, intensity = _voxel_points(vol, spacing, threshold / 2.0)
+    weighted, _, _ = principal_axes(faint, weights=intensity)
+    d = faint - weighted
+    cov = (intensity[:, None, None] * d[:, :, None] * d[:, None, :]).sum(0) / intensity.sum()
+    return np.r_[len(points), centroid, axes.ravel(), std, third, weighted,
+                 cov[np.triu_indices(3)]]
 
 
 # --- rigid registration --------------------------------------------------------------------------
@@ -468,6 +595,7 @@ def artefact_descriptors(volume) -> np.ndarray:
 #: Feature families of :class:`NeedlePoseFeatures` and their names.
 NEEDLE_FAMILIES = {
     "geometry": tuple(geometry_feature_names()),
+    "moments": tuple(moment_feature_names()),
     "registration": REGISTRATION_FEATURE_NAMES,
     "artefact": tuple(artefact_feature_names()),
 }
@@ -479,7 +607,8 @@ class NeedlePoseFeatures(TransformerMixin, BaseEstimator):
     Channel 0 of each pair is the reference needle (the zero pose), channel 1 the volume
     whose pose is wanted. Families (in the order given):
 
-    - ``"geometry"``: :func:`needle_geometry_descriptors` of the volume (55 values);
+    - ``"geometry"``: :func:`needle_geometry_descriptors` of the volume (91 values);
+    - ``"moments"``: :func:`needle_moment_descriptors` of the volume (35 values);
     - ``"registration"``: :func:`register_needle` of the volume onto the reference, as
       :func:`registration_descriptors` (8 values); a fixed linear frame calibration of
       its translation and rotation (a ridge fitted on training pairs) is a training-light
@@ -491,7 +620,7 @@ class NeedlePoseFeatures(TransformerMixin, BaseEstimator):
 
     Parameters
     ----------
-    families : sequence of {"geometry", "registration", "artefact"}
+    families : sequence of {"geometry", "moments", "registration", "artefact"}
     spacing_mm : (dz, dy, dx), optional
         Voxel size in mm; default: the dataset's (for a plain ndarray it is required).
         :data:`~hybridforce.data.importers.NEEDLE_POSES_MEASURED_SPACING_MM` puts the
@@ -506,7 +635,8 @@ class NeedlePoseFeatures(TransformerMixin, BaseEstimator):
         Folder of a :class:`~hybridforce.features.FeatureCache`.
     """
 
-    def __init__(self, *, families=("geometry", "registration", "artefact"), spacing_mm=None,
+    def __init__(self, *, families=("geometry", "moments", "registration", "artefact"),
+                 spacing_mm=None,
                  threshold=0.5, min_run=3, max_distance_mm=0.15, kernel_scale_mm=0.03,
                  cache_dir=None):
         self.families = families
@@ -597,6 +727,9 @@ class NeedlePoseFeatures(TransformerMixin, BaseEstimator):
         for family in families:
             if family == "geometry":
                 parts.append(needle_geometry_descriptors(layers, spacing))
+            elif family == "moments":
+                parts.append(needle_moment_descriptors(volume, spacing,
+                                                       threshold=self.threshold))
             elif family == "registration":
                 ref_points = reference.points(ref_volume, self._layers, spacing)
                 registration = register_needle(
