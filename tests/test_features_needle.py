@@ -16,11 +16,11 @@ from hybridforce.features.needle import (
     artefact_descriptors,
     first_needle_row,
     geometry_feature_names,
+    moment_feature_names,
     needle_depth_layers,
     needle_geometry_descriptors,
     needle_moment_descriptors,
     needle_points,
-    moment_feature_names,
     principal_axes,
     register_needle,
 )
