@@ -53,10 +53,14 @@ CHUNKS = 3  # 24 pairs in chunks of 8
 
 @pytest.fixture(scope="module")
 def datasets(tmp_path_factory):
-    """Two data sets of the same configuration but another seed: the same size, other bytes."""
+    """Two data sets of the same configuration but another seed: the same size, other bytes
+    (stored uncompressed, so that the sizes are equal)."""
     folder = tmp_path_factory.mktemp("data")
-    return [simulate_dataset(folder / f"d{seed}.h5", preset="phantom", n_pairs=24,
-                             shape=(16, 16, 16), seed=seed, workers=1) for seed in (5, 6)]
+    paths = [simulate_dataset(folder / f"d{seed}.h5", preset="phantom", n_pairs=24,
+                              shape=(16, 16, 16), seed=seed, workers=1, compression="none")
+             for seed in (5, 6)]
+    assert paths[0].stat().st_size == paths[1].stat().st_size
+    return paths
 
 
 def _workspace(folder: Path, dataset: Path) -> Path:

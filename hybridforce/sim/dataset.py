@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridforce.data.container import DatasetWriter, check_output_path
-from hybridforce.errors import InputError
+from hybridforce.data.container import COMPRESSIONS, DatasetWriter, check_output_path
+from hybridforce.errors import InputError, look_up_option
 from hybridforce.grid import check_grid_shape
 from hybridforce.limits import GRID_VOXELS, format_bytes
 from hybridforce.progress import progress
@@ -62,7 +62,8 @@ def _worker_init():
 def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: int = 0,
                      store_displacement: bool = False, resume: bool = False,
                      workers: int | None = None, raw: bool = False,
-                     volume_dtype: str = "float16", overwrite: bool = False) -> Path:
+                     volume_dtype: str = "float16", compression: str = "zstd",
+                     overwrite: bool = False) -> Path:
     """Simulate a data set and write it to ``path`` (HDF5, see :mod:`hybridforce.data`).
 
     Parameters
@@ -89,7 +90,11 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
         Render on the raw scanner grid and block-average (slow).
     volume_dtype : {"float16", "uint8"}
         Storage of the volumes (float16 keeps the sub-1/255 detail that flow uses;
-        the default phantom set of 6,600 pairs at 64³ takes about 3.6 GB).
+        the default phantom set of 6,600 pairs at 64³ takes about 3.6 GB before compression).
+    compression : {"zstd", "gzip", "lzf", "none"}
+        Lossless filter of the stored volumes
+        (:data:`~hybridforce.data.container.COMPRESSIONS`); storage only, the data are the
+        same.
     overwrite : bool
         Replace an existing ``path`` (otherwise an existing file is an InputError).
 
@@ -108,6 +113,7 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
     if shape is not None:
         shape = check_grid_shape(shape)
     _check_output(Path(path), overwrite)
+    look_up_option(compression, COMPRESSIONS, what="compression")
     preset = resolve_preset(preset)
     seed = check_seed(seed)
     grid = Grid(tuple(preset.shape if shape is None else shape))
@@ -129,7 +135,7 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
                            n_references=len(plan.references), n_samples=n, config=config,
                            source=f"simulator:{preset.name}",
                            store_displacement=store_displacement, resume=resume,
-                           volume_dtype=volume_dtype)
+                           volume_dtype=volume_dtype, compression=compression)
     with writer:
         _render_into(writer, plan, preset, grid, raw, store_displacement, workers)
     if not Path(path).exists():
