@@ -2,9 +2,11 @@
 
 ``random_split`` draws samples independently; ``group_split`` keeps every group (a subject,
 a sequence, a reference volume) on one side, so the test set holds only unseen groups, as in
-the founding paper's porcine protocol (one unseen subject in test).
+the founding paper's porcine protocol (one unseen subject in test); ``time_split`` trains on
+the earliest acquisitions and tests on the latest, as a fitted model meets later
+acquisitions of the same set-up (slow drift included).
 
-Both return ``(train_idx, val_idx, test_idx)``: sorted ``int64`` arrays that are disjoint and
+All return ``(train_idx, val_idx, test_idx)``: sorted ``int64`` arrays that are disjoint and
 together cover ``range(n)``.
 """
 
@@ -17,7 +19,7 @@ import numpy as np
 
 from hybridforce.errors import InputError
 
-__all__ = ["random_split", "group_split", "check_ratios"]
+__all__ = ["random_split", "group_split", "time_split", "check_ratios"]
 
 logger = logging.getLogger(__name__)
 
@@ -102,6 +104,39 @@ def random_split(n: int, ratios: Sequence[float] = (0.8, 0.1, 0.1), seed: int = 
     perm = np.random.default_rng(seed).permutation(n)
     bounds = np.cumsum(counts)[:-1]
     return tuple(np.sort(part).astype(np.int64) for part in np.split(perm, bounds))
+
+
+def time_split(times_s, ratios: Sequence[float] = (0.8, 0.1, 0.1)):
+    """Split samples by acquisition time: the earliest to train, then val, the latest to test.
+
+    Parameters
+    ----------
+    times_s : array-like of shape (n,)
+        Acquisition time of each sample (s); finite.
+    ratios : sequence of float
+        ``(train, val, test)`` fractions (or ``(train, test)``), summing to 1.
+
+    Returns
+    -------
+    train_idx, val_idx, test_idx : ndarray of int64
+        Sorted, disjoint, covering ``range(n)``; every training time is at or before every
+        validation time, and those before every test time (ties keep the sample order).
+
+    Raises
+    ------
+    InputError
+        No samples, or a time that is not finite (an importer that did not know it).
+    """
+    t = np.asarray(times_s, dtype=np.float64).reshape(-1)
+    if t.size < 1:
+        raise InputError("cannot split 0 samples")
+    if not np.all(np.isfinite(t)):
+        raise InputError(f"a split by time needs the acquisition time of every sample; "
+                         f"{int(np.count_nonzero(~np.isfinite(t)))} of {t.size} are unknown")
+    counts = _allocate(t.size, check_ratios(ratios), "samples")
+    order = np.argsort(t, kind="stable")
+    return tuple(np.sort(part).astype(np.int64)
+                 for part in np.split(order, np.cumsum(counts)[:-1]))
 
 
 def group_split(groups, ratios: Sequence[float] = (0.8, 0.1, 0.1), seed: int = 0, *,

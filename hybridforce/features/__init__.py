@@ -25,6 +25,7 @@ from hybridforce.features.flow import FLOW_METHODS, flow_confidence, optical_flo
 from hybridforce.features.flow_parameters import FlowParameters
 from hybridforce.features.flow_reference import FlowReference
 from hybridforce.features.inversion import LoadEstimate, boussinesq_inversion
+from hybridforce.features.needle import NeedlePoseFeatures
 from hybridforce.features.surfaces import (
     indentation_map,
     max_intensity_projection,
@@ -45,7 +46,8 @@ __all__ = [
     "FLOW_METHODS", "FLOW_FEATURE_NAMES", "SURFACE_FEATURE_NAMES",
     "INVERSION_FEATURE_NAMES", "FeatureCache", "FlowFeatures", "FlowParameters", "FlowReference",
     "HybridFeatures",
-    "InversionFeatures", "LoadEstimate", "SurfaceFeatures", "analyse_surfaces",
+    "InversionFeatures", "LoadEstimate", "NeedlePoseFeatures", "SurfaceFeatures",
+    "analyse_surfaces",
     "boussinesq_inversion", "feature_config_hash", "flow_confidence", "flow_descriptors",
     "indentation_map", "inversion_descriptors", "max_intensity_projection", "optical_flow_3d",
     "pair_keys", "register_surfaces", "surface_depth_map", "surface_descriptors",

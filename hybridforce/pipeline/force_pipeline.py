@@ -9,7 +9,10 @@ the pairs to :class:`~hybridforce.estimators.nets.CNNForceEstimator` directly. E
     pipe.save("models/flow_gp"); ForcePipeline.load("models/flow_gp")
 
 Feature stages are per-sample: a pair's features do not depend on other pairs, which is
-what lets a study compute them once, in chunks, and share them between pipelines.
+what lets a study compute them once, in chunks, and share them between pipelines. A feature
+may be missing (NaN: a part that a volume lacks, such as a needle's second surface); the
+pipeline replaces it by that feature's mean over the training pairs (``feature_fill_``,
+saved with the model) before the estimator sees it.
 
 Every pipeline carries its :class:`~hybridforce.pipeline.contract.InputContract` (grid,
 voxel spacing, target). Persistence writes ``pipeline.json`` (schema
@@ -95,6 +98,9 @@ class ForcePipeline:
     ----------
     feature_names_ : list of str
         Names of the concatenated features, after fitting.
+    feature_fill_ : ndarray of shape (n_features,)
+        The value that replaces a missing (NaN) feature: its mean over the training pairs
+        (0 where no training pair has it).
     """
 
     def __init__(self, features=None, estimator=None, smoother=None, *, name: str | None = None,
@@ -183,8 +189,23 @@ class ForcePipeline:
         params = self.estimator.get_params(deep=False)
         if "feature_names" in params and params["feature_names"] is None:
             self.estimator.set_params(feature_names=list(self.feature_names_))
-        self._fit_estimator(F, np.asarray(y, dtype=np.float64), F_val, y_val)
+        self.feature_fill_ = training_means(F)
+        F_val = None if F_val is None else self._fill_missing(F_val)
+        self._fit_estimator(self._fill_missing(F), np.asarray(y, dtype=np.float64), F_val,
+                            y_val)
         return self
+
+    def _fill_missing(self, F) -> np.ndarray:
+        """F with NaN features replaced by ``feature_fill_`` (F itself when none is NaN)."""
+        F = np.asarray(F, dtype=np.float64)
+        fill = getattr(self, "feature_fill_", None)
+        missing = np.isnan(F)
+        if fill is None or not missing.any():
+            return F
+        if F.ndim != 2 or F.shape[1] != fill.shape[0]:
+            raise InputError(f"features of shape {F.shape}: the pipeline was fitted on "
+                             f"{fill.shape[0]} features")
+        return np.where(missing, fill[None, :], F)
 
     def _fit_estimator(self, X, y, X_val, y_val) -> None:
         if X_val is not None and y_val is not None and _takes(self.estimator.fit, "X_val"):
@@ -206,7 +227,7 @@ class ForcePipeline:
 
     def predict_features(self, F, return_std: bool = False):
         """Targets from precomputed features F ``(n, k)``; see :meth:`predict`."""
-        return self._predict_estimator(np.asarray(F, dtype=np.float64), return_std)
+        return self._predict_estimator(self._fill_missing(F), return_std)
 
     def _predict_estimator(self, X, return_std: bool):
         if return_std:
@@ -304,6 +325,8 @@ class ForcePipeline:
             "contract": self.contract.to_dict(),
             "features": [self._stage_document(t) for t in self.features],
             "feature_names": list(getattr(self, "feature_names_", [])),
+            "feature_fill": (None if getattr(self, "feature_fill_", None) is None
+                             else [float(v) for v in self.feature_fill_]),
             "smoother": None if self.smoother is None else
             registry.registered_name("smoother", self.smoother),
         })
@@ -335,7 +358,32 @@ class ForcePipeline:
         pipe = cls(features, load_estimator(directory / "estimator"), smoother,
                    name=doc.get("name"), contract=contract)
         pipe.feature_names_ = list(doc.get("feature_names", []))
+        fill = doc.get("feature_fill")
+        if fill is not None:
+            pipe.feature_fill_ = _feature_fill(fill, len(pipe.feature_names_), directory)
         return pipe
+
+
+def training_means(F: np.ndarray) -> np.ndarray:
+    """Mean of each column of F ``(n, k)`` over its finite rows (0 for a column with none)."""
+    F = np.asarray(F, dtype=np.float64)
+    finite = np.isfinite(F)
+    counts = finite.sum(axis=0)
+    sums = np.where(finite, F, 0.0).sum(axis=0)
+    return np.divide(sums, counts, out=np.zeros(F.shape[1]), where=counts > 0)
+
+
+def _feature_fill(values, n_features: int, directory: Path) -> np.ndarray:
+    """The saved ``feature_fill`` list, checked: finite, one value per feature."""
+    try:
+        fill = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        fill = None
+    if fill is None or fill.ndim != 1 or not np.all(np.isfinite(fill)) or \
+            (n_features and len(fill) != n_features):
+        raise InputError(f"{directory / PIPELINE_FILE}: feature_fill must be {n_features} "
+                         "finite numbers (one per feature)")
+    return fill
 
 
 def _read_document(directory: Path) -> dict[str, Any]:

@@ -6,7 +6,8 @@ A study YAML names its components, never import paths; this module is the table 
 ============  ====================================  ==================================
 kind          names                                 class
 ============  ====================================  ==================================
-feature       flow, surface, inversion, hybrid      transformers of ``features``
+feature       flow, surface, inversion, hybrid,     transformers of ``features``
+              needle_pose
 estimator     ridge, linear, gaussian_process       regressors of ``estimators``
 smoother      kalman                                ``estimators.KalmanForceSmoother``
 architecture  siamcnn, diffcnn_minus, diffcnn_plus, ``estimators.nets.CNNForceEstimator``
@@ -96,6 +97,7 @@ _ENTRIES: tuple[ComponentEntry, ...] = (
     _feature("surface", "SurfaceFeatures"),
     _feature("inversion", "InversionFeatures"),
     _feature("hybrid", "HybridFeatures"),
+    _feature("needle_pose", "NeedlePoseFeatures"),
     ComponentEntry("estimator", "ridge", lambda: _estimators().LinearForceEstimator),
     ComponentEntry("estimator", "linear", lambda: _estimators().LinearForceEstimator),
     ComponentEntry("estimator", "gaussian_process",

@@ -2,7 +2,8 @@
 
 Every page function takes a :class:`~hybridforce.results.reader.StudyResults` and returns
 a list of :class:`matplotlib.figure.Figure` (A4 landscape) — empty when the study lacks the
-data the page shows, so that no page is drawn empty. Forces are drawn in mN.
+data the page shows, so that no page is drawn empty. Values are drawn in the report units of
+the study's target (forces in mN; translations in µm and rotations in degrees).
 """
 
 from __future__ import annotations
@@ -36,9 +37,11 @@ from hybridforce.report.layout import (
 from hybridforce.report.tables import (
     PAPER_LABEL,
     PAPER_LATENCY,
+    column_errors_table,
     errors_table,
     failures,
     format_number,
+    mean_std,
     paper_table,
     ranked_pipelines,
     results_table,
@@ -73,6 +76,27 @@ def _evaluation_split(run: PipelineRun) -> tuple[str, tuple[np.ndarray, np.ndarr
 
 
 # --- 1. title ---------------------------------------------------------------------------------
+def _label_items(target, data: dict) -> list[tuple[str, str]]:
+    """The title page's lines on the labels: force statistics in mN, or the mean and std of
+    another target's columns per error group in its report units."""
+    if target.name == "force":
+        return [("force mean (Fx, Fy, Fz) mN", format_vector(data.get("force_mean_mN"))),
+                ("force std mN", format_vector(data.get("force_std_mN"))),
+                ("force min mN", format_vector(data.get("force_min_mN"))),
+                ("force max mN", format_vector(data.get("force_max_mN")))]
+    mean, std = data.get("target_mean"), data.get("target_std")
+    items = []
+    for group in target.groups:
+        labels = ", ".join(target.labels[k] for k in group.columns)
+        unit = _group_unit(group)
+        for what, values in (("mean", mean), ("std", std)):
+            picked = None if values is None else [values[k] for k in group.columns]
+            head = f"{group.name} {what} ({labels})" if what == "mean" else \
+                f"{group.name} {what}"
+            items.append((f"{head} {unit}", format_vector(picked)))
+    return items
+
+
 def title_page(study: StudyResults) -> list[Figure]:
     """Study, data set, split and environment summary."""
     info, data, split = study.study, study.dataset, study.split
@@ -83,8 +107,9 @@ def title_page(study: StudyResults) -> list[Figure]:
     for line in textwrap.wrap(str(description), width=110)[:4]:
         fig.text(0.05, y, line, fontsize=11, va="top")
         y -= 0.03
-    fig.text(0.05, y - 0.005, "Force estimation from OCT volumes — hybridforce study report",
-             fontsize=10, color="0.4", va="top")
+    target = study.target
+    fig.text(0.05, y - 0.005, f"{target.name.capitalize()} estimation from OCT volumes — "
+             "hybridforce study report", fontsize=10, color="0.4", va="top")
     top = y - 0.06
     dataset_items = [
         ("source", data.get("source", "–")),
@@ -94,10 +119,7 @@ def title_page(study: StudyResults) -> list[Figure]:
          f"{data.get('n_subjects', '–')}"),
         ("shape (Z, Y, X)", format_vector(data.get("shape"), 0)),
         ("spacing (dz, dy, dx) mm", format_vector(data.get("spacing_mm"), 4)),
-        ("force mean (Fx, Fy, Fz) mN", format_vector(data.get("force_mean_mN"))),
-        ("force std mN", format_vector(data.get("force_std_mN"))),
-        ("force min mN", format_vector(data.get("force_min_mN"))),
-        ("force max mN", format_vector(data.get("force_max_mN"))),
+        *_label_items(target, data),
         ("sequences", "yes" if data.get("has_sequences") else "no"),
     ]
     if data.get("label_noise_mae_mN") is not None:
@@ -192,8 +214,24 @@ def runs_page(study: StudyResults) -> list[Figure]:
 
 
 # --- 3. per-sample MAE and training time ------------------------------------------------------
-def mae_distribution_page(study: StudyResults) -> list[Figure]:
-    """Boxplots of per-sample MAE (train red, test blue) and training-time bars."""
+def _group_unit(group) -> str:
+    """How a target group's report unit is printed (``"µm"`` for ``"um"``)."""
+    return {"um": "µm", "deg": "°"}.get(group.report_unit, group.report_unit)
+
+
+def _column_colors(target) -> list[str]:
+    """One colour per target column; the columns of a group share the three colours."""
+    colors = [""] * target.n_columns
+    for group in target.groups:
+        for i, k in enumerate(group.columns):
+            colors[k] = COMPONENT_COLORS[i % len(COMPONENT_COLORS)]
+    return colors
+
+
+def _per_sample_errors(study: StudyResults, group) -> tuple[list, list, list, list]:
+    """Per pipeline (ranked): name, train and test per-sample MAE of ``group`` (report
+    units), and the training time (mean, std over repeats)."""
+    cols = list(group.columns)
     names, train, test, times = [], [], [], []
     for name, runs in ranked_pipelines(study):
         samples = {"train": [], "test": []}
@@ -201,7 +239,8 @@ def mae_distribution_page(study: StudyResults) -> list[Figure]:
             for split in samples:
                 data = run.split_predictions(split)
                 if data is not None:
-                    samples[split].append(np.abs(data[0] - data[1]).mean(axis=1) * 1e3)
+                    error = np.abs(data[0][:, cols] - data[1][:, cols]).mean(axis=1)
+                    samples[split].append(error * group.report_scale)
         if not samples["train"] and not samples["test"]:
             continue
         names.append(name)
@@ -210,29 +249,46 @@ def mae_distribution_page(study: StudyResults) -> list[Figure]:
         time = [run.get("train_time_s") for run in runs]
         time = [t for t in time if t is not None]
         times.append((np.mean(time), np.std(time)) if time else (np.nan, 0.0))
-    if not names:
-        return []
-    fig = new_page(study, "Per-sample MAE and training time")
-    ax_box, ax_time = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": (3, 1.4)})
-    fig.subplots_adjust(left=0.08, right=0.97, top=0.88, bottom=0.2, hspace=0.08)
-    positions = np.arange(len(names), dtype=float)
+    return names, train, test, times
+
+
+def _draw_boxes(ax, positions, train, test) -> None:
     for values, offset, color, label in ((train, -0.18, TRAIN_COLOR, "train"),
                                          (test, 0.18, TEST_COLOR, "test")):
         keep = [i for i, v in enumerate(values) if v.size]
         if not keep:
             continue
-        box = ax_box.boxplot([values[i] for i in keep], positions=positions[keep] + offset,
-                             widths=0.3, patch_artist=True, showfliers=True,
-                             flierprops={"markersize": 2, "markeredgecolor": color})
+        box = ax.boxplot([values[i] for i in keep], positions=positions[keep] + offset,
+                         widths=0.3, patch_artist=True, showfliers=True,
+                         flierprops={"markersize": 2, "markeredgecolor": color})
         for patch in box["boxes"]:
             patch.set(facecolor=color, alpha=0.45, edgecolor=color)
         for part in ("whiskers", "caps", "medians"):
             for line in box[part]:
                 line.set_color(color)
-        ax_box.plot([], [], color=color, linewidth=8, alpha=0.45, label=label)
-    ax_box.set_ylabel("per-sample MAE (mN)")
-    ax_box.legend(loc="upper left", frameon=False)
-    ax_box.grid(axis="y", alpha=0.3)
+        ax.plot([], [], color=color, linewidth=8, alpha=0.45, label=label)
+
+
+def mae_distribution_page(study: StudyResults) -> list[Figure]:
+    """Boxplots of per-sample MAE per error group of the target (train red, test blue) and
+    training-time bars."""
+    groups = study.target.groups
+    per_group = [_per_sample_errors(study, group) for group in groups]
+    names, _, _, times = per_group[0]
+    if not names:
+        return []
+    fig = new_page(study, "Per-sample MAE and training time")
+    ratios = (*[3.0 / len(groups)] * len(groups), 1.4)
+    axes = fig.subplots(len(groups) + 1, 1, sharex=True, gridspec_kw={"height_ratios": ratios})
+    fig.subplots_adjust(left=0.08, right=0.97, top=0.88, bottom=0.2, hspace=0.08)
+    positions = np.arange(len(names), dtype=float)
+    for ax, group, (_, train, test, _) in zip(axes, groups, per_group):
+        _draw_boxes(ax, positions, train, test)
+        label = "per-sample MAE" if len(groups) == 1 else f"{group.name} MAE"
+        ax.set_ylabel(f"{label} ({_group_unit(group)})")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].legend(loc="upper left", frameon=False)
+    ax_time = axes[-1]
     mean, spread = np.array(times).T
     finite = mean[np.isfinite(mean) & (mean > 0)]
     log_scale = bool(finite.size) and finite.max() / finite.min() > 50
@@ -251,7 +307,9 @@ def mae_distribution_page(study: StudyResults) -> list[Figure]:
 
 # --- 4. best pipelines ------------------------------------------------------------------------
 def best_pipelines_page(study: StudyResults) -> list[Figure]:
-    """Predicted vs true force per component with R², and residual histograms."""
+    """Estimated vs true value per target column with R², and residual histograms per
+    error group (one row per group and pipeline)."""
+    target = study.target
     chosen = []
     for name, runs in ranked_pipelines(study):
         found = _evaluation_split(runs[0])
@@ -261,47 +319,63 @@ def best_pipelines_page(study: StudyResults) -> list[Figure]:
             break
     if not chosen:
         return []
+    what = "force" if target.name == "force" else target.name
     fig = new_page(study, f"Best {len(chosen)} pipeline{'s' if len(chosen) > 1 else ''}: "
-                "estimated vs true force")
-    axes = fig.subplots(len(chosen), 4, squeeze=False)
+                f"estimated vs true {what}")
+    width = max(len(g.columns) for g in target.groups)
+    n_rows = len(chosen) * len(target.groups)
+    axes = fig.subplots(n_rows, width + 1, squeeze=False)
     fig.subplots_adjust(left=0.07, right=0.98, top=0.86, bottom=0.08, wspace=0.35,
-                        hspace=0.45)
-    for row, (name, split, (y_true, y_pred)) in enumerate(chosen):
-        true, pred = to_mN(y_true), to_mN(y_pred)
-        for k, component in enumerate(COMPONENTS):
-            ax = axes[row, k]
-            lo = min(true[:, k].min(), pred[:, k].min())
-            hi = max(true[:, k].max(), pred[:, k].max())
-            pad = 0.05 * (hi - lo or 1.0)
-            ax.plot([lo - pad, hi + pad], [lo - pad, hi + pad], color="0.6", linewidth=1)
-            ax.scatter(true[:, k], pred[:, k], s=6, color=COMPONENT_COLORS[k], alpha=0.7)
-            ax.set_xlim(lo - pad, hi + pad)
-            ax.set_ylim(lo - pad, hi + pad)
-            ax.set_aspect("equal", adjustable="box")
-            ax.set_title(f"{component}: R² = {format_number(r2_score(true[:, k], pred[:, k]), 3)}",
-                         fontsize=10)
-            ax.set_xlabel(f"true {component} (mN)")
-            ax.set_ylabel(f"estimated {component} (mN)")
-        ax = axes[row, 3]
-        residual = pred - true
-        bins = np.histogram_bin_edges(residual, bins=int(np.clip(np.sqrt(len(true)), 8, 40)))
-        for k, component in enumerate(COMPONENTS):
-            ax.hist(residual[:, k], bins=bins, histtype="step", color=COMPONENT_COLORS[k],
-                    label=component, linewidth=1.3)
-        ax.set_xlabel("residual F̂ − F (mN)")
-        ax.set_ylabel("samples")
-        ax.yaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.legend(fontsize=8, frameon=False)
-        ax.set_title("residuals", fontsize=10)
-        axes[row, 0].annotate(f"{shorten(name, 40)} ({split}, n = {len(true)})",
-                              xy=(0, 1.22), xycoords="axes fraction", fontsize=11,
-                              fontweight="bold")
+                        hspace=0.45 if n_rows <= 2 else 0.9)
+    colors = _column_colors(target)
+    for p, (name, split, (y_true, y_pred)) in enumerate(chosen):
+        for g, group in enumerate(target.groups):
+            row = p * len(target.groups) + g
+            unit = _group_unit(group)
+            cols = list(group.columns)
+            true = np.asarray(y_true)[:, cols] * group.report_scale
+            pred = np.asarray(y_pred)[:, cols] * group.report_scale
+            for i, k in enumerate(cols):
+                ax, label = axes[row, i], target.labels[k]
+                lo = min(true[:, i].min(), pred[:, i].min())
+                hi = max(true[:, i].max(), pred[:, i].max())
+                pad = 0.05 * (hi - lo or 1.0)
+                ax.plot([lo - pad, hi + pad], [lo - pad, hi + pad], color="0.6", linewidth=1)
+                ax.scatter(true[:, i], pred[:, i], s=6, color=colors[k], alpha=0.7)
+                ax.set_xlim(lo - pad, hi + pad)
+                ax.set_ylim(lo - pad, hi + pad)
+                ax.set_aspect("equal", adjustable="box")
+                r2 = format_number(r2_score(true[:, i], pred[:, i]), 3)
+                ax.set_title(f"{label}: R² = {r2}", fontsize=10)
+                ax.set_xlabel(f"true {label} ({unit})", fontsize=9)
+                ax.set_ylabel(f"estimated {label} ({unit})", fontsize=9)
+            for i in range(len(cols), width):
+                axes[row, i].set_axis_off()
+            ax = axes[row, width]
+            residual = pred - true
+            bins = np.histogram_bin_edges(residual, bins=int(np.clip(np.sqrt(len(true)), 8, 40)))
+            for i, k in enumerate(cols):
+                ax.hist(residual[:, i], bins=bins, histtype="step", color=colors[k],
+                        label=target.labels[k], linewidth=1.3)
+            ax.set_xlabel(f"residual estimated − true ({unit})", fontsize=9)
+            ax.set_ylabel("samples")
+            ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+            ax.legend(fontsize=8, frameon=False)
+            ax.set_title("residuals", fontsize=10)
+            if g == 0:
+                axes[row, 0].annotate(f"{shorten(name, 40)} ({split}, n = {len(true)})",
+                                      xy=(0, 1.22 if n_rows <= 2 else 1.45),
+                                      xycoords="axes fraction", fontsize=11,
+                                      fontweight="bold")
     return [fig]
 
 
 # --- 5. error breakdown -----------------------------------------------------------------------
 def error_breakdown_page(study: StudyResults) -> list[Figure]:
-    """Per-component MAE, force-magnitude and angle errors on the test set."""
+    """Per-component MAE, force-magnitude and angle errors on the test set (force), or the
+    MAE of every target column per error group (other targets)."""
+    if study.target.name != "force":
+        return _column_errors_page(study)
     table = errors_table(study)
     if not table.rows:
         return []
@@ -337,6 +411,42 @@ def error_breakdown_page(study: StudyResults) -> list[Figure]:
         ax.grid(axis="x", alpha=0.3)
     fig.text(0.03, 0.415, "Angle error: mean angle between F and F̂ over samples with "
              "|F| > 5 mN. Best of each column in bold.", fontsize=8, color="0.3")
+    draw_table(fig, table, left=0.03, top=0.4, width=0.94, max_height=0.38)
+    return [fig]
+
+
+def _column_errors_page(study: StudyResults) -> list[Figure]:
+    """Test MAE of every target column (report units), one bar chart per error group."""
+    target = study.target
+    table = column_errors_table(study)
+    if not table.rows:
+        return []
+    summary = [(name, [mean_std(run.metric("test", "mae_per_component")[k]
+                                if run.metric("test", "mae_per_component") else None
+                                for run in runs)[0] for k in range(target.n_columns)])
+               for name, runs in ranked_pipelines(study)]
+    fig = new_page(study, f"Test MAE per {target.name} component")
+    names = [shorten(name, 30) for name, _ in summary]
+    positions = np.arange(len(names))[::-1]  # best on top
+    label_room = min(0.25, 0.01 + 0.0065 * max(len(n) for n in names))
+    n_groups = len(target.groups)
+    chart = (0.97 - label_room - 0.04 * n_groups) / n_groups
+    colors = _column_colors(target)
+    for g, group in enumerate(target.groups):
+        ax = fig.add_axes((label_room + g * (chart + 0.04), 0.5, chart, 0.36))
+        height = 0.8 / len(group.columns)
+        for i, k in enumerate(group.columns):
+            value = np.array([np.nan if v[k] is None else v[k] for _, v in summary])
+            ax.barh(positions - (i - (len(group.columns) - 1) / 2) * height, value,
+                    height=height, color=colors[k], label=target.labels[k])
+        ax.set_xlabel(f"{group.name} MAE ({_group_unit(group)})")
+        ax.legend(frameon=False, fontsize=8, ncols=len(group.columns), loc="lower left",
+                  bbox_to_anchor=(0.0, 1.0))
+        ax.set_yticks(positions)
+        ax.set_yticklabels(names if g == 0 else [], fontsize=7 if len(names) > 8 else 8)
+        ax.grid(axis="x", alpha=0.3)
+    fig.text(0.03, 0.415, "Mean over repeats of each pipeline's test MAE per component. "
+             "Best of each column in bold.", fontsize=8, color="0.3")
     draw_table(fig, table, left=0.03, top=0.4, width=0.94, max_height=0.38)
     return [fig]
 

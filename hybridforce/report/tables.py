@@ -20,7 +20,8 @@ from hybridforce.results.table import (
 
 __all__ = [
     "PAPER_LABEL", "PAPER_RESULTS", "PAPER_LATENCY", "Table", "format_number",
-    "results_table", "runs_table", "errors_table", "paper_table", "ranked_pipelines",
+    "results_table", "runs_table", "errors_table", "column_errors_table", "paper_table",
+    "ranked_pipelines",
     "failures", "test_errors",
 ]
 
@@ -108,6 +109,31 @@ def errors_table(study: StudyResults) -> Table:
     mark_best(table, {1 + c: [value(errors) for _, errors in summary]
                        for c, (value, _, _) in enumerate(columns)},
                {1 + c: lower for c, (_, _, lower) in enumerate(columns)})
+    return table
+
+
+def column_errors_table(study: StudyResults) -> Table:
+    """Test MAE and Pearson r of every target column in its report unit (mean over
+    repeats), for targets other than force."""
+    target = study.target
+    units = [{"um": "µm", "deg": "°"}.get(target.report_unit(k), target.report_unit(k))
+             for k in range(target.n_columns)]
+    header = (["Pipeline"]
+              + [f"MAE {label} ({unit})" for label, unit in zip(target.labels, units)]
+              + [f"r {label}" for label in target.labels])
+    summary = []
+    for name, runs in ranked_pipelines(study):
+        values = []
+        for key in ("mae_per_component", "r_per_component"):
+            per_run = [run.metric("test", key) or [None] * target.n_columns for run in runs]
+            values += [mean_std(v[k] for v in per_run)[0] for k in range(target.n_columns)]
+        summary.append((name, values))
+    width = target.n_columns
+    table = Table(header=header, rows=[[name] + [format_number(v, 2 if c < width else 3)
+                                                 for c, v in enumerate(values)]
+                                       for name, values in summary])
+    mark_best(table, {1 + c: [values[c] for _, values in summary] for c in range(2 * width)},
+              {1 + c: c < width for c in range(2 * width)})
     return table
 
 

@@ -65,13 +65,16 @@ def prepare_dataset(spec: DatasetSpec) -> Path:
 def split_indices(ds, spec: SplitSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(train, val, test)`` sample indices of data set ``ds`` under ``spec``.
 
-    ``random`` draws samples; ``subject``, ``sequence`` and ``reference`` deal out whole
+    ``random`` draws samples; ``time`` trains on the earliest acquisitions and tests on the
+    latest (``ds.times_s``); ``subject``, ``sequence`` and ``reference`` deal out whole
     groups (``ds.subjects``, ``ds.sequences``, ``ds.reference_index``).
     """
-    from hybridforce.data.splits import group_split, random_split
+    from hybridforce.data.splits import group_split, random_split, time_split
 
     if spec.kind == "random":
         return random_split(len(ds), spec.ratios, seed=spec.seed)
+    if spec.kind == "time":
+        return time_split(ds.times_s, spec.ratios)
     groups = {"subject": ds.subjects, "sequence": ds.sequences,
               "reference": ds.reference_index}[spec.kind]
     if spec.kind == "sequence" and np.any(groups < 0):

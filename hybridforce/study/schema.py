@@ -133,8 +133,10 @@ class DatasetSpec(_Model):
 class SplitSpec(_Model):
     """How samples are divided into train, validation and test sets."""
 
-    kind: Literal["random", "subject", "sequence", "reference"] = Field(
+    kind: Literal["random", "time", "subject", "sequence", "reference"] = Field(
         "random", description="random: samples independently (the paper's phantom protocol); "
+        "time: by acquisition time, the earliest to train and the latest to test (a model "
+        "meeting later acquisitions of the same set-up); "
         "subject: whole subjects (unseen subjects in test); sequence: whole time series; "
         "reference: all pairs of one reference volume together.")
     ratios: tuple[float, float, float] = Field(
