@@ -7,6 +7,10 @@ Training batches come from :func:`training_batches`: in the order of one shuffli
 whether they are read in worker processes (a DataLoader, for CUDA) or in the training
 process, where a thread reads and prepares the next batch while the network trains on the
 current one, so that the step never waits for the disk.
+
+With an ``input_shape`` the pairs are area-averaged to that grid (:func:`area_average`) as
+they are read, batch by batch: in the reading thread or the DataLoader workers, never in
+the training step, and without ever holding the data set at its full resolution.
 """
 
 from __future__ import annotations
@@ -19,8 +23,8 @@ import torch
 from hybridforce.errors import InputError
 from hybridforce.estimators.nets.architectures import prepare_input
 
-__all__ = ["as_pairs", "check_pairs", "check_targets", "PairDataset", "iter_batches",
-           "read_batch", "training_batches"]
+__all__ = ["as_pairs", "area_average", "check_pairs", "check_targets", "PairDataset",
+           "iter_batches", "read_batch", "training_batches"]
 
 
 def as_pairs(X):
@@ -80,6 +84,55 @@ def check_targets(y, n: int, *, what: str = "y", n_outputs: int | None = None) -
     return y
 
 
+def area_average(pairs: np.ndarray, input_shape=None) -> np.ndarray:
+    """Pairs of volumes resampled to the grid ``input_shape`` by area averaging.
+
+    Each output voxel is the mean of the input voxels its cell covers: along an axis of
+    ``n`` voxels resampled to ``m``, output ``i`` averages inputs ``floor(i n / m)`` to
+    ``ceil((i + 1) n / m) - 1`` (the bins of :func:`torch.nn.functional.adaptive_avg_pool3d`;
+    blocks of ``n / m`` voxels when ``m`` divides ``n``). Intensities keep their units.
+
+    Parameters
+    ----------
+    pairs : ndarray of shape (k, 2, Z, Y, X)
+    input_shape : tuple of 3 int, optional
+        The grid ``(Z', Y', X')``, each at most the grid of ``pairs`` along its axis. None
+        (or the grid of ``pairs``): ``pairs`` unchanged.
+
+    Returns
+    -------
+    ndarray of shape (k, 2, Z', Y', X'), float32
+
+    Notes
+    -----
+    Axes whose size the target divides are block-averaged with numpy, the largest factor
+    first (a batch of 8 pairs of 512 x 64 x 64 reaches 64³ in about 20 ms on one core); the
+    other axes, if any, then with ``adaptive_avg_pool3d`` on the reduced array.
+    """
+    pairs = np.asarray(pairs, dtype=np.float32)
+    if input_shape is None or tuple(pairs.shape[2:]) == tuple(input_shape):
+        return pairs
+    target = tuple(int(m) for m in input_shape)
+    if any(not 1 <= m <= n for n, m in zip(pairs.shape[2:], target)):
+        raise InputError(f"area_average: cannot resample volumes of shape {pairs.shape[2:]} "
+                         f"to {target} (each axis must keep 1 to its size voxels)")
+    axes = sorted(range(3), key=lambda a: -pairs.shape[2 + a] / target[a])
+    for a in axes:
+        n, m = pairs.shape[2 + a], target[a]
+        if n != m and n % m == 0:
+            blocks = pairs.shape[:2 + a] + (m, n // m) + pairs.shape[3 + a:]
+            pairs = pairs.reshape(blocks).mean(axis=3 + a, dtype=np.float32)
+    if tuple(pairs.shape[2:]) != target:
+        pooled = torch.nn.functional.adaptive_avg_pool3d(torch.from_numpy(pairs), target)
+        pairs = pooled.numpy()
+    return np.ascontiguousarray(pairs)
+
+
+def _network_input(architecture: str, pairs: np.ndarray, input_shape) -> torch.Tensor:
+    """The network input of ``architecture`` for ``pairs`` on the grid ``input_shape``."""
+    return torch.from_numpy(prepare_input(architecture, area_average(pairs, input_shape)))
+
+
 class PairDataset(torch.utils.data.Dataset):
     """Network inputs (and scaled targets) read one sample at a time from ``X``.
 
@@ -90,24 +143,29 @@ class PairDataset(torch.utils.data.Dataset):
         Decides the input transform (:func:`~.architectures.prepare_input`).
     y : ndarray of shape (n, 3), optional
         Targets, already scaled.
+    input_shape : tuple of 3 int, optional
+        Grid the pairs are area-averaged to (:func:`area_average`); None: as read.
     """
 
-    def __init__(self, X, architecture: str, y: np.ndarray | None = None):
+    def __init__(self, X, architecture: str, y: np.ndarray | None = None, *,
+                 input_shape=None):
         self.X = X
         self.architecture = architecture
         self.y = None if y is None else torch.as_tensor(np.asarray(y, dtype=np.float32))
+        self.input_shape = input_shape
 
     def __len__(self) -> int:
         return len(self.X)
 
     def __getitem__(self, i: int):
         pair = np.asarray(self.X[int(i)], dtype=np.float32)[None]
-        x = torch.from_numpy(prepare_input(self.architecture, pair)[0])
+        x = _network_input(self.architecture, pair, self.input_shape)[0]
         return x if self.y is None else (x, self.y[int(i)])
 
 
-def iter_batches(X, architecture: str, batch_size: int):
-    """Yield network inputs ``(k, C, ...)`` as float32 tensors, in order, batch by batch."""
+def iter_batches(X, architecture: str, batch_size: int, *, input_shape=None):
+    """Yield network inputs ``(k, C, ...)`` as float32 tensors, in order, batch by batch;
+    with ``input_shape`` the pairs are area-averaged to that grid (:func:`area_average`)."""
     n = len(X)
     for start in range(0, n, batch_size):
         stop = min(start + batch_size, n)
@@ -115,10 +173,11 @@ def iter_batches(X, architecture: str, batch_size: int):
             chunk = X[start:stop]
         else:
             chunk = X[np.arange(start, stop)]
-        yield torch.from_numpy(prepare_input(architecture, np.asarray(chunk, np.float32)))
+        yield _network_input(architecture, chunk, input_shape)
 
 
-def read_batch(X, architecture: str, indices, y: torch.Tensor | None = None):
+def read_batch(X, architecture: str, indices, y: torch.Tensor | None = None, *,
+               input_shape=None):
     """Network inputs (and targets) of the samples ``indices``, in that order.
 
     Parameters
@@ -128,6 +187,8 @@ def read_batch(X, architecture: str, indices, y: torch.Tensor | None = None):
     indices : sequence of int
     y : Tensor of shape (n, 3), optional
         Scaled targets of all samples.
+    input_shape : tuple of 3 int, optional
+        Grid the pairs are area-averaged to (:func:`area_average`); None: as read.
 
     Returns
     -------
@@ -137,19 +198,20 @@ def read_batch(X, architecture: str, indices, y: torch.Tensor | None = None):
     """
     indices = np.asarray(indices, dtype=np.int64)
     order = np.argsort(indices, kind="stable")
-    pairs = np.asarray(X[indices[order]], dtype=np.float32)
+    pairs = area_average(X[indices[order]], input_shape)
     unsorted = np.empty_like(pairs)
     unsorted[order] = pairs
     x = torch.from_numpy(prepare_input(architecture, unsorted))
     return x if y is None else (x, y[torch.from_numpy(indices)])
 
 
-def _read_ahead(X, architecture: str, y: torch.Tensor, batches):
+def _read_ahead(X, architecture: str, y: torch.Tensor, batches, input_shape=None):
     """Yield the batches of ``batches`` (index lists), reading the next in a thread."""
     with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="read-ahead") as pool:
         pending = None
         for indices in batches:
-            ahead = pool.submit(read_batch, X, architecture, indices, y)
+            ahead = pool.submit(read_batch, X, architecture, indices, y,
+                                input_shape=input_shape)
             if pending is not None:
                 yield pending.result()
             pending = ahead
@@ -159,7 +221,7 @@ def _read_ahead(X, architecture: str, y: torch.Tensor, batches):
 
 def training_batches(X, architecture: str, y: np.ndarray, *, batch_size: int,
                      generator: torch.Generator, num_workers: int = 0,
-                     pin_memory: bool = False, worker_seed: int = 0):
+                     pin_memory: bool = False, worker_seed: int = 0, input_shape=None):
     """An iterable over shuffled training batches ``(inputs, targets)``, one epoch per pass.
 
     Parameters
@@ -177,6 +239,9 @@ def training_batches(X, architecture: str, y: np.ndarray, *, batch_size: int,
         Page-locked batches (for CUDA).
     worker_seed : int
         Base seed of the DataLoader's workers.
+    input_shape : tuple of 3 int, optional
+        Grid the pairs are area-averaged to (:func:`area_average`) where they are read: in
+        the workers, or in the read-ahead thread. None: as read.
 
     Notes
     -----
@@ -191,20 +256,22 @@ def training_batches(X, architecture: str, y: np.ndarray, *, batch_size: int,
     targets = torch.as_tensor(np.asarray(y, dtype=np.float32))
     if num_workers > 0:
         return torch.utils.data.DataLoader(
-            PairDataset(X, architecture, targets), batch_sampler=batches,
+            PairDataset(X, architecture, targets, input_shape=input_shape),
+            batch_sampler=batches,
             generator=torch.Generator().manual_seed(int(worker_seed)),
             num_workers=int(num_workers), pin_memory=pin_memory, persistent_workers=True)
-    return _Epochs(X, architecture, targets, batches)
+    return _Epochs(X, architecture, targets, batches, input_shape)
 
 
 class _Epochs:
     """Re-iterable: every ``iter`` is one epoch of read-ahead batches."""
 
-    def __init__(self, X, architecture, y, batches):
+    def __init__(self, X, architecture, y, batches, input_shape=None):
         self.X, self.architecture, self.y, self.batches = X, architecture, y, batches
+        self.input_shape = input_shape
 
     def __len__(self) -> int:
         return len(self.batches)
 
     def __iter__(self):
-        return _read_ahead(self.X, self.architecture, self.y, self.batches)
+        return _read_ahead(self.X, self.architecture, self.y, self.batches, self.input_shape)

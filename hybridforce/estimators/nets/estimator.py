@@ -18,6 +18,12 @@ Convergence is recorded: ``history_`` holds the per-epoch losses and learning ra
 
 On CPU, runs are deterministic: one ``random_state`` gives identical weights, in either
 precision. On CUDA, training uses cuDNN autotuning (close, not bitwise, reproducibility).
+
+Input grid (``input_shape``): the network may read the pairs on a coarser grid than the
+data set's, e.g. 64³ from 512 x 64 x 64 OCT volumes, so that a CPU can train it. Pairs are
+area-averaged (:func:`~hybridforce.estimators.nets.data.area_average`) where batches are
+read, in the read-ahead thread or the DataLoader workers, for training, validation and
+prediction alike; ``predict`` takes pairs on the data set's grid.
 """
 
 from __future__ import annotations
@@ -149,6 +155,13 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         each step; up to 8 on CUDA, where reading pairs is).
     n_threads : int or None
         torch CPU threads during ``fit`` and ``predict`` (None: leave torch's setting).
+    input_shape : tuple of 3 int or None
+        Grid ``(Z, Y, X)`` in voxels the network reads. Every pair of volumes
+        ``(2, Z_data, Y_data, X_data)`` is area-averaged to it (each output voxel the mean
+        of the input voxels it covers; intensities keep their units) before it enters the
+        network, in ``fit`` and ``predict`` alike; each size must lie in ``[1, size of the
+        data along that axis]`` (no upsampling). ``fit`` and ``predict`` still take pairs
+        on the data set's grid ``volume_shape_``. None: the data set's grid.
     random_state : int
         Seed of weight initialisation and data shuffling.
 
@@ -157,7 +170,13 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
     network_ : torch.nn.Module
         The trained network (best checkpoint), in eval mode.
     volume_shape_ : tuple of int
-        Grid ``(Z, Y, X)`` the network was trained on; ``predict`` requires it.
+        Grid ``(Z, Y, X)`` of the training pairs; ``predict`` requires it.
+    grid_shape_ : tuple of int
+        Grid ``(Z, Y, X)`` the network reads: ``input_shape``, or ``volume_shape_`` when
+        that is None.
+    input_shape_ : tuple of int
+        Shape ``(C, *spatial)`` of one network input (channels, then ``grid_shape_`` for
+        the 3D variants or its ``(Y, X)`` for the 2D ones).
     y_min_, y_scale_ : ndarray of shape (m,)
         Target scaler: ``y_scaled = (y - y_min_) / y_scale_`` (newtons).
     history_ : list of dict
@@ -193,7 +212,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                  max_train_time_s: float | None = None, device: str = "auto",
                  precision: str = "auto", mixed_precision: bool = True,
                  num_workers: int | None = None, n_threads: int | None = None,
-                 random_state: int = 0):
+                 input_shape: tuple[int, int, int] | None = None, random_state: int = 0):
         self.architecture = architecture
         self.width = width
         self.n_blocks = n_blocks
@@ -212,6 +231,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         self.mixed_precision = mixed_precision
         self.num_workers = num_workers
         self.n_threads = n_threads
+        self.input_shape = input_shape
         self.random_state = random_state
 
     _parameter_constraints: dict = {
@@ -233,10 +253,23 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         "mixed_precision": ["boolean"],
         "num_workers": [Interval(Integral, 0, None, closed="left"), None],
         "n_threads": [Interval(Integral, 1, None, closed="left"), None],
+        "input_shape": [tuple, list, None],
         "random_state": [Interval(Integral, 0, None, closed="left")],
     }
 
     # -- parameters -------------------------------------------------------------------------
+    def _validate_params(self) -> None:
+        """scikit-learn's declarative checks, and that ``input_shape`` holds 3 positive ints
+        (here, so that a study's validation catches it before any training)."""
+        super()._validate_params()
+        shape = self.input_shape
+        if shape is not None and (len(shape) != 3 or not all(
+                isinstance(s, Integral) and not isinstance(s, bool) and s >= 1
+                for s in shape)):
+            raise InvalidParameterError("The 'input_shape' parameter of CNNForceEstimator "
+                                        "must be 3 positive ints (Z, Y, X) or None. Got "
+                                        f"{shape!r} instead.")
+
     def _check_params(self) -> None:
         """Validate the constructor parameters; raise :class:`InputError` naming the bad one."""
         if isinstance(self.architecture, str):
@@ -252,13 +285,28 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                              f"[0, n_blocks={self.n_blocks}]. Got {self.concat_after!r} "
                              "instead.")
 
+    def _grid(self, volume_shape) -> tuple[int, int, int]:
+        """The grid the network reads for pairs on ``volume_shape``: ``input_shape`` when
+        given (at most ``volume_shape`` along every axis, else :class:`InputError`)."""
+        volume_shape = tuple(int(s) for s in volume_shape)
+        if self.input_shape is None:
+            return volume_shape
+        grid = tuple(int(s) for s in self.input_shape)
+        if any(m > n for n, m in zip(volume_shape, grid)):
+            raise InputError(f"The 'input_shape' parameter of CNNForceEstimator must not "
+                             f"exceed the data's grid {volume_shape} along any axis (area "
+                             f"averaging does not upsample). Got {grid} instead.")
+        return grid
+
     # -- construction -----------------------------------------------------------------------
     def build(self, volume_shape, device: torch.device | None = None,
               n_outputs: int = 3) -> torch.nn.Module:
-        """Create an untrained ``network_`` for volumes of ``volume_shape`` (Z, Y, X) with
-        ``n_outputs`` outputs (3 for forces) and an identity target scaler; ``fit`` calls
-        it, and a benchmark can time a network without training it."""
+        """Create an untrained ``network_`` for volumes of ``volume_shape`` (Z, Y, X),
+        read on the grid ``input_shape`` when given, with ``n_outputs`` outputs (3 for
+        forces) and an identity target scaler; ``fit`` calls it, and a benchmark can time a
+        network without training it."""
         arch = ARCHITECTURES[self.architecture]
+        grid = self._grid(volume_shape)
         device = runtime.resolve_device(self.device) if device is None else device
         network = ForceResNet(spatial_dims=arch.spatial_dims, siamese=arch.siamese,
                               width=int(self.width), n_blocks=int(self.n_blocks),
@@ -270,7 +318,8 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                                                     self.mixed_precision)
         self.memory_format_ = "contiguous"
         self.volume_shape_ = tuple(int(s) for s in volume_shape)
-        self.input_shape_ = network_input_shape(self.architecture, self.volume_shape_)
+        self.grid_shape_ = grid
+        self.input_shape_ = network_input_shape(self.architecture, grid)
         self.n_parameters_ = count_parameters(network)
         self.y_min_ = np.zeros(int(n_outputs))
         self.y_scale_ = np.ones(int(n_outputs))
@@ -297,6 +346,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         X = as_pairs(X)
         shape = check_pairs(X)
         y = check_targets(y, shape[0])
+        self._grid(shape[2:])
         if (X_val is None) != (y_val is None):
             raise InputError("fit: give both X_val and y_val, or neither")
         if X_val is not None:
@@ -316,6 +366,11 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
             self._train(X, self._scale(y), X_val,
                         None if y_val is None else self._scale(y_val), generator, device)
         return self
+
+    def _resampling(self) -> tuple[int, int, int] | None:
+        """The grid batches are area-averaged to, or None where the network reads the
+        data's grid."""
+        return None if self.grid_shape_ == self.volume_shape_ else self.grid_shape_
 
     def _scale(self, y: np.ndarray) -> np.ndarray:
         return ((y - self.y_min_) / self.y_scale_).astype(np.float32)
@@ -339,7 +394,8 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                                    batch_size=int(self.batch_size), generator=generator,
                                    num_workers=int(workers),
                                    pin_memory=device.type == "cuda",
-                                   worker_seed=int(self.random_state))
+                                   worker_seed=int(self.random_state),
+                                   input_shape=self._resampling())
         optimizer = torch.optim.Adam(network.parameters(), lr=float(self.learning_rate),
                                      weight_decay=float(self.weight_decay))
         scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
@@ -427,7 +483,8 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         precision = "float32" if device.type == "cpu" else getattr(self, "precision_",
                                                                     "float32")
         with torch.inference_mode(), runtime.autocast(device, precision):
-            for xb in iter_batches(X, self.architecture, batch_size or int(self.batch_size)):
+            for xb in iter_batches(X, self.architecture, batch_size or int(self.batch_size),
+                                   input_shape=self._resampling()):
                 xb = xb.to(device, non_blocking=True).contiguous(memory_format=fmt)
                 out.append(network(xb).float().cpu().numpy())
         return np.concatenate(out).astype(np.float64)
@@ -438,7 +495,8 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         Parameters
         ----------
         X : PairArray or ndarray of shape (n, 2, Z, Y, X)
-            Volumes on the trained grid ``volume_shape_``.
+            Volumes on the trained grid ``volume_shape_`` (area-averaged to
+            ``grid_shape_`` on the way into the network).
         batch_size : int, optional
             Pairs per forward pass (default: ``self.batch_size``).
 
@@ -492,7 +550,10 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
     def _from_state(cls, config: dict, arrays: dict[str, np.ndarray]) -> CNNForceEstimator:
         """Rebuild a fitted estimator from :meth:`_get_state` output."""
         try:
-            est = cls(**config["params"])
+            params = dict(config["params"])
+            if isinstance(params.get("input_shape"), list):  # JSON has no tuples
+                params["input_shape"] = tuple(params["input_shape"])
+            est = cls(**params)  # saved before input_shape: None, the data's grid
             est._check_params()
             try:
                 device = runtime.resolve_device(est.device)
