@@ -7,6 +7,7 @@ import pytest
 import torch
 from safetensors.numpy import load_file
 from scipy import ndimage
+from sklearn.base import clone
 
 from hybridforce.data import DatasetWriter, load_dataset
 from hybridforce.errors import InputError
@@ -238,3 +239,55 @@ def test_a_cuda_model_loads_on_a_machine_without_cuda(monkeypatch, caplog):
         _tiny(device="cuda").fit(X, y)
     with pytest.raises(InputError, match="device 'tpu'"):
         _tiny(device="tpu").fit(X, y)
+
+
+def test_input_shape_area_averages_every_pair_before_the_network(tmp_path):
+    from hybridforce.estimators.nets.data import area_average
+
+    X, y = _pairs(6, size=32)
+    X = np.ascontiguousarray(X[..., :16, :16])  # a tall grid: 32 x 16 x 16
+    est = _tiny(input_shape=(16, 16, 16), max_epochs=1).fit(X, y, X[:2], y[:2])
+    assert (est.volume_shape_, est.grid_shape_, est.input_shape_) == \
+        ((32, 16, 16), (16, 16, 16), (2, 16, 16, 16))
+    pred = est.predict(X, batch_size=4)
+    assert pred.shape == (6, 3) and np.all(np.isfinite(pred))
+    # The same as training and predicting on the area-averaged pairs themselves.
+    coarse = area_average(X, (16, 16, 16))
+    plain = _tiny(max_epochs=1).fit(coarse, y, coarse[:2], y[:2])
+    assert _same_weights(est, plain)
+    np.testing.assert_array_equal(pred, plain.predict(coarse, batch_size=4))
+    with pytest.raises(InputError, match=r"trained on \(32, 16, 16\)"):
+        est.predict(coarse)
+    save_estimator(est, tmp_path / "cnn")
+    loaded = load_estimator(tmp_path / "cnn")
+    assert loaded.input_shape == (16, 16, 16) and loaded.get_params() == est.get_params()
+    assert loaded.grid_shape_ == (16, 16, 16)
+    np.testing.assert_array_equal(loaded.predict(X), est.predict(X))
+    assert clone(est).get_params() == est.get_params()
+
+
+def test_a_model_saved_before_input_shape_loads_on_its_own_grid():
+    X, y = _pairs(4)
+    est = _tiny(max_epochs=1).fit(X, y)
+    config, arrays = est._get_state()
+    assert config["params"].pop("input_shape") is None
+    loaded = CNNForceEstimator._from_state(config, arrays)
+    assert loaded.input_shape is None and loaded.grid_shape_ == (SIZE,) * 3
+    np.testing.assert_array_equal(loaded.predict(X), est.predict(X))
+
+
+@pytest.mark.parametrize("bad", [(8, 8), (8, 8, 8, 8), (8, 0, 8), (8, -1, 8), (8.0, 8, 8),
+                                 (True, 8, 8), "888", 8])
+def test_bad_input_shapes_are_refused(bad):
+    X, y = _pairs(4)
+    with pytest.raises(InputError, match="'input_shape' parameter of CNNForceEstimator"):
+        _tiny(input_shape=bad).fit(X, y)
+
+
+@pytest.mark.parametrize("grid", [(32, 16, 16), (16, 16, 17)])
+def test_input_shape_may_not_upsample(grid):
+    X, y = _pairs(4)
+    with pytest.raises(InputError, match=r"must not exceed the data's grid \(16, 16, 16\)"):
+        _tiny(input_shape=grid).fit(X, y)
+    # a list, as a study YAML gives it, is a grid as well
+    assert _tiny(input_shape=[8, 16, 4], max_epochs=1).fit(X, y).input_shape_ == (2, 8, 16, 4)

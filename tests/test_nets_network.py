@@ -151,3 +151,47 @@ def test_bfloat16_training_at_16_cubed_keeps_gradients_finite():
         out.float().square().mean().backward()
         for name, p in net.named_parameters():
             assert torch.isfinite(p.grad).all(), name
+
+
+def test_area_averaging_is_the_block_mean():
+    from hybridforce.estimators.nets.data import area_average
+
+    rng = np.random.default_rng(3)
+    pairs = rng.random((2, 2, 32, 16, 12), dtype=np.float32)
+    expected = pairs.reshape(2, 2, 16, 2, 4, 4, 3, 4).mean(axis=(3, 5, 7))
+    out = area_average(pairs, (16, 4, 3))
+    assert out.shape == (2, 2, 16, 4, 3) and out.dtype == np.float32
+    np.testing.assert_allclose(out, expected, rtol=1e-6, atol=1e-7)
+    assert area_average(pairs, None) is pairs and area_average(pairs, (32, 16, 12)) is pairs
+
+
+def test_area_averaging_by_fractional_factors_averages_the_covered_voxels():
+    from hybridforce.estimators.nets.data import area_average
+
+    rng = np.random.default_rng(4)
+    pairs = rng.random((1, 2, 10, 8, 7), dtype=np.float32)
+    grid = (4, 4, 3)  # Y by blocks of 2, Z and X by fractional factors
+
+    def bins(n, m):
+        return [(i * n // m, -(-(i + 1) * n // m)) for i in range(m)]
+
+    expected = np.empty((1, 2, *grid), np.float32)
+    for i, (z0, z1) in enumerate(bins(10, 4)):
+        for j, (y0, y1) in enumerate(bins(8, 4)):
+            for k, (x0, x1) in enumerate(bins(7, 3)):
+                expected[..., i, j, k] = pairs[..., z0:z1, y0:y1, x0:x1].mean(axis=(-3, -2, -1))
+    np.testing.assert_allclose(area_average(pairs, grid), expected, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("name", ["siamcnn", "surfcnn_depth"])
+def test_workers_and_the_read_ahead_thread_read_the_same_coarse_inputs(name):
+    from hybridforce.estimators.nets.data import PairDataset, area_average, read_batch
+
+    pairs = np.random.default_rng(5).random((3, 2, 16, 8, 8), dtype=np.float32)
+    grid = (8, 4, 8)
+    batch = read_batch(pairs, name, [2, 0], input_shape=grid)
+    samples = PairDataset(pairs, name, input_shape=grid)
+    torch.testing.assert_close(batch, torch.stack([samples[2], samples[0]]))
+    expected = prepare_input(name, area_average(pairs[[2, 0]], grid))
+    torch.testing.assert_close(batch, torch.from_numpy(expected))
+    assert batch.shape == (2, *network_input_shape(name, grid))

@@ -142,6 +142,19 @@ def test_out_of_range_parameters_are_caught_before_running(tmp_path):
         in message
 
 
+def test_a_cnn_input_grid_validates_and_a_bad_one_is_caught(tmp_path):
+    def grid(shape):
+        def edit(doc):
+            doc["pipelines"][2]["cnn"]["input_shape"] = shape
+        return edit
+
+    cfg = validate_study_file(_variant(tmp_path, grid([16, 16, 16])))
+    assert cfg.pipelines[2].cnn.params["input_shape"] == [16, 16, 16]
+    message = _error(_variant(tmp_path, grid([16, 0])))
+    assert "The 'input_shape' parameter of CNNForceEstimator must be 3 positive ints" \
+        in message
+
+
 def test_bad_ratios_and_split_kind(tmp_path):
     def edit(doc):
         doc["split"]["ratios"] = [0.8, 0.1, 0.2]
