@@ -71,3 +71,15 @@ def test_group_split_with_named_test_subject():
 def test_group_split_needs_a_group_per_side():
     with pytest.raises(InputError, match="cannot split 2 groups"):
         group_split([0, 0, 1, 1], (0.8, 0.1, 0.1))
+
+
+def test_a_split_by_time_trains_on_the_earliest_and_tests_on_the_latest():
+    from hybridforce.data.splits import time_split
+
+    times = np.array([5.0, 1.0, 9.0, 3.0, 7.0, 2.0, 8.0, 4.0, 6.0, 0.0])
+    train, val, test = time_split(times, (0.6, 0.2, 0.2))
+    assert sorted(times[train]) == [0, 1, 2, 3, 4, 5]
+    assert sorted(times[val]) == [6, 7] and sorted(times[test]) == [8, 9]
+    assert np.array_equal(np.sort(np.concatenate([train, val, test])), np.arange(10))
+    with pytest.raises(InputError, match="1 of 3 are unknown"):
+        time_split([0.0, np.nan, 2.0], (0.6, 0.2, 0.2))

@@ -8,7 +8,13 @@ from hybridforce.estimators import (
     KalmanForceSmoother,
     LinearForceEstimator,
 )
-from hybridforce.features import FlowFeatures, HybridFeatures, InversionFeatures, SurfaceFeatures
+from hybridforce.features import (
+    FlowFeatures,
+    HybridFeatures,
+    InversionFeatures,
+    NeedlePoseFeatures,
+    SurfaceFeatures,
+)
 from hybridforce.pipeline import registry
 
 
@@ -16,6 +22,7 @@ def test_every_name_maps_to_its_class():
     expected = {
         ("feature", "flow"): FlowFeatures, ("feature", "surface"): SurfaceFeatures,
         ("feature", "inversion"): InversionFeatures, ("feature", "hybrid"): HybridFeatures,
+        ("feature", "needle_pose"): NeedlePoseFeatures,
         ("estimator", "ridge"): LinearForceEstimator,
         ("estimator", "linear"): LinearForceEstimator,
         ("estimator", "gaussian_process"): GaussianProcessForceEstimator,

@@ -20,6 +20,7 @@ from hybridforce.errors import InputError
 from hybridforce.report.pages import PAGES
 from hybridforce.report.tables import (
     Table,
+    column_errors_table,
     errors_table,
     paper_table,
     results_table,
@@ -48,8 +49,11 @@ _STYLE = {
 
 def report_tables(study: StudyResults) -> dict[str, Table]:
     """The report's tables by CSV name (tables without rows are left out)."""
-    tables = {"results": results_table(study), "errors": errors_table(study),
-              "paper_gessert2018": paper_table()}
+    force = study.target.name == "force"
+    tables = {"results": results_table(study),
+              "errors": errors_table(study) if force else column_errors_table(study)}
+    if force:  # the founding paper's figures are forces
+        tables["paper_gessert2018"] = paper_table()
     if any(len(runs) > 1 for runs in study.groups().values()):
         tables["results_per_run"] = runs_table(study)
     return {name: table for name, table in tables.items() if table.rows}

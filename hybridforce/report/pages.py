@@ -166,9 +166,12 @@ def results_page(study: StudyResults) -> list[Figure]:
     fig = new_page(study, "Results")
     bottom = draw_table(fig, table, left=0.03, top=0.9, width=0.94, max_height=0.5)
     repeated = any(row[2] != "1" for row in table.rows)
+    target = study.target
+    over = "; ".join(f"mean over {', '.join(target.labels[k] for k in g.columns)}"
+                     for g in target.groups)
     notes = [
         "Best value of each column in bold on green. Test MAE: mean ± std of the per-sample "
-        "MAE over the test set (mean over Fx, Fy, Fz of |F − F̂|).",
+        f"MAE over the test set ({over} of the absolute error).",
         "aCC: mean Pearson r over the components; rMAE: MAE / std of the target; R²: mean over "
         "components. Latency: per estimate.",
     ]
@@ -190,6 +193,8 @@ def results_page(study: StudyResults) -> list[Figure]:
     for note in notes:
         fig.text(0.03, y, note, fontsize=8, color="0.3", va="top")
         y -= 0.025
+    if target.name != "force":      # the founding paper's figures are forces
+        return [fig]
     y -= 0.015
     fig.text(0.03, y, f"Reference: {PAPER_LABEL}", fontsize=11, fontweight="bold", va="top")
     draw_table(fig, paper_table(), left=0.03, top=y - 0.035, width=0.55,
