@@ -131,7 +131,8 @@ def test_a_volume_of_another_shape_fails_and_leaves_no_file(folder, tmp_path):
 
 def test_an_unwritable_output_is_an_input_error(folder, tmp_path):
     d, csv, _, _ = folder
-    with pytest.raises(InputError, match=r"forces\.csv/x\.h5: cannot create its folder"):
+    with pytest.raises(InputError, match=r"forces\.csv/x\.h5: cannot write the dataset here "
+                       r"\(.*forces\.csv is a file\)"):
         import_dataset("folder", d, csv / "x.h5", forces_csv=csv, spacing_mm=SPACING)
 
 

@@ -522,16 +522,35 @@ def _open_checked(path: Path):
 
 
 def check_output_path(path: str | os.PathLike, *, overwrite: bool = False) -> Path:
-    """Refuse to replace an existing dataset unless ``overwrite``; returns ``Path(path)``.
+    """Refuse an output that cannot become the dataset file; returns ``Path(path)``.
 
     Commands that write a dataset call this before doing any work, so that a typo in an
-    output name never silently destroys a data set that took hours to make.
+    output name never silently destroys a data set that took hours to make, and a path that
+    could never be written fails at once: a folder (also with ``overwrite``: a folder is
+    never removed), a folder where its ``.partial`` goes, a file where its folder goes, a
+    name that is not ``.h5``, or an existing file without ``overwrite``.
     """
     path = Path(path)
+    partial = path.with_name(path.name + ".partial")
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder; give the dataset file to write (.h5)")
+    if partial.is_dir():
+        raise InputError(f"{partial}: is a folder, where the unfinished dataset is written; "
+                         "remove it or choose another output name")
+    parent = next((p for p in path.parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise InputError(f"{path}: cannot write the dataset here ({parent} is a file)")
+    _check_suffix(path)
     if path.exists() and not overwrite:
         raise InputError(f"{path}: exists; choose another output name or replace it with "
                          "--force (overwrite=True)")
     return path
+
+
+def _check_suffix(path: Path) -> None:
+    if path.suffix.lower() not in (".h5", ".hdf5"):
+        raise InputError(f"{path}: a dataset file is HDF5; name it with .h5 or .hdf5 "
+                         f"(got {path.suffix or 'no suffix'!r})")
 
 
 def load_dataset(path: str | os.PathLike) -> Dataset:
@@ -603,9 +622,7 @@ class DatasetWriter:
                  store_names=False, extra_fields=None, target_names=None, target_units=None,
                  compression="zstd", flush_every=16):
         self.path = Path(path)
-        if self.path.suffix.lower() not in (".h5", ".hdf5"):
-            raise InputError(f"{self.path}: a dataset file is HDF5; name it with .h5 or .hdf5 "
-                             f"(got {self.path.suffix or 'no suffix'!r})")
+        _check_suffix(self.path)
         self.partial = self.path.with_name(self.path.name + ".partial")
         self.shape = tuple(int(s) for s in shape)
         if len(self.shape) != 3 or min(self.shape) < 1:
@@ -652,6 +669,8 @@ class DatasetWriter:
 
     def open(self) -> DatasetWriter:
         h5py = _h5py()
+        if self.path.is_dir():        # it would only fail at the final rename, all work done
+            raise InputError(f"{self.path}: is a folder; give the dataset file to write (.h5)")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:

@@ -357,6 +357,7 @@ def import_folder(sources, output, *, forces_csv=None, spacing_mm=None, referenc
     Path
         The dataset file.
     """
+    check_output_path(output, overwrite=True)   # a folder is refused before any work
     volumes = _list_volumes(sources, volume_suffixes(), "volume files")
     ref_paths, samples, labels = _plan_from_csv(volumes, forces_csv, reference, "folder")
     first, found = read_volume(ref_paths[0])
@@ -380,6 +381,7 @@ def import_thorlabs(sources, output, *, forces_csv=None, spacing_mm=None, refere
     """
     from hybridforce.data.thorlabs import db_to_unit, db_window, read_thorlabs_oct
 
+    check_output_path(output, overwrite=True)   # a folder is refused before any work
     volumes = _list_volumes(sources, [".oct"], "Thorlabs .oct files")
     ref_paths, samples, labels = _plan_from_csv(volumes, forces_csv, reference, "thorlabs")
     first = read_thorlabs_oct(ref_paths[0])
@@ -433,6 +435,7 @@ def import_recording4d(sources, output, *, forces_csv=None, spacing_mm=None, ref
     """
     import h5py
 
+    check_output_path(output, overwrite=True)   # a folder is refused before any work
     if forces_csv is not None or reference is not None:
         raise InputError("recording4d files carry their own forces and references; drop "
                          "--forces/--reference")
@@ -558,6 +561,7 @@ def import_needle_poses(sources, output, *, forces_csv=None, spacing_mm=None, re
     compression : {"zstd", "gzip", "lzf", "none"}
         Filter of the stored volumes (see :data:`~hybridforce.data.container.COMPRESSIONS`).
     """
+    check_output_path(output, overwrite=True)   # a folder is refused before any work
     if forces_csv is not None:
         raise InputError("the needle-pose data carry no forces; use the 'folder' importer "
                          "to label .npz volumes with a forces CSV")

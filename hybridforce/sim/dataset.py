@@ -112,7 +112,7 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
     """
     if shape is not None:
         shape = check_grid_shape(shape)
-    _check_output(Path(path), overwrite)
+    check_output_path(path, overwrite=overwrite)   # before any work
     look_up_option(compression, COMPRESSIONS, what="compression")
     preset = resolve_preset(preset)
     seed = check_seed(seed)
@@ -142,26 +142,6 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
         raise InputError(f"{path}: simulation did not complete")
     logger.info("wrote %s", path)
     return Path(path)
-
-
-def _check_output(path: Path, overwrite: bool) -> None:
-    """Refuse, before any work, an output that cannot become the dataset file: a folder (also
-    with ``overwrite``: a folder is never removed), a folder where its ``.partial`` goes, a
-    file where its folder goes, a name that is not ``.h5``, or an existing file without
-    ``overwrite``."""
-    partial = path.with_name(path.name + ".partial")
-    if path.is_dir():
-        raise InputError(f"{path}: is a folder; give the dataset file to write (.h5)")
-    if partial.is_dir():
-        raise InputError(f"{partial}: is a folder, where the unfinished dataset is written; "
-                         "remove it or choose another output name")
-    parent = next((p for p in path.parents if p.exists()), None)
-    if parent is not None and not parent.is_dir():
-        raise InputError(f"{path}: cannot write the dataset here ({parent} is a file)")
-    if path.suffix.lower() not in (".h5", ".hdf5"):
-        raise InputError(f"{path}: a dataset file is HDF5; name it with .h5 or .hdf5 "
-                         f"(got {path.suffix or 'no suffix'!r})")
-    check_output_path(path, overwrite=overwrite)
 
 
 def _check_disk_space(path: Path, needed_bytes: int, resume: bool) -> None:
