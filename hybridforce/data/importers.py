@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import csv
 import inspect
+import io
 import logging
 import os
 import zipfile
@@ -95,7 +96,8 @@ def read_forces_csv(path: str | os.PathLike) -> list[ForceRow]:
     name), ``fx``, ``fy``, ``fz`` (force of the tool on the tissue in newtons, volume frame,
     pressing in gives fz > 0); optional ``t`` (acquisition time, s), ``subject`` (an id or
     label), ``reference`` (file name of this sample's reference volume), ``sequence`` (an
-    integer id). Blank lines are ignored.
+    integer id). Blank lines are ignored. The file is UTF-8 text (a byte-order mark is
+    allowed).
 
     Returns
     -------
@@ -104,53 +106,95 @@ def read_forces_csv(path: str | os.PathLike) -> list[ForceRow]:
     Raises
     ------
     InputError
-        Missing file or column, a value that is not a number (naming the line), a file
-        listed twice, or no rows.
+        Missing file or column, text that is not UTF-8, a column given twice, a row with
+        more fields than the header, a value that is not a finite number (naming the
+        line), a file listed twice, or no rows.
     """
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such forces CSV")
-    with open(path, newline="", encoding="utf-8-sig") as handle:
-        reader = csv.DictReader(handle)
-        if reader.fieldnames is None:
-            raise InputError(f"{path}: empty forces CSV (expected a header "
-                             f"{','.join(_REQUIRED_COLUMNS)})")
-        columns = {name.strip().lower(): name for name in reader.fieldnames if name}
-        missing = [c for c in _REQUIRED_COLUMNS if c not in columns]
-        if missing:
-            raise InputError(f"{path} line 1: missing column(s) {', '.join(missing)} (header "
-                             f"has {', '.join(reader.fieldnames)}; expected "
-                             f"{','.join(_REQUIRED_COLUMNS)}[,{','.join(_OPTIONAL_COLUMNS)}])")
-        rows: list[ForceRow] = []
-        seen: dict[str, int] = {}
-        for record in reader:
-            values = {c: (record.get(columns[c]) or "").strip() for c in columns}
-            if not any(values.values()):
-                continue
-            where = f"{path} line {reader.line_num}"
-            name = values["file"]
-            if not name:
-                raise InputError(f"{where}: empty 'file'")
-            key = Path(name).name
-            if key in seen:
-                raise InputError(f"{where}: {name!r} is already listed on line {seen[key]}")
-            seen[key] = reader.line_num
-            force = np.array([_number(values[c], c, where) for c in ("fx", "fy", "fz")])
-            sequence = values.get("sequence") or None
-            if sequence is not None:
-                number = _number(sequence, "sequence", where)
-                if number != int(number):
-                    raise InputError(f"{where}: sequence = {sequence!r} is not an integer")
-                sequence = int(number)
-            rows.append(ForceRow(
-                line=reader.line_num, file=name, force=force,
-                time_s=_number(values["t"], "t", where) if values.get("t") else float("nan"),
-                subject=values.get("subject") or None,
-                reference=values.get("reference") or None,
-                sequence=sequence))
+    text = _csv_text(path)
+    try:
+        rows = _parse_forces(path, text)
+    except csv.Error as exc:          # a NUL byte, an unterminated quote at the end ...
+        raise InputError(f"{path}: not a readable CSV file ({exc})") from None
     if not rows:
         raise InputError(f"{path}: the forces CSV has a header but no rows")
     return rows
+
+
+def _csv_text(path: Path) -> str:
+    """The text of a CSV: UTF-8 (with or without a byte-order mark), else an InputError
+    naming the line of the first byte that is not."""
+    raw = path.read_bytes()
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise InputError(f"{path} line {line}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at "
+                         f"offset {exc.start}); save the CSV as UTF-8") from None
+
+
+def _parse_forces(path: Path, text: str) -> list[ForceRow]:
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    if reader.fieldnames is None:
+        raise InputError(f"{path}: empty forces CSV (expected a header "
+                         f"{','.join(_REQUIRED_COLUMNS)})")
+    columns: dict[str, str] = {}
+    for k, name in enumerate(reader.fieldnames):
+        key = (name or "").strip().lower()
+        if not key:
+            continue
+        if key in columns:
+            first = reader.fieldnames.index(columns[key]) + 1
+            raise InputError(f"{path} line 1: column {key!r} appears twice (columns {first} "
+                             f"and {k + 1}); keep one")
+        columns[key] = name
+    missing = [c for c in _REQUIRED_COLUMNS if c not in columns]
+    if missing:
+        raise InputError(f"{path} line 1: missing column(s) {', '.join(missing)} (header "
+                         f"has {', '.join(map(str, reader.fieldnames))}; expected "
+                         f"{','.join(_REQUIRED_COLUMNS)}[,{','.join(_OPTIONAL_COLUMNS)}])")
+    rows: list[ForceRow] = []
+    seen: dict[str, int] = {}
+    for record in reader:
+        values = {c: (record.get(columns[c]) or "").strip() for c in columns}
+        surplus = [v for v in record.get(None) or [] if v.strip()]
+        if not any(values.values()) and not surplus:
+            continue
+        where = f"{path} line {reader.line_num}"
+        if surplus:
+            raise InputError(f"{where}: {len(reader.fieldnames) + len(record[None])} fields, "
+                             f"the header has {len(reader.fieldnames)} (a comma too many?)")
+        name = values["file"]
+        if not name:
+            raise InputError(f"{where}: empty 'file'")
+        key = Path(name).name
+        if key in seen:
+            raise InputError(f"{where}: {name!r} is already listed on line {seen[key]}")
+        seen[key] = reader.line_num
+        force = np.array([_finite(values[c], c, where) for c in ("fx", "fy", "fz")])
+        sequence = values.get("sequence") or None
+        if sequence is not None:
+            number = _finite(sequence, "sequence", where)
+            if number != int(number):
+                raise InputError(f"{where}: sequence = {sequence!r} is not an integer")
+            sequence = int(number)
+        rows.append(ForceRow(
+            line=reader.line_num, file=name, force=force,
+            time_s=_finite(values["t"], "t", where) if values.get("t") else float("nan"),
+            subject=values.get("subject") or None,
+            reference=values.get("reference") or None,
+            sequence=sequence))
+    return rows
+
+
+def _finite(text: str, column: str, where: str) -> float:
+    value = _number(text, column, where)
+    if not np.isfinite(value):
+        hint = "; leave it empty when unknown" if column == "t" else ""
+        raise InputError(f"{where}: {column} = {text!r} is not a finite number{hint}")
+    return value
 
 
 # --- the import plan, shared by every kind ---------------------------------------------------
@@ -318,7 +362,25 @@ def _plan_from_csv(volumes: dict[str, Path], forces_csv, reference, what: str):
         runs: dict[tuple[int, int], int] = {}
         for s in samples:
             s.sequence = runs.setdefault((s.subject, s.reference), len(runs))
+    _check_time_order(forces_csv, rows, samples)
     return ref_paths, samples, subject_labels
+
+
+def _check_time_order(forces_csv, rows: list[ForceRow], samples: list[_Sample]) -> None:
+    """Time stamps of one sequence must not go backwards down the CSV (equal ones may: a
+    coarse clock); a row that does is a mislabelled row or a clock reset, refused."""
+    last: dict[int, tuple[float, int]] = {}
+    for row, s in zip(rows, samples):
+        if s.sequence < 0 or not np.isfinite(s.time_s):
+            continue
+        if s.sequence in last and s.time_s < last[s.sequence][0]:
+            before, line = last[s.sequence]
+            raise InputError(
+                f"{forces_csv} line {row.line}: t = {s.time_s:g} s goes back from "
+                f"t = {before:g} s on line {line} in the same sequence; time stamps of a "
+                "sequence must not decrease (sort the rows by time, or give the runs "
+                "separate 'sequence' ids)")
+        last[s.sequence] = (s.time_s, row.line)
 
 
 def _subject_ids(labels: list[str]) -> dict[str, int]:
