@@ -22,7 +22,8 @@ from dataclasses import dataclass
 from hybridforce.errors import InputError
 
 __all__ = ["Limit", "LIMITS", "STUDY_FILE_BYTES", "YAML_NODES", "YAML_DEPTH", "JSON_FILE_BYTES",
-           "MODEL_FILE_BYTES", "TENSOR_HEADER_BYTES", "GRID_VOXELS", "STREAM_FRAME_BYTES",
+           "MODEL_FILE_BYTES", "TENSOR_HEADER_BYTES", "GRID_VOXELS", "IMPORT_VOLUME_BYTES",
+           "IMPORT_HEADER_BYTES", "STREAM_FRAME_BYTES",
            "STREAM_BUFFER_BYTES", "STREAM_CONNECTIONS", "STREAM_FRAME_SECONDS",
            "STREAM_TIME_JUMP_SECONDS", "format_bytes"]
 
@@ -121,6 +122,14 @@ TENSOR_HEADER_BYTES = Limit("HYBRIDFORCE_MAX_TENSOR_HEADER_BYTES", 16 << 20, "by
 #: the raw 512 × 128 × 128 scanner grid; the paper works at 64³.
 GRID_VOXELS = Limit("HYBRIDFORCE_MAX_GRID_VOXELS", 1 << 24, "voxels",
                     "voxels of one volume of the working grid")
+#: Uncompressed size of one imported volume's data as a source file declares it (a
+#: Thorlabs .oct member): 2 GiB is a 512 x 1024 x 1024 float32 volume; the raw scanner grid
+#: (512 x 128 x 128 float32) is 32 MiB.
+IMPORT_VOLUME_BYTES = Limit("HYBRIDFORCE_MAX_IMPORT_VOLUME_BYTES", 2 << 30, "bytes",
+                            "uncompressed size of one imported volume")
+#: Uncompressed size of the Header.xml of a Thorlabs .oct archive (a few KiB).
+IMPORT_HEADER_BYTES = Limit("HYBRIDFORCE_MAX_IMPORT_HEADER_BYTES", 16 << 20, "bytes",
+                            "uncompressed Header.xml of a Thorlabs .oct archive")
 
 #: Payload of one streamed volume (a TCP frame, a file in a watched folder): 64 MiB is a
 #: 256³ float32 volume.
@@ -141,5 +150,6 @@ STREAM_TIME_JUMP_SECONDS = Limit("HYBRIDFORCE_MAX_STREAM_TIME_JUMP_SECONDS", 60,
 
 #: Every limit, for the documentation and ``hybridforce info``-style listings.
 LIMITS = (STUDY_FILE_BYTES, YAML_NODES, YAML_DEPTH, JSON_FILE_BYTES, MODEL_FILE_BYTES,
-          TENSOR_HEADER_BYTES, GRID_VOXELS, STREAM_FRAME_BYTES, STREAM_BUFFER_BYTES,
-          STREAM_CONNECTIONS, STREAM_FRAME_SECONDS, STREAM_TIME_JUMP_SECONDS)
+          TENSOR_HEADER_BYTES, GRID_VOXELS, IMPORT_VOLUME_BYTES, IMPORT_HEADER_BYTES,
+          STREAM_FRAME_BYTES, STREAM_BUFFER_BYTES, STREAM_CONNECTIONS, STREAM_FRAME_SECONDS,
+          STREAM_TIME_JUMP_SECONDS)

@@ -150,3 +150,147 @@ def test_sound_forces_csvs_still_import(content, folder, tmp_path, capsys):
                              tmp_path / "f.csv")
     assert code == 0, err
     assert (tmp_path / "d.h5").is_file()
+
+
+# -- 4. forged Thorlabs .oct archives ------------------------------------------------------
+OCT_HEADER = """<?xml version="1.0" encoding="utf-8"?>
+<Ocity>
+  <Acquisition><RefractiveIndex>{n}</RefractiveIndex></Acquisition>
+  <DataFiles>
+    <DataFile Type="Real" SizeZ="{z}" SizeX="{x}" SizeY="{y}" BytesPerPixel="{bpp}"
+              RangeZ="{rz}" RangeX="{rx}" RangeY="{ry}">data\\Intensity.data</DataFile>
+  </DataFiles>
+</Ocity>
+"""
+OCT_GOOD = {"n": 1.4, "z": 8, "x": 4, "y": 6, "bpp": 4, "rz": 0.56, "rx": 1.2, "ry": 0.8}
+
+
+def _oct(path, data: bytes | None = None, **header):
+    """A .oct ZIP with ``Header.xml`` (``OCT_GOOD`` with ``header`` changes) and an
+    intensity member holding ``data`` (default: the bytes the good header needs)."""
+    import zipfile
+
+    fields = {**OCT_GOOD, **header}
+    if data is None:
+        data = np.random.default_rng(0).uniform(20, 90, 8 * 4 * 6).astype("<f4").tobytes()
+    with zipfile.ZipFile(path, "w") as archive:
+        archive.writestr("Header.xml", OCT_HEADER.format(**fields))
+        archive.writestr("data/Intensity.data", data)
+    return path
+
+
+def _forge_declared_size(path, member: str, size: int) -> None:
+    """Rewrite the uncompressed size ``member`` declares (local header and central
+    directory), as a zip bomb's few bytes claim gigabytes."""
+    import struct
+
+    raw = bytearray(path.read_bytes())
+    name = member.encode()
+    for signature, offset in ((b"PK\x03\x04", 22), (b"PK\x01\x02", 24)):
+        start = 0
+        while (start := raw.find(signature, start)) >= 0:
+            name_at = start + (30 if signature == b"PK\x03\x04" else 46)
+            if raw[name_at:name_at + len(name)] == name:
+                raw[start + offset:start + offset + 4] = struct.pack("<I", size)
+            start += 4
+    path.write_bytes(bytes(raw))
+
+
+def _bomb(t):
+    path = _oct(t / "s0.oct")
+    _forge_declared_size(path, "data/Intensity.data", 0xFFFF_FFF0)
+
+
+def _header_bomb(t):
+    path = _oct(t / "s0.oct")
+    _forge_declared_size(path, "Header.xml", 0xFFFF_FFF0)
+
+
+def _stored_bad_crc(t):
+    import zipfile
+
+    raw = np.zeros(8 * 4 * 6, "<f4").tobytes()
+    with zipfile.ZipFile(t / "s0.oct", "w") as archive:
+        archive.writestr("Header.xml", OCT_HEADER.format(**OCT_GOOD))
+        archive.writestr("data/Intensity.data", raw)
+    blob = bytearray((t / "s0.oct").read_bytes())
+    blob[blob.find(raw) + 5] ^= 0xFF                   # one byte of the (stored) data flipped
+    (t / "s0.oct").write_bytes(bytes(blob))
+
+
+def _all_nan(t):
+    _oct(t / "s0.oct", data=np.full(8 * 4 * 6, np.nan, "<f4").tobytes())
+
+
+OCTS = [
+    ("negative_size", lambda t: _oct(t / "s0.oct", z=-8, x=-4),
+     r"s0\.oct: Header\.xml DataFile SizeZ='-8' must be a positive number of pixels$"),
+    ("zero_size", lambda t: _oct(t / "s0.oct", data=b"", y=0),
+     r"s0\.oct: Header\.xml DataFile SizeY='0' must be a positive number of pixels$"),
+    ("absurd_sizes", lambda t: _oct(t / "s0.oct", z=100000, x=100000, y=100000),
+     r"s0\.oct: Header\.xml DataFile 100000 x 100000 x 100000 x 4 B: 3\.6 PiB exceeds "
+     r"the limit of 2\.0 GiB \(uncompressed size of one imported volume\); raise it with "
+     r"HYBRIDFORCE_MAX_IMPORT_VOLUME_BYTES=N if you mean it$"),
+    ("bytes_per_pixel_nan", lambda t: _oct(t / "s0.oct", bpp="nan"),
+     r"s0\.oct: Header\.xml DataFile Type='Real' with BytesPerPixel=nan is not a supported"),
+    ("zip_bomb", _bomb,
+     r"s0\.oct: data/Intensity\.data \(uncompressed, as the archive declares it\): 4\.0 GiB "
+     r"exceeds the limit of 2\.0 GiB \(uncompressed size of one imported volume\)"),
+    ("header_bomb", _header_bomb,
+     r"s0\.oct: Header\.xml \(uncompressed, as the archive declares it\): 4\.0 GiB exceeds "
+     r"the limit of 16\.0 MiB"),
+    ("damaged_member", _stored_bad_crc,
+     r"s0\.oct: cannot read data/Intensity\.data from the archive \(Bad CRC-32 for file "
+     r"'data/Intensity\.data'\); the file is damaged"),
+    ("zero_range", lambda t: _oct(t / "s0.oct", rz=0),
+     r"s0\.oct: Header\.xml gives no usable voxel spacing \(RangeZ=0; ranges and the "
+     r"refractive index must be finite and positive\); pass --spacing DZ DY DX \(mm\)$"),
+    ("nan_range", lambda t: _oct(t / "s0.oct", rx="NaN"),
+     r"s0\.oct: Header\.xml gives no usable voxel spacing \(RangeX=nan;"),
+    ("negative_range_and_index", lambda t: _oct(t / "s0.oct", ry=-0.8, n=-1),
+     r"no usable voxel spacing \(RangeY=-0\.8, RefractiveIndex=-1;"),
+    ("infinite_index", lambda t: _oct(t / "s0.oct", n="inf"),
+     r"no usable voxel spacing \(RefractiveIndex=inf;"),
+    ("spacing_underflows_to_zero", lambda t: _oct(t / "s0.oct", rz="5e-324"),
+     r"no usable voxel spacing \(spacing 0 x 0\.133333 x 0\.3 mm;"),
+    ("spacing_overflows", lambda t: _oct(t / "s0.oct", rz="1e308", n=10),
+     r"no usable voxel spacing \(spacing inf x 0\.133333 x 0\.3 mm;"),
+    ("all_nan_reference", _all_nan,
+     r"s0\.oct: no finite dB value to set the display window from"),
+]
+
+
+@pytest.mark.parametrize("setup, pattern", [c[1:] for c in OCTS], ids=[c[0] for c in OCTS])
+def test_a_forged_thorlabs_archive_is_one_line(setup, pattern, tmp_path, capsys):
+    setup(tmp_path)
+    _oct(tmp_path / "s1.oct")
+    _csv(tmp_path / "f.csv", "file,fx,fy,fz\ns1.oct,0,0,0.1\n")
+    before = snapshot(tmp_path)
+    code, _, err = run_main(capsys, "import", "thorlabs", tmp_path, "-o", tmp_path / "d.h5",
+                            "--forces", tmp_path / "f.csv")
+    assert_one_line_error(code, err, 2, pattern)
+    assert snapshot(tmp_path) == before
+
+
+def test_a_bad_header_spacing_is_overridden_by_spacing_and_never_written(tmp_path, capsys):
+    from hybridforce.data import load_dataset
+
+    for k in range(2):
+        _oct(tmp_path / f"s{k}.oct", rz=0, rx="nan")
+    _csv(tmp_path / "f.csv", "file,fx,fy,fz\ns1.oct,0,0,0.1\n")
+    code, _, err = run_main(capsys, "import", "thorlabs", tmp_path, "-o", tmp_path / "d.h5",
+                            "--forces", tmp_path / "f.csv", "--spacing", 0.1, 0.2, 0.3)
+    assert code == 0, err
+    assert load_dataset(tmp_path / "d.h5").spacing_mm == (0.1, 0.2, 0.3)
+
+
+def test_the_volume_limit_can_be_raised_and_lowered(tmp_path, monkeypatch):
+    from hybridforce.data.thorlabs import read_thorlabs_oct
+    from hybridforce.errors import InputError
+
+    path = _oct(tmp_path / "s0.oct")                              # 768 bytes of data
+    monkeypatch.setenv("HYBRIDFORCE_MAX_IMPORT_VOLUME_BYTES", "700")
+    with pytest.raises(InputError, match=r"768 B exceeds the limit of 700 B"):
+        read_thorlabs_oct(path)
+    monkeypatch.setenv("HYBRIDFORCE_MAX_IMPORT_VOLUME_BYTES", "768")
+    assert read_thorlabs_oct(path).data.shape == (8, 6, 4)

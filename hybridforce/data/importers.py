@@ -446,12 +446,12 @@ def import_thorlabs(sources, output, *, forces_csv=None, spacing_mm=None, refere
     check_output_path(output, overwrite=True)   # a folder is refused before any work
     volumes = _list_volumes(sources, [".oct"], "Thorlabs .oct files")
     ref_paths, samples, labels = _plan_from_csv(volumes, forces_csv, reference, "thorlabs")
-    first = read_thorlabs_oct(ref_paths[0])
-    window = db_window(first.data) if first.is_db else None
+    first = read_thorlabs_oct(ref_paths[0], spacing=spacing_mm is None)
+    window = db_window(first.data, what=str(ref_paths[0])) if first.is_db else None
     spacing = _spacing_or_error(spacing_mm, first.spacing_mm, str(ref_paths[0]))
 
     def load(path):
-        vol = read_thorlabs_oct(path)
+        vol = read_thorlabs_oct(path, spacing=False)   # the spacing is the first file's
         return db_to_unit(vol.data, window) if vol.is_db else to_unit_intensity(vol.data)
 
     return _write_dataset(

@@ -31,12 +31,15 @@ from __future__ import annotations
 import logging
 import os
 import zipfile
+import zlib
 from pathlib import Path
 from xml.etree import ElementTree
 
 import numpy as np
 
 from hybridforce.errors import InputError
+from hybridforce.grid import check_spacing
+from hybridforce.limits import IMPORT_HEADER_BYTES, IMPORT_VOLUME_BYTES
 
 __all__ = ["ThorlabsVolume", "read_thorlabs_oct", "db_to_unit", "db_window"]
 
@@ -75,14 +78,50 @@ def _float(text, what: str, path: Path) -> float:
         raise InputError(f"{path}: Header.xml {what} = {text!r} is not a number") from None
 
 
-def read_thorlabs_oct(path: str | os.PathLike) -> ThorlabsVolume:
+def _read_member(archive: zipfile.ZipFile, name: str, limit, path: Path) -> bytes:
+    """One archive member, its declared uncompressed size checked against ``limit`` first
+    (a few bytes of a ZIP can declare gigabytes: zipfile reads what a member declares)."""
+    info = archive.getinfo(name)
+    limit.check(info.file_size, f"{path}: {name} (uncompressed, as the archive declares it)")
+    try:
+        return archive.read(info)
+    except (zipfile.BadZipFile, NotImplementedError, EOFError, OSError, zlib.error) as exc:
+        raise InputError(f"{path}: cannot read {name} from the archive ({exc}); the file is "
+                         "damaged or uses a ZIP compression this reader lacks") from None
+
+
+def _size(attrs: dict, key: str, path: Path) -> int:
+    text = attrs.get(key)
+    try:
+        value = int(str(text).strip())
+    except ValueError:
+        raise InputError(f"{path}: Header.xml DataFile needs integer SizeZ, SizeX and "
+                         f"SizeY attributes, got {attrs}") from None
+    if value < 1:
+        raise InputError(f"{path}: Header.xml DataFile {key}={text!r} must be a positive "
+                         "number of pixels")
+    return value
+
+
+def read_thorlabs_oct(path: str | os.PathLike, *, spacing: bool = True) -> ThorlabsVolume:
     """Read the intensity volume of a Thorlabs ``.oct`` archive (see the module docstring).
+
+    Parameters
+    ----------
+    path : str or Path
+    spacing : bool
+        Read the voxel spacing from the header (False: ``spacing_mm`` is None, for a caller
+        that is given the spacing).
 
     Raises
     ------
     InputError
         Not a ZIP archive, no ``Header.xml``, no intensity entry in it, an unknown element
-        type, or a data file whose size disagrees with the header.
+        type, sizes that are not positive, a member whose declared size is above
+        :data:`~hybridforce.limits.IMPORT_VOLUME_BYTES` (or
+        :data:`~hybridforce.limits.IMPORT_HEADER_BYTES` for the header), a data file whose
+        size disagrees with the header, a damaged member, or (with ``spacing``) ranges or a
+        refractive index that give no finite positive spacing.
     """
     path = Path(path)
     if not path.is_file():
@@ -98,7 +137,8 @@ def read_thorlabs_oct(path: str | os.PathLike) -> ThorlabsVolume:
             raise InputError(f"{path}: a .oct archive without Header.xml (entries: "
                              f"{', '.join(sorted(names)[:6]) or 'none'})")
         try:
-            root = ElementTree.fromstring(archive.read(names[header_name]))
+            root = ElementTree.fromstring(_read_member(archive, names[header_name],
+                                                       IMPORT_HEADER_BYTES, path))
         except ElementTree.ParseError as exc:
             raise InputError(f"{path}: Header.xml is not valid XML ({exc})") from None
         node = next((d for d in root.iter("DataFile")
@@ -111,26 +151,31 @@ def read_thorlabs_oct(path: str | os.PathLike) -> ThorlabsVolume:
             raise InputError(f"{path}: Header.xml names {entry!r}, which the archive lacks")
         attrs = dict(node.attrib)
         kind = attrs.get("Type", "Real").strip().lower()
-        nbytes = int(_float(attrs.get("BytesPerPixel", 4), "BytesPerPixel", path))
+        nbytes = _float(attrs.get("BytesPerPixel", 4), "BytesPerPixel", path)
+        nbytes = int(nbytes) if np.isfinite(nbytes) and nbytes == int(nbytes) else nbytes
         if (kind, nbytes) not in _ELEMENT_TYPES:
             raise InputError(f"{path}: Header.xml DataFile Type={attrs.get('Type')!r} with "
                              f"BytesPerPixel={nbytes} is not a supported element type "
                              "(Real 4/8 or Raw 1/2/4)")
         dtype = np.dtype(_ELEMENT_TYPES[kind, nbytes])
-        try:
-            sizes = [int(attrs[k]) for k in ("SizeZ", "SizeX", "SizeY")]
-        except (KeyError, ValueError):
-            raise InputError(f"{path}: Header.xml DataFile needs integer SizeZ, SizeX and "
-                             f"SizeY attributes, got {attrs}") from None
+        sizes = [_size(attrs, k, path) for k in ("SizeZ", "SizeX", "SizeY")]
         nz, nx, ny = sizes
-        raw = archive.read(names[entry])
-    expected = nz * nx * ny * dtype.itemsize
-    if len(raw) != expected:
+        declared = archive.getinfo(names[entry]).file_size
+        IMPORT_VOLUME_BYTES.check(declared, f"{path}: {entry} (uncompressed, as the archive "
+                                  "declares it)")
+        expected = nz * nx * ny * dtype.itemsize
+        IMPORT_VOLUME_BYTES.check(expected, f"{path}: Header.xml DataFile {nz} x {nx} x {ny} "
+                                  f"x {dtype.itemsize} B")
+        if declared != expected:
+            raise InputError(f"{path}: {entry} holds {declared} bytes, the header's "
+                             f"{nz} x {nx} x {ny} x {dtype.itemsize} B needs {expected}")
+        spacing_mm = _spacing(root, attrs, sizes, path) if spacing else None
+        raw = _read_member(archive, names[entry], IMPORT_VOLUME_BYTES, path)
+    if len(raw) != expected:             # zipfile checks the CRC; this cannot happen quietly
         raise InputError(f"{path}: {entry} holds {len(raw)} bytes, the header's "
                          f"{nz} x {nx} x {ny} x {dtype.itemsize} B needs {expected}")
     data = np.frombuffer(raw, dtype=dtype).reshape(ny, nx, nz).transpose(2, 0, 1)
-    return ThorlabsVolume(np.ascontiguousarray(data), _spacing(root, attrs, sizes, path),
-                          kind == "real", attrs)
+    return ThorlabsVolume(np.ascontiguousarray(data), spacing_mm, kind == "real", attrs)
 
 
 def _spacing(root, attrs, sizes, path):
@@ -145,17 +190,30 @@ def _spacing(root, attrs, sizes, path):
     rz, rx, ry = (_float(r, "range", path) for r in ranges)
     index = root.findtext("Acquisition/RefractiveIndex")
     n = _float(index, "RefractiveIndex", path) if index is not None else 1.0
-    return (rz * n / nz, ry / ny, rx / nx)
+    given = {"RangeZ": rz, "RangeY": ry, "RangeX": rx, "RefractiveIndex": n}
+    bad = [f"{k}={v:g}" for k, v in given.items() if not (np.isfinite(v) and v > 0)]
+    spacing = (rz * n / nz, ry / ny, rx / nx)
+    if not bad and all(np.isfinite(d) and d > 0 for d in spacing):
+        return check_spacing(spacing)
+    detail = ", ".join(bad) or "spacing " + " x ".join(f"{d:g}" for d in spacing) + " mm"
+    raise InputError(f"{path}: Header.xml gives no usable voxel spacing ({detail}; ranges and "
+                     "the refractive index must be finite and positive); pass --spacing DZ DY "
+                     "DX (mm)")
 
 
-def db_window(reference_db: np.ndarray, dynamic_range_db: float = 60.0):
+def db_window(reference_db: np.ndarray, dynamic_range_db: float = 60.0, *,
+              what: str = "the reference volume"):
     """A display window ``(low, high)`` in dB taken from a reference volume.
 
     ``high`` is the 99.9th percentile of the reference (robust to a few saturated voxels),
     ``low = high - dynamic_range_db``, the 40–60 dB display range of OCT systems. Using one
     window for every volume of a dataset keeps intensities comparable between them.
     """
-    high = float(np.percentile(reference_db, 99.9))
+    finite = np.asarray(reference_db)[np.isfinite(reference_db)]
+    if not finite.size:
+        raise InputError(f"{what}: no finite dB value to set the display window from (all "
+                         "NaN or infinite)")
+    high = float(np.percentile(finite, 99.9))
     return high - float(dynamic_range_db), high
 
 
