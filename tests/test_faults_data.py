@@ -294,3 +294,152 @@ def test_the_volume_limit_can_be_raised_and_lowered(tmp_path, monkeypatch):
         read_thorlabs_oct(path)
     monkeypatch.setenv("HYBRIDFORCE_MAX_IMPORT_VOLUME_BYTES", "768")
     assert read_thorlabs_oct(path).data.shape == (8, 6, 4)
+
+
+# -- 5. damaged dataset files, refused when opened ------------------------------------------
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from hybridforce.sim import simulate_dataset
+
+    path = tmp_path_factory.mktemp("data") / "d.h5"
+    return simulate_dataset(path, preset="phantom", n_pairs=6, shape=(16, 16, 16), workers=1,
+                            compression="none")
+
+
+def _replace(f, key, data, **kwargs):
+    attrs = dict(f[key].attrs)
+    del f[key]
+    f.create_dataset(key, data=data, **kwargs)
+    f[key].attrs.update(attrs)
+
+
+def _set(key, index, value):
+    def damage(f):
+        f[key][index] = value
+    return damage
+
+
+def _rows(key, n):
+    def damage(f):
+        _replace(f, key, f[key][()][:n])
+    return damage
+
+
+def _strings(key):
+    def damage(f):
+        import h5py
+
+        shape = f[key].shape
+        _replace(f, key, np.full(shape, "0.5", dtype=object), dtype=h5py.string_dtype())
+    return damage
+
+
+def _attr(name, value):
+    def damage(f):
+        f.attrs[name] = value
+    return damage
+
+
+def _targets_with_rows(n):
+    def damage(f):
+        d = f["samples"].create_dataset("targets", data=np.zeros((n, 2)))
+        d.attrs["names"] = '["a", "b"]'
+        d.attrs["units"] = '["mm", "mm"]'
+    return damage
+
+
+DAMAGED = [
+    ("reference_index_too_large", _set("samples/reference_index", 4, 99),
+     r"d\.h5: damaged hybridforce dataset \(/samples/reference_index has 1 value\(s\) outside "
+     r"\[0, \d+\), the references stored \(sample 4: 99\)\)$"),
+    ("reference_index_negative", _set("samples/reference_index", 0, -1),
+     r"/samples/reference_index has 1 value\(s\) outside \[0, \d+\), the references stored "
+     r"\(sample 0: -1\)"),
+    ("reference_index_not_whole", lambda f: _replace(
+        f, "samples/reference_index", f["samples/reference_index"][()] + 0.5),
+     r"/samples/reference_index holds values that are not whole numbers\)$"),
+    ("force_rows_short", _rows("samples/force", 5),
+     r"d\.h5: damaged hybridforce dataset \(/samples/force has 5 rows for the 6 samples of "
+     r"/deformed\)$"),
+    ("time_rows_long", lambda f: _replace(f, "samples/time_s", np.zeros(9)),
+     r"/samples/time_s has 9 rows for the 6 samples of /deformed\)$"),
+    ("force_of_two_columns", lambda f: _replace(f, "samples/force", np.zeros((6, 2))),
+     r"/samples/force has shape \(6, 2\), expected \(6, 3\)\)$"),
+    ("targets_rows_short", _targets_with_rows(4),
+     r"/samples/targets has 4 rows for the 6 samples of /deformed\)$"),
+    ("names_rows_short", lambda f: f.create_dataset("samples/name", data=["a.npy"] * 3),
+     r"/samples/name has 3 rows for the 6 samples of /deformed\)$"),
+    ("deformed_as_strings", _strings("deformed"),
+     r"d\.h5: damaged hybridforce dataset \(/deformed holds string values, not numbers "
+     r"\(volumes are float16 or uint8 intensities\)\)$"),
+    ("references_as_fixed_strings", lambda f: _replace(
+        f, "references", np.full(f["references"].shape, b"x", dtype="S1")),
+     r"/references holds string values, not numbers"),
+    ("forces_as_strings", _strings("samples/force"),
+     r"/samples/force holds string values, not numbers\)$"),
+    ("references_of_another_shape", lambda f: _replace(
+        f, "references", np.zeros((f["references"].shape[0], 8, 16, 16), np.float16)),
+     r"/references have volume shape \(8, 16, 16\), not \(16, 16, 16\)\)$"),
+    ("spacing_nan", _attr("spacing_mm", np.array([np.nan, 0.1, 0.1])),
+     r"\(spacing_mm \(nan, 0\.1, 0\.1\) is not three finite positive numbers\)$"),
+    ("spacing_zero", _attr("spacing_mm", np.array([0.01, 0.0, 0.1])),
+     r"\(spacing_mm \(0\.01, 0\.0, 0\.1\) is not three finite positive numbers\)$"),
+    ("spacing_two_numbers", _attr("spacing_mm", np.array([0.01, 0.1])),
+     r"\(spacing_mm \(0\.01, 0\.1\) is not three finite positive numbers\)$"),
+]
+
+
+def _damaged(dataset, folder, damage):
+    import shutil
+
+    import h5py
+
+    path = folder / "d.h5"
+    shutil.copy(dataset, path)
+    with h5py.File(path, "r+") as f:
+        damage(f)
+    return path
+
+
+@pytest.mark.parametrize("damage, pattern", [c[1:] for c in DAMAGED],
+                         ids=[c[0] for c in DAMAGED])
+def test_info_on_a_damaged_dataset_is_one_line(damage, pattern, dataset, tmp_path, capsys):
+    path = _damaged(dataset, tmp_path, damage)
+    for json_flag in ([], ["--json"]):
+        code, out, err = run_main(capsys, "info", path, *json_flag)
+        assert_one_line_error(code, err, 2, pattern)
+        assert out == ""
+
+
+@pytest.mark.parametrize("damage, pattern", [c[1:] for c in DAMAGED],
+                         ids=[c[0] for c in DAMAGED])
+def test_a_damaged_dataset_is_refused_by_load_dataset(damage, pattern, dataset, tmp_path):
+    from hybridforce.data import load_dataset
+    from hybridforce.errors import InputError
+
+    path = _damaged(dataset, tmp_path, damage)
+    with pytest.raises(InputError, match=pattern.replace("$", "")):
+        load_dataset(path)
+
+
+@pytest.mark.parametrize("damage, pattern", [c[1:] for c in DAMAGED[:2] + DAMAGED[3:4]
+                                             + DAMAGED[8:9]],
+                         ids=["reference_index", "reference_index_negative", "force_rows",
+                              "deformed_as_strings"])
+def test_a_study_on_a_damaged_dataset_is_one_line(damage, pattern, dataset, tmp_path, capsys,
+                                                  monkeypatch):
+    _damaged(dataset, tmp_path, damage)
+    (tmp_path / "s.yaml").write_text(
+        "name: s\ndataset: {path: d.h5}\n"
+        "pipelines: [{name: p, features: [flow], estimator: ridge}]\n"
+        "report: {enabled: false}\n")
+    monkeypatch.chdir(tmp_path)
+    code, _, err = run_main(capsys, "study", "run", "s.yaml", "--out", "out")
+    assert_one_line_error(code, err, 2, pattern)
+    assert not (tmp_path / "out" / "results.json").exists()
+
+
+def test_the_undamaged_dataset_still_opens(dataset, capsys):
+    code, out, err = run_main(capsys, "info", dataset)
+    assert code == 0, err
+    assert "6" in out

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import uuid
 from collections.abc import Sequence
@@ -197,13 +198,61 @@ class Dataset:
             self.reference_names = (_strings(f["reference_names"]) if "reference_names" in f
                                     else None)
             stored_shape = tuple(int(s) for s in f["deformed"].shape[1:])
-        except (KeyError, ValueError, OSError) as exc:
+            problem = (f"volume shape {stored_shape} != attribute shape {self.shape}"
+                       if stored_shape != self.shape else self._layout_problem(f))
+        except (KeyError, ValueError, TypeError, OSError) as exc:
             self.close()
             raise InputError(f"{self.path}: damaged hybridforce dataset ({exc})") from None
-        if stored_shape != self.shape:
+        if problem:
             self.close()
-            raise InputError(f"{self.path}: damaged hybridforce dataset (volume shape "
-                             f"{stored_shape} != attribute shape {self.shape})")
+            raise InputError(f"{self.path}: damaged hybridforce dataset ({problem})")
+
+    def _layout_problem(self, f) -> str | None:
+        """What makes the file's arrays disagree with each other, or None: every read
+        after opening trusts that they agree (a wrong reference index would pair a sample
+        with another volume, or fail deep inside a study)."""
+        if len(self.spacing_mm) != 3 or not all(math.isfinite(d) and d > 0
+                                                 for d in self.spacing_mm):
+            return f"spacing_mm {self.spacing_mm} is not three finite positive numbers"
+        n = int(f["deformed"].shape[0])
+        for key in ("references", "deformed", "displacement"):
+            if key in f and f[key].dtype.kind not in "fiub":
+                return (f"/{key} holds {_dtype_name(f[key].dtype)} values, not numbers "
+                        "(volumes are float16 or uint8 intensities)")
+        if tuple(f["references"].shape[1:]) != self.shape:
+            return (f"/references have volume shape {tuple(f['references'].shape[1:])}, "
+                    f"not {self.shape}")
+        arrays = {f"/samples/{name}": (value, _SAMPLE_FIELDS[name][0])
+                  for name, value in self._samples.items()}
+        arrays.update({f"/samples/extra/{name}": (value, None)
+                       for name, value in self.extra.items()})
+        if self._targets is not None:
+            arrays["/samples/targets"] = (self._targets[0], None)
+        for key, (value, tail) in arrays.items():
+            value = np.asarray(value)
+            if value.dtype.kind not in "fiub":
+                return (f"{key} holds {_dtype_name(value.dtype)} values, not numbers")
+            if value.ndim < 1 or value.shape[0] != n:
+                return (f"{key} has {value.shape[0] if value.ndim else 0} rows for the {n} "
+                        "samples of /deformed")
+            if tail is not None and tuple(value.shape[1:]) != tail:
+                return f"{key} has shape {value.shape}, expected {(n, *tail)}"
+        if self.names is not None and len(self.names) != n:
+            return f"/samples/name has {len(self.names)} rows for the {n} samples of /deformed"
+        if self.reference_names is not None and len(self.reference_names) != self.n_references:
+            return (f"/reference_names has {len(self.reference_names)} rows for the "
+                    f"{self.n_references} references")
+        index = self._samples["reference_index"]
+        if index.dtype.kind not in "iu" and not np.all(index == np.round(index)):
+            return "/samples/reference_index holds values that are not whole numbers"
+        outside = np.flatnonzero((index < 0) | (index >= self.n_references))
+        if outside.size:
+            i = int(outside[0])
+            return (f"/samples/reference_index has {outside.size} value(s) outside [0, "
+                    f"{self.n_references}), the references stored (sample {i}: "
+                    f"{index[i]:g})")
+        self._samples["reference_index"] = index.astype(np.int64, copy=False)
+        return None
 
     # -- file handle -------------------------------------------------------------------
     def _open(self):
@@ -447,6 +496,13 @@ class PairArray:
         return f"PairArray(n={len(self)}, shape={self.shape}, dataset={self.dataset.path.name!r})"
 
 
+def _dtype_name(dtype: np.dtype) -> str:
+    """``string`` for the text types HDF5 stores (fixed or variable length), else the name."""
+    if dtype.kind in "SUO":
+        return "string"
+    return dtype.name
+
+
 def _strings(dataset) -> list[str]:
     return [v.decode() if isinstance(v, bytes) else str(v) for v in dataset[()]]
 
@@ -568,7 +624,10 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
     Raises
     ------
     InputError
-        The file is missing, truncated, foreign, of another format version or incomplete.
+        The file is missing, truncated, foreign, of another format version or incomplete,
+        or its arrays disagree (a reference index outside the stored references, per-sample
+        rows that do not match the number of samples, volumes or values that are not
+        numbers, a spacing that is not finite and positive).
     """
     return Dataset(path)
 
