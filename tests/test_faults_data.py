@@ -443,3 +443,40 @@ def test_the_undamaged_dataset_still_opens(dataset, capsys):
     code, out, err = run_main(capsys, "info", dataset)
     assert code == 0, err
     assert "6" in out
+
+
+# -- a spacing that is not finite and positive is never written ----------------------------
+def _recording(path, spacing):
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        f.create_dataset("vols", data=np.zeros((3, *SHAPE), np.uint8))
+        f.create_dataset("forces_t_mean", data=np.zeros((3, 3)))
+        f.create_dataset("indices_0", data=np.array([0]))
+        f.attrs["spacing_mm"] = spacing
+    return path
+
+
+@pytest.mark.parametrize("spacing, pattern", [
+    (np.array([np.nan, 0.1, 0.1]), r"r\.h5: attribute spacing_mm must be three finite "
+     r"positive numbers \(dz, dy, dx\) in mm, got \(nan, 0\.1, 0\.1\)$"),
+    (np.array([0.01, -0.1, 0.1]), r"r\.h5: attribute spacing_mm must be three finite positive"),
+    (np.array([0.01, 0.1]), r"r\.h5: attribute spacing_mm must be three numbers \(dz, dy, dx\)"),
+], ids=["nan", "negative", "two_numbers"])
+def test_a_recording_with_a_bad_spacing_attribute_is_one_line(spacing, pattern, tmp_path,
+                                                              capsys):
+    _recording(tmp_path / "r.h5", spacing)
+    before = snapshot(tmp_path)
+    code, _, err = run_main(capsys, "import", "recording4d", tmp_path / "r.h5", "-o",
+                            tmp_path / "d.h5")
+    assert_one_line_error(code, err, 2, pattern)
+    assert snapshot(tmp_path) == before
+
+
+def test_the_dataset_writer_refuses_a_spacing_that_is_not_finite_and_positive(tmp_path):
+    from hybridforce.data import DatasetWriter
+    from hybridforce.errors import InputError
+
+    with pytest.raises(InputError, match=r"spacing_mm must be three finite positive"):
+        DatasetWriter(tmp_path / "d.h5", shape=SHAPE, spacing_mm=(0.0, 0.1, 0.1),
+                      n_references=1, n_samples=1)

@@ -53,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from hybridforce.errors import InputError
+from hybridforce.grid import check_spacing
 
 __all__ = ["Pair", "Dataset", "PairArray", "DatasetWriter", "load_dataset",
            "check_output_path", "FORMAT", "FORMAT_VERSION", "COMPRESSIONS",
@@ -686,7 +687,7 @@ class DatasetWriter:
         self.shape = tuple(int(s) for s in shape)
         if len(self.shape) != 3 or min(self.shape) < 1:
             raise InputError(f"volume shape must be three positive sizes (Z, Y, X), got {shape}")
-        self.spacing_mm = tuple(float(s) for s in spacing_mm)
+        self.spacing_mm = check_spacing(tuple(float(s) for s in spacing_mm))
         self.n_references = int(n_references)
         self.n_samples = int(n_samples)
         if self.n_samples < 1 or self.n_references < 1:

@@ -287,7 +287,7 @@ def _spacing_or_error(spacing_mm, found, what: str):
     if spacing_mm is not None:
         return check_spacing(tuple(spacing_mm), what="spacing")
     if found is not None:
-        return tuple(found)
+        return check_spacing(tuple(found), what=f"{what}: spacing_mm")
     raise InputError(f"{what} carries no voxel spacing; pass --spacing DZ DY DX (mm)")
 
 
@@ -537,7 +537,13 @@ def import_recording4d(sources, output, *, forces_csv=None, spacing_mm=None, ref
                                  f"({n_frames},)")
             spacing = f.attrs.get("spacing_mm", vols.attrs.get("spacing_mm"))
             if found_spacing is None and spacing is not None:
-                found_spacing = tuple(float(s) for s in np.asarray(spacing).reshape(3))
+                try:
+                    found_spacing = tuple(float(s) for s in
+                                          np.asarray(spacing, dtype=np.float64).reshape(3))
+                except (TypeError, ValueError):
+                    raise InputError(f"{path}: attribute spacing_mm must be three numbers "
+                                     f"(dz, dy, dx) in mm, got {spacing!r}") from None
+                check_spacing(found_spacing, what=f"{path}: attribute spacing_mm")
             if native_shape is None:
                 native_shape = _recording_volume(vols, 0, str(path)).shape
         for t in range(n_frames):
