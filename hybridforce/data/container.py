@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import uuid
 from collections.abc import Sequence
@@ -52,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from hybridforce.errors import InputError
+from hybridforce.grid import check_spacing
 
 __all__ = ["Pair", "Dataset", "PairArray", "DatasetWriter", "load_dataset",
            "check_output_path", "FORMAT", "FORMAT_VERSION", "COMPRESSIONS",
@@ -197,13 +199,61 @@ class Dataset:
             self.reference_names = (_strings(f["reference_names"]) if "reference_names" in f
                                     else None)
             stored_shape = tuple(int(s) for s in f["deformed"].shape[1:])
-        except (KeyError, ValueError, OSError) as exc:
+            problem = (f"volume shape {stored_shape} != attribute shape {self.shape}"
+                       if stored_shape != self.shape else self._layout_problem(f))
+        except (KeyError, ValueError, TypeError, OSError) as exc:
             self.close()
             raise InputError(f"{self.path}: damaged hybridforce dataset ({exc})") from None
-        if stored_shape != self.shape:
+        if problem:
             self.close()
-            raise InputError(f"{self.path}: damaged hybridforce dataset (volume shape "
-                             f"{stored_shape} != attribute shape {self.shape})")
+            raise InputError(f"{self.path}: damaged hybridforce dataset ({problem})")
+
+    def _layout_problem(self, f) -> str | None:
+        """What makes the file's arrays disagree with each other, or None: every read
+        after opening trusts that they agree (a wrong reference index would pair a sample
+        with another volume, or fail deep inside a study)."""
+        if len(self.spacing_mm) != 3 or not all(math.isfinite(d) and d > 0
+                                                 for d in self.spacing_mm):
+            return f"spacing_mm {self.spacing_mm} is not three finite positive numbers"
+        n = int(f["deformed"].shape[0])
+        for key in ("references", "deformed", "displacement"):
+            if key in f and f[key].dtype.kind not in "fiub":
+                return (f"/{key} holds {_dtype_name(f[key].dtype)} values, not numbers "
+                        "(volumes are float16 or uint8 intensities)")
+        if tuple(f["references"].shape[1:]) != self.shape:
+            return (f"/references have volume shape {tuple(f['references'].shape[1:])}, "
+                    f"not {self.shape}")
+        arrays = {f"/samples/{name}": (value, _SAMPLE_FIELDS[name][0])
+                  for name, value in self._samples.items()}
+        arrays.update({f"/samples/extra/{name}": (value, None)
+                       for name, value in self.extra.items()})
+        if self._targets is not None:
+            arrays["/samples/targets"] = (self._targets[0], None)
+        for key, (value, tail) in arrays.items():
+            value = np.asarray(value)
+            if value.dtype.kind not in "fiub":
+                return (f"{key} holds {_dtype_name(value.dtype)} values, not numbers")
+            if value.ndim < 1 or value.shape[0] != n:
+                return (f"{key} has {value.shape[0] if value.ndim else 0} rows for the {n} "
+                        "samples of /deformed")
+            if tail is not None and tuple(value.shape[1:]) != tail:
+                return f"{key} has shape {value.shape}, expected {(n, *tail)}"
+        if self.names is not None and len(self.names) != n:
+            return f"/samples/name has {len(self.names)} rows for the {n} samples of /deformed"
+        if self.reference_names is not None and len(self.reference_names) != self.n_references:
+            return (f"/reference_names has {len(self.reference_names)} rows for the "
+                    f"{self.n_references} references")
+        index = self._samples["reference_index"]
+        if index.dtype.kind not in "iu" and not np.all(index == np.round(index)):
+            return "/samples/reference_index holds values that are not whole numbers"
+        outside = np.flatnonzero((index < 0) | (index >= self.n_references))
+        if outside.size:
+            i = int(outside[0])
+            return (f"/samples/reference_index has {outside.size} value(s) outside [0, "
+                    f"{self.n_references}), the references stored (sample {i}: "
+                    f"{index[i]:g})")
+        self._samples["reference_index"] = index.astype(np.int64, copy=False)
+        return None
 
     # -- file handle -------------------------------------------------------------------
     def _open(self):
@@ -447,6 +497,13 @@ class PairArray:
         return f"PairArray(n={len(self)}, shape={self.shape}, dataset={self.dataset.path.name!r})"
 
 
+def _dtype_name(dtype: np.dtype) -> str:
+    """``string`` for the text types HDF5 stores (fixed or variable length), else the name."""
+    if dtype.kind in "SUO":
+        return "string"
+    return dtype.name
+
+
 def _strings(dataset) -> list[str]:
     return [v.decode() if isinstance(v, bytes) else str(v) for v in dataset[()]]
 
@@ -522,16 +579,35 @@ def _open_checked(path: Path):
 
 
 def check_output_path(path: str | os.PathLike, *, overwrite: bool = False) -> Path:
-    """Refuse to replace an existing dataset unless ``overwrite``; returns ``Path(path)``.
+    """Refuse an output that cannot become the dataset file; returns ``Path(path)``.
 
     Commands that write a dataset call this before doing any work, so that a typo in an
-    output name never silently destroys a data set that took hours to make.
+    output name never silently destroys a data set that took hours to make, and a path that
+    could never be written fails at once: a folder (also with ``overwrite``: a folder is
+    never removed), a folder where its ``.partial`` goes, a file where its folder goes, a
+    name that is not ``.h5``, or an existing file without ``overwrite``.
     """
     path = Path(path)
+    partial = path.with_name(path.name + ".partial")
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder; give the dataset file to write (.h5)")
+    if partial.is_dir():
+        raise InputError(f"{partial}: is a folder, where the unfinished dataset is written; "
+                         "remove it or choose another output name")
+    parent = next((p for p in path.parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise InputError(f"{path}: cannot write the dataset here ({parent} is a file)")
+    _check_suffix(path)
     if path.exists() and not overwrite:
         raise InputError(f"{path}: exists; choose another output name or replace it with "
                          "--force (overwrite=True)")
     return path
+
+
+def _check_suffix(path: Path) -> None:
+    if path.suffix.lower() not in (".h5", ".hdf5"):
+        raise InputError(f"{path}: a dataset file is HDF5; name it with .h5 or .hdf5 "
+                         f"(got {path.suffix or 'no suffix'!r})")
 
 
 def load_dataset(path: str | os.PathLike) -> Dataset:
@@ -549,7 +625,10 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
     Raises
     ------
     InputError
-        The file is missing, truncated, foreign, of another format version or incomplete.
+        The file is missing, truncated, foreign, of another format version or incomplete,
+        or its arrays disagree (a reference index outside the stored references, per-sample
+        rows that do not match the number of samples, volumes or values that are not
+        numbers, a spacing that is not finite and positive).
     """
     return Dataset(path)
 
@@ -603,14 +682,12 @@ class DatasetWriter:
                  store_names=False, extra_fields=None, target_names=None, target_units=None,
                  compression="zstd", flush_every=16):
         self.path = Path(path)
-        if self.path.suffix.lower() not in (".h5", ".hdf5"):
-            raise InputError(f"{self.path}: a dataset file is HDF5; name it with .h5 or .hdf5 "
-                             f"(got {self.path.suffix or 'no suffix'!r})")
+        _check_suffix(self.path)
         self.partial = self.path.with_name(self.path.name + ".partial")
         self.shape = tuple(int(s) for s in shape)
         if len(self.shape) != 3 or min(self.shape) < 1:
             raise InputError(f"volume shape must be three positive sizes (Z, Y, X), got {shape}")
-        self.spacing_mm = tuple(float(s) for s in spacing_mm)
+        self.spacing_mm = check_spacing(tuple(float(s) for s in spacing_mm))
         self.n_references = int(n_references)
         self.n_samples = int(n_samples)
         if self.n_samples < 1 or self.n_references < 1:
@@ -652,6 +729,8 @@ class DatasetWriter:
 
     def open(self) -> DatasetWriter:
         h5py = _h5py()
+        if self.path.is_dir():        # it would only fail at the final rename, all work done
+            raise InputError(f"{self.path}: is a folder; give the dataset file to write (.h5)")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:

@@ -1,0 +1,482 @@
+"""Fault family: bad data files — import outputs that cannot be written, forces CSVs that
+are not UTF-8 or not sound, forged Thorlabs archives, damaged dataset files.
+
+Each case is one line of a table: how the bad input is built in ``tmp_path``, the command
+(or library call) and the one ``error:`` line (or :class:`~hybridforce.errors.InputError`)
+expected; every CLI case also checks that no traceback is printed and that nothing was
+written or replaced.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fault_checks import assert_one_line_error, run_main, snapshot
+
+from hybridforce.data.importers import IMPORTERS
+
+SHAPE = (8, 6, 4)
+
+
+def _csv(path, text: str):
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture
+def folder(tmp_path):
+    """``vols/`` with three .npy volumes v0..v2 (v0 the reference) and ``f.csv`` labelling
+    v1 and v2."""
+    vols = tmp_path / "vols"
+    vols.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        np.save(vols / f"v{k}.npy", rng.integers(0, 256, SHAPE, dtype=np.uint8))
+    _csv(tmp_path / "f.csv", "file,fx,fy,fz\nv1.npy,0,0,0.1\nv2.npy,0,0,0.2\n")
+    return vols
+
+
+def _import(capsys, kind, source, output, *extra):
+    return run_main(capsys, "import", kind, source, "-o", output, "--spacing", 0.01, 0.1, 0.2,
+                    *extra)
+
+
+# -- 1. an output that can never become the dataset file, refused before any file is read --
+OUTPUTS = [
+    ("folder_even_with_force", "d.h5", ["--force"], lambda t: (t / "d.h5").mkdir(),
+     r"d\.h5: is a folder; give the dataset file to write \(\.h5\)$"),
+    ("partial_is_a_folder", "d.h5", ["--force"], lambda t: (t / "d.h5.partial").mkdir(),
+     r"d\.h5\.partial: is a folder, where the unfinished dataset is written"),
+    ("parent_is_a_file", "f/d.h5", [], lambda t: (t / "f").write_text("keep"),
+     r"f/d\.h5: cannot write the dataset here \(.*f is a file\)"),
+    ("not_hdf5", "d.txt", [], lambda t: None, r"d\.txt: a dataset file is HDF5"),
+]
+
+
+@pytest.mark.parametrize("kind", sorted(IMPORTERS))
+@pytest.mark.parametrize("output, extra, setup, pattern", [c[1:] for c in OUTPUTS],
+                         ids=[c[0] for c in OUTPUTS])
+def test_every_importer_refuses_an_output_that_cannot_be_the_dataset(
+        kind, output, extra, setup, pattern, tmp_path, capsys):
+    setup(tmp_path)
+    before = snapshot(tmp_path)
+    # the sources do not exist: the output is checked before any of them is looked at
+    code, _, err = _import(capsys, kind, tmp_path / "missing", tmp_path / output, *extra)
+    assert_one_line_error(code, err, 2, pattern)
+    assert snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("name", ["import_folder", "import_thorlabs", "import_recording4d",
+                                  "import_needle_poses"])
+def test_an_importer_called_directly_refuses_a_folder_before_reading(name, tmp_path):
+    import hybridforce.data.importers as importers
+    from hybridforce.errors import InputError
+
+    (tmp_path / "d.h5").mkdir()
+    with pytest.raises(InputError, match=r"d\.h5: is a folder"):
+        getattr(importers, name)(tmp_path / "missing", tmp_path / "d.h5")
+
+
+def test_a_folder_import_over_a_folder_with_force_leaves_it_alone(folder, tmp_path, capsys):
+    (tmp_path / "out.h5").mkdir()
+    (tmp_path / "out.h5" / "keep.txt").write_text("keep")
+    before = snapshot(tmp_path)
+    code, _, err = _import(capsys, "folder", folder, tmp_path / "out.h5", "--force",
+                           "--forces", tmp_path / "f.csv")
+    assert_one_line_error(code, err, 2, r"out\.h5: is a folder")
+    assert snapshot(tmp_path) == before
+
+
+# -- 2 and 3. forces CSVs that are not UTF-8, or whose values would be silently wrong --------
+HEADER = b"file,fx,fy,fz"
+CSVS = [
+    ("latin1", HEADER + b"\nv1.npy,0,0,0.1\nv2\xe9.npy,0,0,0.2\n",
+     r"f\.csv line 3: not UTF-8 text \(byte 0xe9 at offset 31\); save the CSV as UTF-8$"),
+    ("binary", bytes(range(128, 256)) * 8,
+     r"f\.csv line 1: not UTF-8 text \(byte 0x80 at offset 0\); save the CSV as UTF-8$"),
+    ("utf16", "file,fx,fy,fz\nv1.npy,0,0,0.1\n".encode("utf-16"),
+     r"f\.csv line 1: not UTF-8 text \(byte 0xff at offset 0\)"),
+    ("nan_force", HEADER + b"\nv1.npy,0,0,nan\nv2.npy,0,0,0.2\n",
+     r"f\.csv line 2: fz = 'nan' is not a finite number$"),
+    ("inf_force", HEADER + b"\nv1.npy,0,0,0.1\nv2.npy,-inf,0,0.2\n",
+     r"f\.csv line 3: fx = '-inf' is not a finite number$"),
+    ("inf_time", HEADER + b",t\nv1.npy,0,0,0.1,0\nv2.npy,0,0,0.2,inf\n",
+     r"f\.csv line 3: t = 'inf' is not a finite number; leave it empty when unknown$"),
+    ("nan_sequence", HEADER + b",sequence\nv1.npy,0,0,0.1,nan\nv2.npy,0,0,0.2,1\n",
+     r"f\.csv line 2: sequence = 'nan' is not a finite number$"),
+    ("time_goes_back", HEADER + b",t\nv1.npy,0,0,0.1,2.5\nv2.npy,0,0,0.2,1.5\n",
+     r"f\.csv line 3: t = 1\.5 s goes back from t = 2\.5 s on line 2 in the same sequence; "
+     r"time stamps of a sequence must not decrease"),
+    ("time_goes_back_in_a_sequence", HEADER + b",t,sequence\nv1.npy,0,0,0.1,2,0\n"
+     b"v2.npy,0,0,0.2,1,0\n", r"f\.csv line 3: t = 1 s goes back from t = 2 s on line 2"),
+    ("duplicate_column", b"file,fx,fy,fz,fz\nv1.npy,0,0,0.1,9\nv2.npy,0,0,0.2,9\n",
+     r"f\.csv line 1: column 'fz' appears twice \(columns 4 and 5\); keep one$"),
+    ("duplicate_column_other_case", b"file,fx,fy,FZ, fz \nv1.npy,0,0,0.1,9\n",
+     r"f\.csv line 1: column 'fz' appears twice \(columns 4 and 5\)"),
+    ("a_field_too_many", HEADER + b"\nv1.npy,0,0,0.1\nv2.npy,0,0.5,0,0.2\n",
+     r"f\.csv line 3: 5 fields, the header has 4 \(a comma too many\?\)$"),
+    ("unterminated_quote", HEADER + b'\nv1.npy,0,0,0.1\n"v2.npy,0,0,0.2\n',
+     r"f\.csv line 3: fx = '' is not a number$"),
+    ("a_field_over_128_kib", HEADER + b"\nv1.npy,0,0,0." + b"1" * 200_000 + b"\n",
+     r"f\.csv: not a readable CSV file \(field larger than field limit \(131072\)\)$"),
+]
+
+
+@pytest.mark.parametrize("content, pattern", [c[1:] for c in CSVS], ids=[c[0] for c in CSVS])
+def test_a_bad_forces_csv_is_one_line_naming_it(content, pattern, folder, tmp_path, capsys):
+    (tmp_path / "f.csv").write_bytes(content)
+    before = snapshot(tmp_path)
+    code, _, err = _import(capsys, "folder", folder, tmp_path / "d.h5", "--forces",
+                           tmp_path / "f.csv")
+    assert_one_line_error(code, err, 2, pattern)
+    assert snapshot(tmp_path) == before
+
+
+SOUND = [
+    ("bom_and_crlf", b"\xef\xbb\xbffile,fx,fy,fz\r\nv1.npy,0,0,0.1\r\nv2.npy,0,0,0.2\r\n"),
+    ("utf8_labels_and_a_trailing_comma", "file,fx,fy,fz,subject,\nv1.npy,0,0,0.1,Schwein-ä,\n"
+     "v2.npy,0,0,0.2,Schwein-ö,\n".encode()),
+    ("equal_time_stamps", HEADER + b",t\nv1.npy,0,0,0.1,1\nv2.npy,0,0,0.2,1\n"),
+    ("time_restarts_in_another_sequence", HEADER + b",t,sequence\nv1.npy,0,0,0.1,5,0\n"
+     b"v2.npy,0,0,0.2,1,1\n"),
+    ("empty_time", HEADER + b",t\nv1.npy,0,0,0.1,\nv2.npy,0,0,0.2,\n"),
+]
+
+
+@pytest.mark.parametrize("content", [c[1] for c in SOUND], ids=[c[0] for c in SOUND])
+def test_sound_forces_csvs_still_import(content, folder, tmp_path, capsys):
+    (tmp_path / "f.csv").write_bytes(content)
+    code, out, err = _import(capsys, "folder", folder, tmp_path / "d.h5", "--forces",
+                             tmp_path / "f.csv")
+    assert code == 0, err
+    assert (tmp_path / "d.h5").is_file()
+
+
+# -- 4. forged Thorlabs .oct archives ------------------------------------------------------
+OCT_HEADER = """<?xml version="1.0" encoding="utf-8"?>
+<Ocity>
+  <Acquisition><RefractiveIndex>{n}</RefractiveIndex></Acquisition>
+  <DataFiles>
+    <DataFile Type="Real" SizeZ="{z}" SizeX="{x}" SizeY="{y}" BytesPerPixel="{bpp}"
+              RangeZ="{rz}" RangeX="{rx}" RangeY="{ry}">data\\Intensity.data</DataFile>
+  </DataFiles>
+</Ocity>
+"""
+OCT_GOOD = {"n": 1.4, "z": 8, "x": 4, "y": 6, "bpp": 4, "rz": 0.56, "rx": 1.2, "ry": 0.8}
+
+
+def _oct(path, data: bytes | None = None, **header):
+    """A .oct ZIP with ``Header.xml`` (``OCT_GOOD`` with ``header`` changes) and an
+    intensity member holding ``data`` (default: the bytes the good header needs)."""
+    import zipfile
+
+    fields = {**OCT_GOOD, **header}
+    if data is None:
+        data = np.random.default_rng(0).uniform(20, 90, 8 * 4 * 6).astype("<f4").tobytes()
+    with zipfile.ZipFile(path, "w") as archive:
+        archive.writestr("Header.xml", OCT_HEADER.format(**fields))
+        archive.writestr("data/Intensity.data", data)
+    return path
+
+
+def _forge_declared_size(path, member: str, size: int) -> None:
+    """Rewrite the uncompressed size ``member`` declares (local header and central
+    directory), as a zip bomb's few bytes claim gigabytes."""
+    import struct
+
+    raw = bytearray(path.read_bytes())
+    name = member.encode()
+    for signature, offset in ((b"PK\x03\x04", 22), (b"PK\x01\x02", 24)):
+        start = 0
+        while (start := raw.find(signature, start)) >= 0:
+            name_at = start + (30 if signature == b"PK\x03\x04" else 46)
+            if raw[name_at:name_at + len(name)] == name:
+                raw[start + offset:start + offset + 4] = struct.pack("<I", size)
+            start += 4
+    path.write_bytes(bytes(raw))
+
+
+def _bomb(t):
+    path = _oct(t / "s0.oct")
+    _forge_declared_size(path, "data/Intensity.data", 0xFFFF_FFF0)
+
+
+def _header_bomb(t):
+    path = _oct(t / "s0.oct")
+    _forge_declared_size(path, "Header.xml", 0xFFFF_FFF0)
+
+
+def _stored_bad_crc(t):
+    import zipfile
+
+    raw = np.zeros(8 * 4 * 6, "<f4").tobytes()
+    with zipfile.ZipFile(t / "s0.oct", "w") as archive:
+        archive.writestr("Header.xml", OCT_HEADER.format(**OCT_GOOD))
+        archive.writestr("data/Intensity.data", raw)
+    blob = bytearray((t / "s0.oct").read_bytes())
+    blob[blob.find(raw) + 5] ^= 0xFF                   # one byte of the (stored) data flipped
+    (t / "s0.oct").write_bytes(bytes(blob))
+
+
+def _all_nan(t):
+    _oct(t / "s0.oct", data=np.full(8 * 4 * 6, np.nan, "<f4").tobytes())
+
+
+OCTS = [
+    ("negative_size", lambda t: _oct(t / "s0.oct", z=-8, x=-4),
+     r"s0\.oct: Header\.xml DataFile SizeZ='-8' must be a positive number of pixels$"),
+    ("zero_size", lambda t: _oct(t / "s0.oct", data=b"", y=0),
+     r"s0\.oct: Header\.xml DataFile SizeY='0' must be a positive number of pixels$"),
+    ("absurd_sizes", lambda t: _oct(t / "s0.oct", z=100000, x=100000, y=100000),
+     r"s0\.oct: Header\.xml DataFile 100000 x 100000 x 100000 x 4 B: 3\.6 PiB exceeds "
+     r"the limit of 2\.0 GiB \(uncompressed size of one imported volume\); raise it with "
+     r"HYBRIDFORCE_MAX_IMPORT_VOLUME_BYTES=N if you mean it$"),
+    ("bytes_per_pixel_nan", lambda t: _oct(t / "s0.oct", bpp="nan"),
+     r"s0\.oct: Header\.xml DataFile Type='Real' with BytesPerPixel=nan is not a supported"),
+    ("zip_bomb", _bomb,
+     r"s0\.oct: data/Intensity\.data \(uncompressed, as the archive declares it\): 4\.0 GiB "
+     r"exceeds the limit of 2\.0 GiB \(uncompressed size of one imported volume\)"),
+    ("header_bomb", _header_bomb,
+     r"s0\.oct: Header\.xml \(uncompressed, as the archive declares it\): 4\.0 GiB exceeds "
+     r"the limit of 16\.0 MiB"),
+    ("damaged_member", _stored_bad_crc,
+     r"s0\.oct: cannot read data/Intensity\.data from the archive \(Bad CRC-32 for file "
+     r"'data/Intensity\.data'\); the file is damaged"),
+    ("zero_range", lambda t: _oct(t / "s0.oct", rz=0),
+     r"s0\.oct: Header\.xml gives no usable voxel spacing \(RangeZ=0; ranges and the "
+     r"refractive index must be finite and positive\); pass --spacing DZ DY DX \(mm\)$"),
+    ("nan_range", lambda t: _oct(t / "s0.oct", rx="NaN"),
+     r"s0\.oct: Header\.xml gives no usable voxel spacing \(RangeX=nan;"),
+    ("negative_range_and_index", lambda t: _oct(t / "s0.oct", ry=-0.8, n=-1),
+     r"no usable voxel spacing \(RangeY=-0\.8, RefractiveIndex=-1;"),
+    ("infinite_index", lambda t: _oct(t / "s0.oct", n="inf"),
+     r"no usable voxel spacing \(RefractiveIndex=inf;"),
+    ("spacing_underflows_to_zero", lambda t: _oct(t / "s0.oct", rz="5e-324"),
+     r"no usable voxel spacing \(spacing 0 x 0\.133333 x 0\.3 mm;"),
+    ("spacing_overflows", lambda t: _oct(t / "s0.oct", rz="1e308", n=10),
+     r"no usable voxel spacing \(spacing inf x 0\.133333 x 0\.3 mm;"),
+    ("all_nan_reference", _all_nan,
+     r"s0\.oct: no finite dB value to set the display window from"),
+]
+
+
+@pytest.mark.parametrize("setup, pattern", [c[1:] for c in OCTS], ids=[c[0] for c in OCTS])
+def test_a_forged_thorlabs_archive_is_one_line(setup, pattern, tmp_path, capsys):
+    setup(tmp_path)
+    _oct(tmp_path / "s1.oct")
+    _csv(tmp_path / "f.csv", "file,fx,fy,fz\ns1.oct,0,0,0.1\n")
+    before = snapshot(tmp_path)
+    code, _, err = run_main(capsys, "import", "thorlabs", tmp_path, "-o", tmp_path / "d.h5",
+                            "--forces", tmp_path / "f.csv")
+    assert_one_line_error(code, err, 2, pattern)
+    assert snapshot(tmp_path) == before
+
+
+def test_a_bad_header_spacing_is_overridden_by_spacing_and_never_written(tmp_path, capsys):
+    from hybridforce.data import load_dataset
+
+    for k in range(2):
+        _oct(tmp_path / f"s{k}.oct", rz=0, rx="nan")
+    _csv(tmp_path / "f.csv", "file,fx,fy,fz\ns1.oct,0,0,0.1\n")
+    code, _, err = run_main(capsys, "import", "thorlabs", tmp_path, "-o", tmp_path / "d.h5",
+                            "--forces", tmp_path / "f.csv", "--spacing", 0.1, 0.2, 0.3)
+    assert code == 0, err
+    assert load_dataset(tmp_path / "d.h5").spacing_mm == (0.1, 0.2, 0.3)
+
+
+def test_the_volume_limit_can_be_raised_and_lowered(tmp_path, monkeypatch):
+    from hybridforce.data.thorlabs import read_thorlabs_oct
+    from hybridforce.errors import InputError
+
+    path = _oct(tmp_path / "s0.oct")                              # 768 bytes of data
+    monkeypatch.setenv("HYBRIDFORCE_MAX_IMPORT_VOLUME_BYTES", "700")
+    with pytest.raises(InputError, match=r"768 B exceeds the limit of 700 B"):
+        read_thorlabs_oct(path)
+    monkeypatch.setenv("HYBRIDFORCE_MAX_IMPORT_VOLUME_BYTES", "768")
+    assert read_thorlabs_oct(path).data.shape == (8, 6, 4)
+
+
+# -- 5. damaged dataset files, refused when opened ------------------------------------------
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from hybridforce.sim import simulate_dataset
+
+    path = tmp_path_factory.mktemp("data") / "d.h5"
+    return simulate_dataset(path, preset="phantom", n_pairs=6, shape=(16, 16, 16), workers=1,
+                            compression="none")
+
+
+def _replace(f, key, data, **kwargs):
+    attrs = dict(f[key].attrs)
+    del f[key]
+    f.create_dataset(key, data=data, **kwargs)
+    f[key].attrs.update(attrs)
+
+
+def _set(key, index, value):
+    def damage(f):
+        f[key][index] = value
+    return damage
+
+
+def _rows(key, n):
+    def damage(f):
+        _replace(f, key, f[key][()][:n])
+    return damage
+
+
+def _strings(key):
+    def damage(f):
+        import h5py
+
+        shape = f[key].shape
+        _replace(f, key, np.full(shape, "0.5", dtype=object), dtype=h5py.string_dtype())
+    return damage
+
+
+def _attr(name, value):
+    def damage(f):
+        f.attrs[name] = value
+    return damage
+
+
+def _targets_with_rows(n):
+    def damage(f):
+        d = f["samples"].create_dataset("targets", data=np.zeros((n, 2)))
+        d.attrs["names"] = '["a", "b"]'
+        d.attrs["units"] = '["mm", "mm"]'
+    return damage
+
+
+DAMAGED = [
+    ("reference_index_too_large", _set("samples/reference_index", 4, 99),
+     r"d\.h5: damaged hybridforce dataset \(/samples/reference_index has 1 value\(s\) outside "
+     r"\[0, \d+\), the references stored \(sample 4: 99\)\)$"),
+    ("reference_index_negative", _set("samples/reference_index", 0, -1),
+     r"/samples/reference_index has 1 value\(s\) outside \[0, \d+\), the references stored "
+     r"\(sample 0: -1\)"),
+    ("reference_index_not_whole", lambda f: _replace(
+        f, "samples/reference_index", f["samples/reference_index"][()] + 0.5),
+     r"/samples/reference_index holds values that are not whole numbers\)$"),
+    ("force_rows_short", _rows("samples/force", 5),
+     r"d\.h5: damaged hybridforce dataset \(/samples/force has 5 rows for the 6 samples of "
+     r"/deformed\)$"),
+    ("time_rows_long", lambda f: _replace(f, "samples/time_s", np.zeros(9)),
+     r"/samples/time_s has 9 rows for the 6 samples of /deformed\)$"),
+    ("force_of_two_columns", lambda f: _replace(f, "samples/force", np.zeros((6, 2))),
+     r"/samples/force has shape \(6, 2\), expected \(6, 3\)\)$"),
+    ("targets_rows_short", _targets_with_rows(4),
+     r"/samples/targets has 4 rows for the 6 samples of /deformed\)$"),
+    ("names_rows_short", lambda f: f.create_dataset("samples/name", data=["a.npy"] * 3),
+     r"/samples/name has 3 rows for the 6 samples of /deformed\)$"),
+    ("deformed_as_strings", _strings("deformed"),
+     r"d\.h5: damaged hybridforce dataset \(/deformed holds string values, not numbers "
+     r"\(volumes are float16 or uint8 intensities\)\)$"),
+    ("references_as_fixed_strings", lambda f: _replace(
+        f, "references", np.full(f["references"].shape, b"x", dtype="S1")),
+     r"/references holds string values, not numbers"),
+    ("forces_as_strings", _strings("samples/force"),
+     r"/samples/force holds string values, not numbers\)$"),
+    ("references_of_another_shape", lambda f: _replace(
+        f, "references", np.zeros((f["references"].shape[0], 8, 16, 16), np.float16)),
+     r"/references have volume shape \(8, 16, 16\), not \(16, 16, 16\)\)$"),
+    ("spacing_nan", _attr("spacing_mm", np.array([np.nan, 0.1, 0.1])),
+     r"\(spacing_mm \(nan, 0\.1, 0\.1\) is not three finite positive numbers\)$"),
+    ("spacing_zero", _attr("spacing_mm", np.array([0.01, 0.0, 0.1])),
+     r"\(spacing_mm \(0\.01, 0\.0, 0\.1\) is not three finite positive numbers\)$"),
+    ("spacing_two_numbers", _attr("spacing_mm", np.array([0.01, 0.1])),
+     r"\(spacing_mm \(0\.01, 0\.1\) is not three finite positive numbers\)$"),
+]
+
+
+def _damaged(dataset, folder, damage):
+    import shutil
+
+    import h5py
+
+    path = folder / "d.h5"
+    shutil.copy(dataset, path)
+    with h5py.File(path, "r+") as f:
+        damage(f)
+    return path
+
+
+@pytest.mark.parametrize("damage, pattern", [c[1:] for c in DAMAGED],
+                         ids=[c[0] for c in DAMAGED])
+def test_info_on_a_damaged_dataset_is_one_line(damage, pattern, dataset, tmp_path, capsys):
+    path = _damaged(dataset, tmp_path, damage)
+    for json_flag in ([], ["--json"]):
+        code, out, err = run_main(capsys, "info", path, *json_flag)
+        assert_one_line_error(code, err, 2, pattern)
+        assert out == ""
+
+
+@pytest.mark.parametrize("damage, pattern", [c[1:] for c in DAMAGED],
+                         ids=[c[0] for c in DAMAGED])
+def test_a_damaged_dataset_is_refused_by_load_dataset(damage, pattern, dataset, tmp_path):
+    from hybridforce.data import load_dataset
+    from hybridforce.errors import InputError
+
+    path = _damaged(dataset, tmp_path, damage)
+    with pytest.raises(InputError, match=pattern.replace("$", "")):
+        load_dataset(path)
+
+
+@pytest.mark.parametrize("damage, pattern", [c[1:] for c in DAMAGED[:2] + DAMAGED[3:4]
+                                             + DAMAGED[8:9]],
+                         ids=["reference_index", "reference_index_negative", "force_rows",
+                              "deformed_as_strings"])
+def test_a_study_on_a_damaged_dataset_is_one_line(damage, pattern, dataset, tmp_path, capsys,
+                                                  monkeypatch):
+    _damaged(dataset, tmp_path, damage)
+    (tmp_path / "s.yaml").write_text(
+        "name: s\ndataset: {path: d.h5}\n"
+        "pipelines: [{name: p, features: [flow], estimator: ridge}]\n"
+        "report: {enabled: false}\n")
+    monkeypatch.chdir(tmp_path)
+    code, _, err = run_main(capsys, "study", "run", "s.yaml", "--out", "out")
+    assert_one_line_error(code, err, 2, pattern)
+    assert not (tmp_path / "out" / "results.json").exists()
+
+
+def test_the_undamaged_dataset_still_opens(dataset, capsys):
+    code, out, err = run_main(capsys, "info", dataset)
+    assert code == 0, err
+    assert "6" in out
+
+
+# -- a spacing that is not finite and positive is never written ----------------------------
+def _recording(path, spacing):
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        f.create_dataset("vols", data=np.zeros((3, *SHAPE), np.uint8))
+        f.create_dataset("forces_t_mean", data=np.zeros((3, 3)))
+        f.create_dataset("indices_0", data=np.array([0]))
+        f.attrs["spacing_mm"] = spacing
+    return path
+
+
+@pytest.mark.parametrize("spacing, pattern", [
+    (np.array([np.nan, 0.1, 0.1]), r"r\.h5: attribute spacing_mm must be three finite "
+     r"positive numbers \(dz, dy, dx\) in mm, got \(nan, 0\.1, 0\.1\)$"),
+    (np.array([0.01, -0.1, 0.1]), r"r\.h5: attribute spacing_mm must be three finite positive"),
+    (np.array([0.01, 0.1]), r"r\.h5: attribute spacing_mm must be three numbers \(dz, dy, dx\)"),
+], ids=["nan", "negative", "two_numbers"])
+def test_a_recording_with_a_bad_spacing_attribute_is_one_line(spacing, pattern, tmp_path,
+                                                              capsys):
+    _recording(tmp_path / "r.h5", spacing)
+    before = snapshot(tmp_path)
+    code, _, err = run_main(capsys, "import", "recording4d", tmp_path / "r.h5", "-o",
+                            tmp_path / "d.h5")
+    assert_one_line_error(code, err, 2, pattern)
+    assert snapshot(tmp_path) == before
+
+
+def test_the_dataset_writer_refuses_a_spacing_that_is_not_finite_and_positive(tmp_path):
+    from hybridforce.data import DatasetWriter
+    from hybridforce.errors import InputError
+
+    with pytest.raises(InputError, match=r"spacing_mm must be three finite positive"):
+        DatasetWriter(tmp_path / "d.h5", shape=SHAPE, spacing_mm=(0.0, 0.1, 0.1),
+                      n_references=1, n_samples=1)
