@@ -50,6 +50,15 @@ pipelines:
     description: surface-registration descriptors, Gaussian process
     features: [surface]
     estimator: gaussian_process
+  # The volumes are area-averaged to 32 x 16 x 16 before the network (input_shape): at the
+  # full 512 x 64 x 64 a CPU trains far too slowly, and at 64 x 32 x 32 (32 s per epoch)
+  # the network was still improving when a 9-minute budget ended it after 17 epochs.
+  # Trained until early stopping (patience 4) within a 9-minute budget.
+  - name: siamcnn
+    description: SIAMCNN on volumes averaged to 32 x 16 x 16, width 6, until early stopping
+    cnn: {architecture: siamcnn, width: 6, batch_size: 8, learning_rate: 1.0e-3,
+          input_shape: [32, 16, 16], max_epochs: 100, patience: 4, lr_patience: 2,
+          max_train_time_s: 540}
 
 metrics:
   latency_pairs: 5
