@@ -58,3 +58,60 @@ def test_the_fill_values_are_saved_with_the_pipeline(tmp_path):
     np.testing.assert_array_equal(loaded.feature_fill_, pipe.feature_fill_)
     query = np.array([[np.nan, 0.1, np.nan]])
     np.testing.assert_allclose(loaded.predict_features(query), pipe.predict_features(query))
+
+
+def test_the_std_calibrated_on_validation_pairs_matches_their_errors(tmp_path):
+    from hybridforce.estimators import GaussianProcessForceEstimator
+    from hybridforce.pipeline import InputContract
+    from hybridforce.pipeline.force_pipeline import rms_z_scores
+
+    rng = np.random.default_rng(3)
+    F = rng.uniform(-1, 1, size=(120, 2))
+    y = np.c_[np.sin(2 * F[:, 0]), F[:, 1] ** 2, F.sum(axis=1)] + rng.normal(0, 0.05, (120, 3))
+    contract = InputContract(shape=(16, 16, 16), spacing_mm=(0.1, 0.1, 0.1))
+
+    def pipeline(calibration):
+        pipe = ForcePipeline([], GaussianProcessForceEstimator(random_state=0),
+                             contract=contract, std_calibration=calibration)
+        pipe.features = [object()]
+        return pipe.fit_features(F[:80], y[:80], F[80:100], y[80:100], widths=[2])
+
+    plain, calibrated = pipeline("none"), pipeline("validation")
+    assert plain.std_scale_ is None
+    mean, std = plain.predict_features(F[80:100], return_std=True)
+    expected = np.sqrt(np.mean(((y[80:100] - mean) / std) ** 2, axis=0))
+    np.testing.assert_allclose(calibrated.std_scale_, expected)
+    np.testing.assert_allclose(rms_z_scores(y[80:100], mean, std * expected), 1.0)
+    m2, s2 = calibrated.predict_features(F[100:], return_std=True)
+    m1, s1 = plain.predict_features(F[100:], return_std=True)
+    np.testing.assert_allclose(m2, m1)
+    np.testing.assert_allclose(s2, s1 * expected)
+    with pytest.raises(InputError, match="std_calibration"):
+        ForcePipeline([], None, std_calibration="test")
+
+
+def test_a_saved_std_scale_is_loaded_and_checked(tmp_path):
+    import json
+
+    from hybridforce.estimators import GaussianProcessForceEstimator
+    from hybridforce.features import FlowFeatures
+    from hybridforce.pipeline import InputContract
+
+    rng = np.random.default_rng(4)
+    F = rng.normal(size=(60, 2))
+    y = np.c_[F[:, 0], F[:, 1], F.sum(axis=1)] + rng.normal(0, 0.1, (60, 3))
+    contract = InputContract(shape=(16, 16, 16), spacing_mm=(0.1, 0.1, 0.1))
+    pipe = ForcePipeline([FlowFeatures(spacing_mm=(0.1, 0.1, 0.1))],
+                         GaussianProcessForceEstimator(random_state=0), contract=contract,
+                         std_calibration="validation")
+    pipe.fit_features(F[:40], y[:40], F[40:], y[40:], widths=[2])
+    pipe.save(tmp_path / "m")
+    loaded = ForcePipeline.load(tmp_path / "m")
+    np.testing.assert_array_equal(loaded.std_scale_, pipe.std_scale_)
+    np.testing.assert_allclose(loaded.predict_features(F[:3], return_std=True)[1],
+                               pipe.predict_features(F[:3], return_std=True)[1])
+    doc = json.loads((tmp_path / "m" / "pipeline.json").read_text())
+    doc["std_scale"] = [1.0, -2.0, 1.0]
+    (tmp_path / "m" / "pipeline.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="std_scale must be 3 finite positive"):
+        ForcePipeline.load(tmp_path / "m")

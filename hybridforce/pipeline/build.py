@@ -7,7 +7,7 @@ The description is the plain-data form of a study YAML's pipeline entry (what
      "features": [{"name": "flow", "params": {}}],          # hybrid
      "estimator": {"name": "gaussian_process", "params": {}},
      "smoother": {"name": "kalman", "params": {}} | None,
-     "cnn": None}
+     "cnn": None, "std_calibration": "none" | "validation"}      # optional
     {"name": "siamcnn", "features": None, "estimator": None, "smoother": None,
      "cnn": {"architecture": "siamcnn", "width": 16, ...}}    # CNN
 
@@ -56,7 +56,8 @@ def build_pipeline(description: Mapping[str, Any], *, contract: InputContract,
     if cnn is not None:
         params = {k: v for k, v in cnn.items() if k != "architecture"}
         estimator = build_component("architecture", cnn["architecture"], params, seed=seed)
-        return ForcePipeline([], estimator, name=name, contract=contract)
+        return ForcePipeline([], estimator, name=name, contract=contract,
+                             std_calibration=description.get("std_calibration") or "none")
     if not description.get("features") or not description.get("estimator"):
         raise InputError(f"pipeline {name!r}: needs 'features' and 'estimator', or 'cnn'")
     features = [build_component("feature", *_component(stage), spacing_mm=contract.spacing_mm)
@@ -65,4 +66,5 @@ def build_pipeline(description: Mapping[str, Any], *, contract: InputContract,
     smoother = None
     if description.get("smoother"):
         smoother = build_component("smoother", *_component(description["smoother"]))
-    return ForcePipeline(features, estimator, smoother, name=name, contract=contract)
+    return ForcePipeline(features, estimator, smoother, name=name, contract=contract,
+                         std_calibration=description.get("std_calibration") or "none")

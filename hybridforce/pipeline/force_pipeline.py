@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from hybridforce.atomic import atomic_write_json
-from hybridforce.errors import InputError
+from hybridforce.errors import InputError, look_up_option
 from hybridforce.jsonfile import read_json_file
 from hybridforce.pipeline import registry
 from hybridforce.pipeline.contract import InputContract
@@ -46,6 +46,8 @@ logger = logging.getLogger(__name__)
 PIPELINE_FILE = "pipeline.json"
 PIPELINE_SCHEMA = "hybridforce.pipeline"
 PIPELINE_SCHEMA_VERSION = 2
+#: How the predictive std may be recalibrated after fitting (see ForcePipeline).
+STD_CALIBRATIONS = ("none", "validation")
 
 
 def _ensure_fitted(transformer, X) -> None:
@@ -98,13 +100,23 @@ class ForcePipeline:
     ----------
     feature_names_ : list of str
         Names of the concatenated features, after fitting.
+    std_calibration : {"none", "validation"}
+        ``"validation"``: after fitting, the estimator's predictive std of each target column
+        is multiplied by ``std_scale_``, the rms z-score ``sqrt(mean(((y - mean) / std)**2))``
+        of the validation pairs (variance recalibration, fitted on pairs the estimator did
+        not see); a pipeline fitted without validation pairs keeps a scale of 1.
+    std_scale_ : ndarray of shape (n_targets,) or None
+        The fitted scale (None: not calibrated).
     feature_fill_ : ndarray of shape (n_features,)
         The value that replaces a missing (NaN) feature: its mean over the training pairs
         (0 where no training pair has it).
     """
 
     def __init__(self, features=None, estimator=None, smoother=None, *, name: str | None = None,
-                 contract: InputContract | None = None):
+                 contract: InputContract | None = None, std_calibration: str = "none"):
+        self.std_calibration = look_up_option(std_calibration, STD_CALIBRATIONS,
+                                              what="std_calibration")
+        self.std_scale_ = None
         self.features = list(features or [])
         self.estimator = estimator
         self.smoother = smoother
@@ -149,6 +161,8 @@ class ForcePipeline:
         if self.kind == "cnn":
             self._fit_estimator(X, y, X_val, y_val)
             self.feature_names_ = []
+            if X_val is not None and y_val is not None:
+                self._calibrate_std(lambda: self._predict_estimator(X_val, True), y_val)
             return self
         blocks = [np.asarray(t.fit(X, y).transform(X), dtype=np.float64).reshape(len(X), -1)
                   for t in self.features]
@@ -193,7 +207,20 @@ class ForcePipeline:
         F_val = None if F_val is None else self._fill_missing(F_val)
         self._fit_estimator(self._fill_missing(F), np.asarray(y, dtype=np.float64), F_val,
                             y_val)
+        if F_val is not None and y_val is not None:
+            self._calibrate_std(lambda: self._predict_estimator(F_val, True), y_val)
         return self
+
+    def _calibrate_std(self, predict_val, y_val) -> None:
+        """Fit ``std_scale_`` on the validation pairs (``std_calibration="validation"``)."""
+        self.std_scale_ = None
+        if self.std_calibration != "validation" or not self.has_std:
+            return
+        mean, std = predict_val()
+        y_val = np.asarray(y_val, dtype=np.float64).reshape(mean.shape)
+        self.std_scale_ = rms_z_scores(y_val, mean, std)
+        logger.info("pipeline %s: predictive std rescaled by %s on %d validation pairs",
+                    self.name, np.array2string(self.std_scale_, precision=3), len(y_val))
 
     def _fill_missing(self, F) -> np.ndarray:
         """F with NaN features replaced by ``feature_fill_`` (F itself when none is NaN)."""
@@ -233,7 +260,10 @@ class ForcePipeline:
         if return_std:
             if self.has_std:
                 mean, std = self.estimator.predict(X, return_std=True)
-                return np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
+                std = np.asarray(std, dtype=np.float64)
+                if self.std_scale_ is not None:
+                    std = std * self.std_scale_.reshape((1,) * (std.ndim - 1) + (-1,))
+                return np.asarray(mean, dtype=np.float64), std
             return np.asarray(self.estimator.predict(X), dtype=np.float64), None
         return np.asarray(self.estimator.predict(X), dtype=np.float64)
 
@@ -327,6 +357,9 @@ class ForcePipeline:
             "feature_names": list(getattr(self, "feature_names_", [])),
             "feature_fill": (None if getattr(self, "feature_fill_", None) is None
                              else [float(v) for v in self.feature_fill_]),
+            "std_calibration": self.std_calibration,
+            "std_scale": (None if self.std_scale_ is None
+                          else [float(v) for v in self.std_scale_]),
             "smoother": None if self.smoother is None else
             registry.registered_name("smoother", self.smoother),
         })
@@ -356,7 +389,11 @@ class ForcePipeline:
                                                      spacing_mm=spacing))
         smoother = load_estimator(directory / "smoother") if doc.get("smoother") else None
         pipe = cls(features, load_estimator(directory / "estimator"), smoother,
-                   name=doc.get("name"), contract=contract)
+                   name=doc.get("name"), contract=contract,
+                   std_calibration=doc.get("std_calibration") or "none")
+        if doc.get("std_scale") is not None:
+            pipe.std_scale_ = _positive_scales(doc["std_scale"], contract.target.n_columns,
+                                               directory)
         pipe.feature_names_ = list(doc.get("feature_names", []))
         fill = doc.get("feature_fill")
         if fill is not None:
@@ -371,6 +408,33 @@ def training_means(F: np.ndarray) -> np.ndarray:
     counts = finite.sum(axis=0)
     sums = np.where(finite, F, 0.0).sum(axis=0)
     return np.divide(sums, counts, out=np.zeros(F.shape[1]), where=counts > 0)
+
+
+def rms_z_scores(y_true, mean, std) -> np.ndarray:
+    """Per column, ``sqrt(mean(((y_true - mean) / std) ** 2))`` over the finite rows (1 for a
+    column without any): the factor that makes the std match the errors' rms."""
+    y_true, mean, std = (np.asarray(a, dtype=np.float64) for a in (y_true, mean, std))
+    z = (y_true - mean) / np.where(std > 0, std, np.nan)
+    z = z.reshape(len(z), -1)
+    finite = np.isfinite(z)
+    counts = finite.sum(axis=0)
+    squares = np.where(finite, z, 0.0) ** 2
+    scale = np.sqrt(np.divide(squares.sum(axis=0), counts, out=np.ones(z.shape[1]),
+                              where=counts > 0))
+    return np.where(scale > 0, scale, 1.0)
+
+
+def _positive_scales(values, n_targets: int, directory: Path) -> np.ndarray:
+    """The saved ``std_scale`` list, checked: one finite positive value per target."""
+    try:
+        scale = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        scale = None
+    if scale is None or scale.shape != (n_targets,) or not np.all(np.isfinite(scale)) or \
+            np.any(scale <= 0):
+        raise InputError(f"{directory / PIPELINE_FILE}: std_scale must be {n_targets} finite "
+                         "positive numbers (one per target column)")
+    return scale
 
 
 def _feature_fill(values, n_features: int, directory: Path) -> np.ndarray:

@@ -198,6 +198,10 @@ class PipelineSpec(_Model):
         "order on streaming data sets.")
     cnn: CNNSpec | None = Field(None, description="End-to-end CNN instead of features + "
                                 "estimator.")
+    std_calibration: Literal["none", "validation"] = Field(
+        "none", description="validation: rescale the estimator's predictive std per target "
+        "column so that its rms z-score on the validation split is 1 (for estimators with "
+        "a std, e.g. the GP); none: use the std as the estimator gives it.")
 
     @model_validator(mode="after")
     def _hybrid_or_cnn(self):
