@@ -7,7 +7,7 @@
 # Import the volumes first (the 1,000 shared ones, or your own copy of the public 5,000):
 #   hybridforce import needle_poses ../shared/data/oct-needle-poses -o data/real/needle_poses.h5
 #   hybridforce study run pipelines/needle_pose.yaml
-# A run on the 1,000 volumes takes about 20 minutes on 2 CPU cores, most of it the flow on
+# A run on the 1,000 volumes takes 12-18 minutes on 2 CPU cores, most of it the flow on
 # the tall 512-row volumes and the CNN. For a split by acquisition time (train on the
 # earliest 80 %, test on the latest 10 %, drift included), set split.kind: time.
 name: needle_pose
@@ -25,6 +25,9 @@ split:
   ratios: [0.8, 0.1, 0.1]
   seed: 0
 
+# The GP pipelines rescale their predictive std on the validation split
+# (std_calibration: validation), so that the 2-sigma band is calibrated on pairs the GP did
+# not see (without it: 2-sigma coverage 0.917 for needle_gp on the test split).
 pipelines:
   - name: registration_ridge
     description: ICP of the needle surface onto the zero pose, a linear frame calibration
@@ -38,6 +41,7 @@ pipelines:
     description: needle geometry, moments, ICP and artefact bands, Gaussian process
     features: [needle_pose]
     estimator: gaussian_process
+    std_calibration: validation
   - name: flow_ridge
     description: optical-flow descriptors (two coarse levels), ridge regression
     features: [{flow: {flow_params: {iterations: [4, 4, 0, 0]}}}]
@@ -46,10 +50,12 @@ pipelines:
     description: optical-flow descriptors (two coarse levels), Gaussian process
     features: [{flow: {flow_params: {iterations: [4, 4, 0, 0]}}}]
     estimator: gaussian_process
+    std_calibration: validation
   - name: surface_gp
     description: surface-registration descriptors, Gaussian process
     features: [surface]
     estimator: gaussian_process
+    std_calibration: validation
   # The volumes are area-averaged to 32 x 16 x 16 before the network (input_shape): at the
   # full 512 x 64 x 64 a CPU trains far too slowly, and at 64 x 32 x 32 (32 s per epoch)
   # the network was still improving when a 9-minute budget ended it after 17 epochs.
