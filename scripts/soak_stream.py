@@ -160,7 +160,10 @@ def main(argv=None) -> int:
     record = out / "stream.jsonl"
     server = subprocess.Popen([sys.executable, "-m", "hybridforce", "-q", "stream",
                                "--model", str(model), "--source", f"tcp:127.0.0.1:{port}",
-                               "--out", str(record), "--force", "--idle-timeout", "30"])
+                               "--out", str(record), "--force", "--idle-timeout", "30",
+                               # room for the frames that arrive while the first estimate
+                               # warms up, so that only the bad clients could cost a frame
+                               "--queue-size", "16"])
     stop_good, stop_bad = threading.Event(), threading.Event()
     sent: list[tuple[float, float]] = []
     memory: list[tuple[float, int]] = []
