@@ -7,7 +7,7 @@
 # Import the volumes first (the 1,000 shared ones, or your own copy of the public 5,000):
 #   hybridforce import needle_poses ../shared/data/oct-needle-poses -o data/real/needle_poses.h5
 #   hybridforce study run pipelines/needle_pose.yaml
-# A run on the 1,000 volumes takes 12-18 minutes on 2 CPU cores, most of it the flow on
+# A run on the 1,000 volumes takes about 12 minutes on 2 CPU cores, most of it the flow on
 # the tall 512-row volumes and the CNN. For a split by acquisition time (train on the
 # earliest 80 %, test on the latest 10 %, drift included), set split.kind: time.
 name: needle_pose
