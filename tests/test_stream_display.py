@@ -2,6 +2,7 @@
 
 import http.client
 import json
+import os
 import shutil
 import socket
 import threading
@@ -310,11 +311,20 @@ CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
 @pytest.fixture(scope="module")
 def browser(tmp_path_factory):
     """Headless Debian Chromium driven through its own chromedriver (nothing downloaded)."""
+    # 'bash install.sh test' installs both; a missing browser is a broken install and fails,
+    # unless a developer opts out explicitly
+    opted_out = os.environ.get("HYBRIDFORCE_SKIP_BROWSER_TEST") == "1"
     if not (Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()):
-        pytest.skip("Chromium and chromedriver are not installed (Debian packages chromium "
-                    "and chromium-driver; 'bash install.sh test' installs them)")
-    webdriver = pytest.importorskip("selenium.webdriver",
-                                    reason="selenium is not installed (the test extra)")
+        message = ("Chromium and chromedriver are not installed (Debian packages chromium "
+                   "and chromium-driver; 'bash install.sh test' installs them; "
+                   "HYBRIDFORCE_SKIP_BROWSER_TEST=1 skips this test)")
+        if opted_out:
+            pytest.skip(message)
+        pytest.fail(message)
+    try:
+        from selenium import webdriver
+    except ImportError:
+        pytest.fail("selenium is not installed (the test extra: 'bash install.sh test')")
     from selenium.webdriver.chrome.service import Service
 
     options = webdriver.ChromeOptions()
