@@ -16,9 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from hybridforce.atomic import atomic_savez
+from hybridforce.progress import progress
 from hybridforce.serialization import config_hash, json_safe
 
-__all__ = ["FeatureCache", "feature_config_hash", "pair_keys"]
+__all__ = ["FeatureCache", "feature_config_hash", "pair_keys", "pair_feature_matrix"]
 
 logger = logging.getLogger(__name__)
 
@@ -106,3 +107,24 @@ class FeatureCache:
 
     def __repr__(self) -> str:
         return f"FeatureCache({str(self.root)!r})"
+
+
+def pair_feature_matrix(transformer, X, n_features: int, spacing_mm,
+                        compute: Callable[[int], np.ndarray]) -> np.ndarray:
+    """The ``(n_pairs, n_features)`` float64 features of pairs ``X``, one pair at a time.
+
+    ``compute(i)`` gives the features of pair ``i``; with ``transformer.cache_dir`` set,
+    each pair's vector is read from (or written to) a :class:`FeatureCache` under the
+    transformer's configuration hash (its parameters and the resolved ``spacing_mm``) and
+    the pair's content key, so an unchanged pair is never computed twice.
+    """
+    n = len(X)
+    out = np.empty((n, n_features), dtype=np.float64)
+    cache = FeatureCache(transformer.cache_dir) if transformer.cache_dir else None
+    if cache is not None:
+        config = feature_config_hash(transformer, spacing_mm_resolved=list(spacing_mm))
+        keys = pair_keys(X)
+    for i in progress(range(n), total=n, desc=type(transformer).__name__):
+        out[i] = (cache.get_or_compute(f"{config}/{keys[i]}", lambda i=i: compute(i))
+                  if cache is not None else compute(i))
+    return out

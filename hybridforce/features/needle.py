@@ -40,9 +40,9 @@ from hybridforce.features._validation import (
     check_pairs_input,
     check_volume,
 )
-from hybridforce.features.cache import FeatureCache, feature_config_hash, pair_keys
+from hybridforce.features.cache import pair_feature_matrix
+from hybridforce.features.surfaces import SurfaceRegistration
 from hybridforce.grid import check_spacing
-from hybridforce.progress import progress
 
 __all__ = ["ODD_LINE_SHIFT_ROWS", "ODD_LINE_SHIFT_Y_VOX", "NEEDLE_FAMILIES",
            "needle_depth_layers", "needle_points", "needle_geometry_descriptors",
@@ -447,31 +447,12 @@ def needle_moment_descriptors(volume, spacing_mm, *, threshold: float = 0.5) -> 
 
 # --- rigid registration --------------------------------------------------------------------------
 @dataclass(frozen=True)
-class NeedleRegistration:
-    """Result of :func:`register_needle`.
-
-    Attributes
-    ----------
-    transformation : ndarray of shape (4, 4)
-        Rigid motion (mm) that maps the volume's needle points (x, y, z) onto the
-        reference needle.
-    fitness : float
-        Fraction of the volume's points with a reference point within reach.
-    inlier_rmse_mm : float
-        Root-mean-square point-to-plane distance of those points.
-    n_points : int
-        Points of the volume's needle.
-    """
-
-    transformation: np.ndarray
-    fitness: float
-    inlier_rmse_mm: float
-    n_points: int
-
-    @property
-    def translation_mm(self) -> np.ndarray:
-        """(tx, ty, tz) in mm."""
-        return self.transformation[:3, 3].copy()
+class NeedleRegistration(SurfaceRegistration):
+    """Result of :func:`register_needle`: the fields of
+    :class:`~hybridforce.features.surfaces.SurfaceRegistration` (``transformation`` maps the
+    volume's needle points onto the reference needle, mm; ``n_points``: points of the
+    volume's needle), with the rotation as a full rotation vector rather than small angles
+    (needle tilts reach several degrees)."""
 
     @property
     def rotation_deg(self) -> np.ndarray:
@@ -694,20 +675,13 @@ class NeedlePoseFeatures(TransformerMixin, BaseEstimator):
         -------
         ndarray of shape (n_pairs, n_features), float64
         """
-        n, _ = check_pairs_input(X)
+        check_pairs_input(X)
         families = self._families()
         spacing = self.resolve_spacing(X)
-        out = np.empty((n, len(self.get_feature_names_out())), dtype=np.float64)
-        cache = FeatureCache(self.cache_dir) if self.cache_dir else None
-        if cache is not None:
-            config = feature_config_hash(self, spacing_mm_resolved=list(spacing))
-            keys = pair_keys(X)
         reference = _ReferenceNeedle()
-        for i in progress(range(n), total=n, desc=type(self).__name__):
-            def compute(i=i):
-                return self._pair_features(X[i], spacing, families, reference)
-            out[i] = cache.get_or_compute(f"{config}/{keys[i]}", compute) if cache else compute()
-        return out
+        return pair_feature_matrix(
+            self, X, len(self.get_feature_names_out()), spacing,
+            lambda i: self._pair_features(X[i], spacing, families, reference))
 
     def pair_features(self, pair, spacing_mm) -> np.ndarray:
         """Feature vector of one pair ``(2, Z, Y, X)`` (reference, volume)."""

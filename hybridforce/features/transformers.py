@@ -27,7 +27,7 @@ from sklearn.base import BaseEstimator, TransformerMixin
 
 from hybridforce.errors import InputError, look_up_option
 from hybridforce.features._validation import check_pair, check_pairs_input
-from hybridforce.features.cache import FeatureCache, feature_config_hash, pair_keys
+from hybridforce.features.cache import pair_feature_matrix
 from hybridforce.features.descriptors import (
     FLOW_FEATURE_NAMES,
     INVERSION_FEATURE_NAMES,
@@ -42,7 +42,6 @@ from hybridforce.features.flow_parameters import FlowParameters
 from hybridforce.features.flow_reference import FlowReference
 from hybridforce.features.surfaces import surface_depth_map
 from hybridforce.grid import check_spacing
-from hybridforce.progress import progress
 
 __all__ = ["FlowFeatures", "SurfaceFeatures", "InversionFeatures", "HybridFeatures",
            "FAMILIES", "PAPER_FOV_MM"]
@@ -127,20 +126,11 @@ class _PairFeatures(TransformerMixin, BaseEstimator):
         -------
         ndarray of shape (n_pairs, n_features), float64
         """
-        n, _ = check_pairs_input(X)
+        check_pairs_input(X)
         self._check_params()
         spacing = self.resolve_spacing(X)
-        names = self.get_feature_names_out()
-        out = np.empty((n, len(names)), dtype=np.float64)
-        cache = FeatureCache(self.cache_dir) if self.cache_dir else None
-        if cache is not None:
-            config = feature_config_hash(self, spacing_mm_resolved=list(spacing))
-            keys = pair_keys(X)
-        for i in progress(range(n), total=n, desc=type(self).__name__):
-            def compute(i=i):
-                return self.pair_features(X[i], spacing)
-            out[i] = cache.get_or_compute(f"{config}/{keys[i]}", compute) if cache else compute()
-        return out
+        return pair_feature_matrix(self, X, len(self.get_feature_names_out()), spacing,
+                                   lambda i: self.pair_features(X[i], spacing))
 
     def pair_features(self, pair, spacing_mm=None) -> np.ndarray:
         """Feature vector of one pair ``(2, Z, Y, X)`` (reference, deformed)."""
