@@ -20,6 +20,7 @@ from pathlib import Path
 
 from hybridforce.errors import InputError
 from hybridforce.serialization import json_safe
+from hybridforce.stream.listener import listen
 
 __all__ = ["JsonLinesSink", "CsvSink", "TcpPublisher", "open_sink", "CSV_COLUMNS"]
 
@@ -99,11 +100,7 @@ class TcpPublisher:
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0):
-        try:
-            self._server = socket.create_server((host, int(port)))
-        except OSError as exc:
-            raise InputError(f"tcp:{host}:{port}: cannot listen: {exc}") from None
-        self._server.settimeout(0.2)
+        self._server = listen(host, port, scheme="tcp")
         self.address = self._server.getsockname()[:2]
         self._clients: list[socket.socket] = []
         self._lock = threading.Lock()

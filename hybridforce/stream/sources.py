@@ -42,6 +42,7 @@ from hybridforce.limits import (
     STREAM_FRAME_BYTES,
     STREAM_FRAME_SECONDS,
 )
+from hybridforce.stream.listener import accept_loop, listen
 from hybridforce.stream.protocol import (
     ByteBudget,
     Frame,
@@ -451,39 +452,28 @@ class TcpSource:
         """Bind and listen; idempotent."""
         if self._server is not None:
             return self
-        try:
-            self._server = socket.create_server((self.host, self.port))
-        except OSError as exc:
-            raise InputError(f"tcp:{self.host}:{self.port}: cannot listen: "
-                             f"{exc.strerror or exc}") from None
-        self._server.settimeout(0.2)
+        self._server = listen(self.host, self.port, scheme="tcp")
         self.address = self._server.getsockname()[:2]
         logger.info("listening for volumes on %s:%d", *self.address)
-        threading.Thread(target=self._accept_loop, name="hybridforce-tcp-accept",
-                         daemon=True).start()
+        threading.Thread(target=accept_loop, args=(self._server, self._closed), kwargs={
+            "admit": self._admit, "refuse": self._refuse, "serve": self._serve,
+            "thread_name": "hybridforce-tcp"}, name="hybridforce-tcp-accept",
+            daemon=True).start()
         return self
 
-    def _accept_loop(self) -> None:
-        while not self._closed.is_set():
-            try:
-                conn, peer = self._server.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            with self._lock:
-                full = self._active >= self.max_connections
-                if not full:
-                    self._active += 1
-                    self.connections += 1
-                else:
-                    self.refused_connections += 1
-            if full:
-                _refuse(conn, f"too many senders ({self.max_connections} connected; "
-                              f"{STREAM_CONNECTIONS.variable})")
-                continue
-            threading.Thread(target=self._serve, args=(conn, peer), daemon=True,
-                             name=f"hybridforce-tcp-{peer[1]}").start()
+    def _admit(self) -> bool:
+        """Take a connection slot (False when all :attr:`max_connections` are taken)."""
+        with self._lock:
+            if self._active >= self.max_connections:
+                self.refused_connections += 1
+                return False
+            self._active += 1
+            self.connections += 1
+            return True
+
+    def _refuse(self, conn: socket.socket, peer) -> None:
+        _refuse(conn, f"too many senders ({self.max_connections} connected; "
+                      f"{STREAM_CONNECTIONS.variable})")
 
     def _wait_for_data(self, conn: socket.socket) -> bool:
         """Block until the sender starts a frame (True) or leaves / we close (False)."""

@@ -41,6 +41,7 @@ import numpy as np
 from hybridforce.errors import InputError
 from hybridforce.serialization import json_safe
 from hybridforce.stream.igtl.source import DEFAULT_IGTL_PORT
+from hybridforce.stream.listener import listen
 
 __all__ = ["IgtlPublisher", "estimate_messages"]
 
@@ -96,10 +97,7 @@ class IgtlPublisher:
         for name in (force_device, json_device):
             if not name or len(name.encode("ascii", "replace")) > 20:
                 raise InputError(f"OpenIGTLink device name {name!r}: 1 to 20 characters")
-        try:
-            self._server = socket.create_server((host, int(port)))
-        except OSError as exc:
-            raise InputError(f"igtl:{host}:{port}: cannot listen: {exc}") from None
+        self._server = listen(host, port, scheme="igtl", timeout=None)   # served by select
         self.address = self._server.getsockname()[:2]
         self.force_device = force_device
         self.json_device = json_device

@@ -50,6 +50,7 @@ from hybridforce.stream.igtl.wire import (
     MessageError,
     read_message,
 )
+from hybridforce.stream.listener import accept_loop, listen
 from hybridforce.stream.protocol import Frame
 
 __all__ = ["IgtlSource", "DEFAULT_IGTL_PORT"]
@@ -152,39 +153,29 @@ class IgtlSource:
             threading.Thread(target=self._connect_loop, name="hybridforce-igtl-client",
                              daemon=True).start()
             return self
-        try:
-            self._server = socket.create_server((self.host, self.port))
-        except OSError as exc:
-            raise InputError(f"igtl:{self.host}:{self.port}: cannot listen: {exc}") from None
-        self._server.settimeout(0.2)
+        self._server = listen(self.host, self.port, scheme="igtl")
         self.address = self._server.getsockname()[:2]
         logger.info("listening for OpenIGTLink images on %s:%d", *self.address)
-        threading.Thread(target=self._accept_loop, name="hybridforce-igtl-accept",
-                         daemon=True).start()
+        threading.Thread(target=accept_loop, args=(self._server, self._closed), kwargs={
+            "admit": self._admit, "refuse": self._refuse, "serve": self._serve,
+            "thread_name": "hybridforce-igtl"}, name="hybridforce-igtl-accept",
+            daemon=True).start()
         return self
 
-    def _accept_loop(self) -> None:
-        while not self._closed.is_set():
-            try:
-                conn, peer = self._server.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            with self._lock:
-                full = self._open >= self.max_connections
-                if full:
-                    self.refused_connections += 1
-                else:
-                    self._open += 1
-                    self.connections += 1
-            if full:
-                logger.warning("refusing OpenIGTLink sender %s:%d: %d connections already",
-                               peer[0], peer[1], self.max_connections)
-                conn.close()
-                continue
-            threading.Thread(target=self._serve, args=(conn, peer), daemon=True,
-                             name=f"hybridforce-igtl-{peer[1]}").start()
+    def _admit(self) -> bool:
+        """Take a connection slot (False when all :attr:`max_connections` are taken)."""
+        with self._lock:
+            if self._open >= self.max_connections:
+                self.refused_connections += 1
+                return False
+            self._open += 1
+            self.connections += 1
+            return True
+
+    def _refuse(self, conn: socket.socket, peer) -> None:
+        logger.warning("refusing OpenIGTLink sender %s:%d: %d connections already",
+                       peer[0], peer[1], self.max_connections)
+        conn.close()
 
     def _connect_loop(self) -> None:
         """Connect to the server, read until it goes, try again (``connect=True``)."""
