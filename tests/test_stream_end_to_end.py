@@ -6,42 +6,16 @@ import json
 import numpy as np
 import pytest
 
-from hybridforce.bench.stream import fit_flow_gp_kalman, simulate_sequences, split_sequences
 from hybridforce.cli import main
 from hybridforce.data import load_dataset
 from hybridforce.errors import InputError
 from hybridforce.stream import run_stream
 
 
-@pytest.fixture(scope="module")
-def study(tmp_path_factory):
-    """A small study folder as ``hybridforce study run`` leaves it, with one pipeline."""
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny volumes: one thread is faster and kinder to a busy CI
-    root = tmp_path_factory.mktemp("stream_study")
-    ds = simulate_sequences(root / "sequence.h5", 16, n_pairs=120, seed=1)
-    fit, sequence = split_sequences(ds)
-    pipeline, (mean, std) = fit_flow_gp_kalman(ds, fit,
-                                               flow_params={"levels": 2, "iterations": 2})
-    pipeline.save(root / "study" / "models" / "flow_gp_kalman")
-    (root / "study" / "predictions").mkdir()
-    # out-of-fold estimates stand for the study's validation split
-    np.savez(root / "study" / "predictions" / "flow_gp_kalman.npz", index=fit,
-             split=np.ones(len(fit), int), y_true=ds.forces[fit], y_pred=mean, y_std=std,
-             time_s=ds.times_s[fit], sequence=ds.sequences[fit])
-    results = {
-        "schema": "hybridforce.results", "schema_version": 1,
-        "dataset": {"shape": list(ds.shape), "spacing_mm": list(ds.spacing_mm)},
-        "pipelines": [{"name": "flow_gp_kalman", "kind": "hybrid", "status": "done",
-                       "model": "models/flow_gp_kalman",
-                       "predictions": "predictions/flow_gp_kalman.npz",
-                       "metrics": {"test": {"mae_mN": 10.0}}}],
-    }
-    (root / "study" / "results.json").write_text(json.dumps(results))
-    yield root / "study", ds.path, sequence
-    torch.set_num_threads(threads)
+@pytest.fixture
+def study(stream_study):
+    """The shared small study folder (``tests/conftest.py``), with one pipeline."""
+    return stream_study
 
 
 def test_cli_streams_a_simulated_sequence_to_csv(study, tmp_path, capsys):
