@@ -21,11 +21,40 @@ def test_the_four_studies_are_shipped():
     assert {"quickstart", "paper_phantom", "tissue_subjects", "streaming"} <= names
 
 
+NEEDLE_SAMPLE = PIPELINES.parent / "data" / "needle-poses-sample"
+
+
+def _imported_dataset_paths():
+    """Shipped studies that read a data set the user imports (not in the repository)."""
+    paths = {}
+    for path in SHIPPED:
+        cfg = validate_study_file(path, check_data=False)
+        if cfg.dataset.path is not None:
+            paths[path.stem] = Path(cfg.dataset.path)
+    return paths
+
+
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
-def test_shipped_study_validates(path):
+def test_shipped_study_validates(path, tmp_path, monkeypatch):
+    cfg = validate_study_file(path, check_data=False)
+    if cfg.dataset.path is not None:
+        # The study reads an imported data set: import the repository's real sample where
+        # the study expects it (relative to the working folder), then validate completely.
+        from hybridforce.data.importers import import_needle_poses
+
+        monkeypatch.chdir(tmp_path)
+        target = Path(cfg.dataset.path)
+        with pytest.raises(InputError, match="no such dataset file"):
+            validate_study_file(path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        import_needle_poses(sorted(NEEDLE_SAMPLE.glob("*.npz"))[:4], target)
     cfg = validate_study_file(path)
     assert isinstance(cfg, StudyConfig)
     assert cfg.name == path.stem
+
+
+def test_only_the_real_data_study_reads_an_imported_data_set():
+    assert _imported_dataset_paths() == {"needle_pose": Path("data/real/needle_poses.h5")}
 
 
 def test_shipped_studies_follow_their_protocols():
