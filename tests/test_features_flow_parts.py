@@ -1,18 +1,23 @@
 """Parts of the flow against known answers: the spacing-aware pyramid, the OpenCV warp
-against torch's grid_sample, the filter matrices, the phase-correlation start."""
+against torch's grid_sample, the filter matrices, the phase-correlation start, the fill of
+unconfident nodes and the signal weight of thin bright structures."""
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
+from hybridforce.bench.flow_cases import make_case
+from hybridforce.features import FlowReference, optical_flow_3d
 from hybridforce.features.flow_filters import (
     apply_separable,
     decimating_window_matrices,
+    gaussian_matrices,
     resample_matrices,
 )
 from hybridforce.features.flow_global import phase_correlation_shift
 from hybridforce.features.flow_pyramid import plan_pyramid
+from hybridforce.features.flow_reference import _fill, _normalised_convolution
 from hybridforce.features.flow_warp import VolumeWarper
 
 
@@ -79,3 +84,44 @@ def test_phase_correlation_finds_a_global_shift(shift):
     found = phase_correlation_shift(torch.from_numpy(tex.astype(np.float32)),
                                     torch.from_numpy(moved.astype(np.float32)))
     np.testing.assert_allclose(found.numpy(), shift, atol=0.3)
+
+
+def test_nodes_without_a_confident_neighbour_keep_their_field():
+    """A level whose confidence is zero everywhere (texture averaged away) passes its field
+    on; it used to come out as zero (0 / eps), losing the global-shift start."""
+    flow = torch.randn(3, 8, 8, 8)
+    mats = gaussian_matrices((8, 8, 8), 2.0, flow)
+    nothing = torch.zeros(8, 8, 8)
+    torch.testing.assert_close(_normalised_convolution(flow, nothing, mats), flow)
+    torch.testing.assert_close(_fill(flow, nothing, mats), flow)
+    half = torch.zeros(8, 8, 8)
+    half[:4] = 1.0                      # confident half: its constant field fills the rest
+    constant = torch.ones(3, 8, 8, 8)
+    torch.testing.assert_close(_fill(constant, half, mats), constant)
+
+
+@pytest.mark.parametrize("anisotropy", [4, 8])
+def test_a_thin_bright_surface_carries_signal(anisotropy):
+    """Real needle volumes at fine axial voxels: the needle's surface is a few voxels thick,
+    so its window-averaged intensity stays far below its unaveraged peak. The reference's
+    signal floor is set on the averaged scale, so the needle counts as signal (it used to
+    get a weight of 0.000-0.74 on these cases, and at 1:8 the flow came out zero)."""
+    for seed in range(4):
+        case = make_case("translation", "needle", (32, 32, 32), anisotropy=anisotropy,
+                         seed=seed)
+        level = FlowReference(case.reference, spacing_mm=case.spacing_mm).levels[0]
+        assert float(level.reference_weight.numpy()[case.tissue].mean()) > 0.95
+
+
+def test_a_needle_translation_is_found_and_a_false_global_shift_refused():
+    """At 1:4 on the real needle texture the flow finds the translation; on seed 3 the
+    phase correlation's peak is an artefact of the volume's edges (it disagrees with the
+    next coarser level's), and starting from it used to end at 3x the zero field's error."""
+    errors = []
+    for seed in range(4):
+        case = make_case("translation", "needle", (32, 32, 32), anisotropy=4, seed=seed)
+        flow = optical_flow_3d(case.reference, case.deformed, spacing_mm=case.spacing_mm)
+        error = np.linalg.norm(flow - case.displacement, axis=0)[case.tissue].mean()
+        zero = np.linalg.norm(case.displacement, axis=0)[case.tissue].mean()
+        errors.append(error / zero)
+    assert max(errors) < 0.8 and np.mean(errors) < 0.3

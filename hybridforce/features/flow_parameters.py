@@ -57,7 +57,8 @@ class FlowParameters:
     robust_scale : float
         Residual scale of the Lorentzian data weight (intensity units); 0 = least squares.
     signal_floor : float
-        Intensity, as a fraction of the reference's 99th percentile, under which a voxel
+        Intensity, as a fraction of the 99th percentile of the reference averaged over the
+        ``smoothing_sigma`` window, under which a voxel (so averaged)
         carries no signal (ramps to full weight at twice it).
     texture_floor : float
         Smallest tensor eigenvalue, relative to its mean, at which a voxel is half-confident.

@@ -56,6 +56,9 @@ __all__ = ["FlowReference"]
 logger = logging.getLogger(__name__)
 
 _MIN_EDGE = 4
+#: Largest disagreement (voxels of the finer level, any axis) of the global shifts of two
+#: pyramid levels for the shift to start the flow.
+_SHIFT_AGREEMENT = 1.0
 
 
 class FlowReference:
@@ -104,8 +107,7 @@ class FlowReference:
         self.iterations = p.iterations_for(len(self.plan))
         with torch_threads(p.threads, self.device), torch.no_grad():
             r = torch.from_numpy(ref).to(self.device)
-            # the signal floor scales with the volume's bright end (99th percentile)
-            self.signal_floor = p.signal_floor * max(_bright_end(ref), 1e-6)
+            self.signal_floor = _signal_floor(r, self.plan[0], p)
             self.levels = []
             for index, level in enumerate(self.plan):
                 if level.kernel != (1, 1, 1):
@@ -165,13 +167,22 @@ class FlowReference:
 
     def _initial_flow(self, pyramid):
         """The coarsest level's start: the phase-correlation shift of the second-finest
-        level (:mod:`~hybridforce.features.flow_global`) where it lowers the residual energy
-        there, else zero."""
+        level (:mod:`~hybridforce.features.flow_global`) where the next coarser level's
+        shift agrees with it (within ``_SHIFT_AGREEMENT`` of its voxels on every axis: a
+        peak of the correlation that the coarser grid does not see is an artefact of the
+        volume's edges, not a motion) and it lowers the residual energy, else zero."""
         import torch
 
         index = min(1, len(self.levels) - 1)
         level = self.levels[index]
         shift = phase_correlation_shift(level.r, pyramid[index])
+        if index + 1 < len(self.levels):
+            coarser = self.levels[index + 1]
+            check = phase_correlation_shift(coarser.r, pyramid[index + 1])
+            ratio = torch.tensor([n / c for n, c in zip(level.shape, coarser.shape)],
+                                 dtype=torch.float32, device=shift.device)
+            if float((shift - check * ratio).abs().max()) > _SHIFT_AGREEMENT:
+                return None
         field = shift[:, None, None, None].expand(3, *level.shape)
         if level.global_energy(pyramid[index], field) >= level.global_energy(
                 pyramid[index], torch.zeros_like(field)):
@@ -204,6 +215,25 @@ def _bright_end(volume: np.ndarray) -> float:
     sample = volume.ravel()[::7]
     k = int(0.99 * (sample.size - 1))
     return float(np.partition(sample, k)[k])
+
+
+def _signal_floor(reference, level, p: FlowParameters) -> tuple[float, float]:
+    """The intensities under which a voxel carries no signal, ``p.signal_floor`` times a
+    bright end: (for the reference's weight, which averages the intensity over the window
+    of ``smoothing_sigma``) of the averaged reference, and (for the warped volume's weight,
+    voxel by voxel) of the reference itself. Each intensity is so compared with the bright
+    end on its own scale: a thin bright structure (a tool's surface a few voxels thick) is
+    signal, not averaged below a floor set by its unaveraged peak."""
+    if p.signal_floor <= 0:
+        return 0.0, 0.0
+    voxel = p.signal_floor * max(_bright_end(reference.cpu().numpy()), 1e-6)
+    if p.smoothing_sigma <= 0:
+        return voxel, voxel
+    mats = window_matrices(tuple(reference.shape),
+                           level.voxels(p.smoothing_sigma, p.window_anisotropy), reference,
+                           False)
+    averaged = apply_separable(reference[None], mats)[0]
+    return p.signal_floor * max(_bright_end(averaged.cpu().numpy()), 1e-6), voxel
 
 
 def _field_level(plan, index):
@@ -254,7 +284,8 @@ class _ReferenceLevel:
     """
 
     def __init__(self, r, level, p: FlowParameters, trace_floor: float = 0.0,
-                 gradient: str = "symmetric", coarser=None, signal_floor: float = 0.0,
+                 gradient: str = "symmetric", coarser=None,
+                 signal_floor: tuple[float, float] = (0.0, 0.0),
                  level_index: int = 0):
         import torch
 
@@ -288,8 +319,8 @@ class _ReferenceLevel:
         self._to_data = resample_matrices(self.shape, self.field_shape, r)
         signal_mats = (window_matrices(self.shape, voxels(p.smoothing_sigma), r, fast)
                        if p.smoothing_sigma > 0 else [None] * 3)
-        self.signal_floor = signal_floor
-        self.reference_weight = _signal_weight(r, signal_floor, signal_mats)
+        self.signal_floor = signal_floor          # (averaged, voxel): see _signal_floor
+        self.reference_weight = _signal_weight(r, signal_floor[0], signal_mats)
         self.max_step = torch.tensor(level.voxels(p.max_step), dtype=torch.float32,
                                      device=r.device)[:, None, None, None]
         self.warp = VolumeWarper(self.shape, r.device)
@@ -337,7 +368,7 @@ class _ReferenceLevel:
         import torch
 
         return self.texture_confidence * torch.minimum(
-            self.reference_weight, _signal_weight(warped, self.signal_floor, None))
+            self.reference_weight, _signal_weight(warped, self.signal_floor[1], None))
 
     def global_energy(self, d, flow) -> float:
         """Signal-weighted mean squared residual of ``d`` warped by ``flow`` (data grid)."""
@@ -491,10 +522,12 @@ def _signal_weight(volume, floor: float, mats):
 
 
 def _normalised_convolution(flow, confidence, mats, eps=1e-6):
+    """Confidence-weighted Gaussian average of the field; a node with no confident
+    neighbour (a window sum of the confidence ≪ ``eps``) keeps its own value."""
     import torch
 
     sums = apply_separable(torch.cat([flow * confidence, confidence[None]]), mats)
-    return sums[:3] / (sums[3:] + eps)
+    return (sums[:3] + eps * flow) / (sums[3:] + eps)
 
 
 def _fill(flow, confidence, mats):
