@@ -185,7 +185,7 @@ class FlowReference:
                 return None
         field = shift[:, None, None, None].expand(3, *level.shape)
         if level.global_energy(pyramid[index], field) >= level.global_energy(
-                pyramid[index], torch.zeros_like(field)):
+                pyramid[index], None):
             return None
         coarse = self.levels[-1].shape
         ratio = torch.tensor([c / n for c, n in zip(coarse, level.shape)],
@@ -371,8 +371,9 @@ class _ReferenceLevel:
             self.reference_weight, _signal_weight(warped, self.signal_floor[1], None))
 
     def global_energy(self, d, flow) -> float:
-        """Signal-weighted mean squared residual of ``d`` warped by ``flow`` (data grid)."""
-        residual = self.r - self.warp(d, flow.contiguous())[0]
+        """Signal-weighted mean squared residual of ``d`` warped by ``flow`` (data grid;
+        None = zero motion, no warp)."""
+        residual = self.r - (d if flow is None else self.warp(d, flow.contiguous())[0])
         return float((self.reference_weight * residual * residual).mean())
 
     def refine(self, d, flow, n_iter: int, fill: bool = True, final_check: bool = True):
@@ -382,7 +383,7 @@ class _ReferenceLevel:
         A trust region per field node: a step that raises the windowed residual energy of
         a node is undone there, that node skips the next step and its later steps are
         halved, so a level whose texture is too weak to follow cannot drift. The energy,
-        the tensor and the right-hand side of a step come from one 10-channel window sum.
+        the tensor and the right-hand side of a step come from one window sum.
         Without ``final_check`` the last step is not evaluated (no warp after it; the
         confidence is the one before it): the finest level saves a full-resolution pass.
         """
@@ -394,9 +395,10 @@ class _ReferenceLevel:
             warped, inside = self.warp(d, self.to_data(flow))
             residual = self.r - warped
             confidence = self._confidence(warped)
-            sums = self._window_sums(inside, warped, residual, confidence,
-                                     with_step=step < n_iter)
-            energy = sums[0]
+            if step == n_iter and not self.trust:
+                break                     # the final warp gave the confidence; no energy
+            energy, sums = self._window_sums(inside, warped, residual, confidence,
+                                             with_step=step < n_iter)
             keep = None
             if previous is not None and self.trust:
                 worse = energy > previous[1]
@@ -407,7 +409,7 @@ class _ReferenceLevel:
             if step == n_iter:
                 break
             previous = (flow, energy)
-            flow = self._update(flow, sums[1:], confidence,
+            flow = self._update(flow, sums, confidence,
                                 scale if keep is None else scale * keep)
             if step == n_iter - 1 and not final_check:
                 break
@@ -417,40 +419,85 @@ class _ReferenceLevel:
         return flow, confidence
 
     def _window_sums(self, inside, warped, residual, confidence, with_step: bool):
-        """Window sums on the field grid: residual energy, then (with a step) the structure
-        tensor's six entries (unless the reference's is used) and the right-hand side."""
+        """Window sums on the field grid: the residual energy (None without the trust
+        region), and with a step the structure tensor's six entries (zz, yy, xx, zy, zx,
+        yx; none when the reference's tensor is used) followed by the right-hand side.
+
+        With ``gradient="symmetric_axial"`` and the signal-weighted tensor the lateral
+        gradient is the reference's, so the tensor's lateral entries (yy, xx, yx) are the
+        reference's own window sums, computed once (:meth:`_lateral_tensor`); a step sums
+        only the axial gradient's products and the right-hand side.
+        """
         import torch
 
         p = self.params
         wr = self.reference_weight
-        if not with_step:
-            return apply_separable((wr * residual * residual)[None], self.window)
-        full = self.gradient_kind != "reference"
-        out = torch.empty((10 if full else 4, *self.shape), dtype=residual.dtype,
+        kind = self.gradient_kind
+        lateral = self._lateral_tensor()
+        n_step = 0 if not with_step else (3 if kind == "reference" else
+                                          6 if lateral is not None else 9)
+        n_energy = 1 if self.trust else 0
+        if n_step + n_energy == 0:
+            return None, None
+        out = torch.empty((n_energy + n_step, *self.shape), dtype=residual.dtype,
                           device=residual.device)
-        torch.mul(wr * residual, residual, out=out[0])
-        weight = confidence * inside
-        if p.robust_scale > 0:
-            weight = weight / (1.0 + (residual / p.robust_scale) ** 2)
-        gradient = self.gradient
-        if full:
-            gradient = torch.stack(_gradient(warped))
-            if self.gradient_kind == "symmetric":
-                gradient = gradient.add_(self.gradient).mul_(0.5)
-            elif self.gradient_kind == "symmetric_axial":
-                gradient[0].add_(self.gradient[0]).mul_(0.5)
-                gradient[1:] = self.gradient[1:]
-            gz, gy, gx = gradient
+        if n_energy:
+            torch.mul(wr * residual, residual, out=out[0])
+        if with_step:
+            weight = confidence * inside
+            if p.robust_scale > 0:
+                weight = weight / (1.0 + (residual / p.robust_scale) ** 2)
+            gradient = self.gradient
+            tensor = out[n_energy:n_energy + n_step - 3]
             wt = weight if p.tensor_weight == "confidence" else wr
-            wz, wy = gz * wt, gy * wt
-            torch.mul(wz, gz, out=out[1])
-            torch.mul(wy, gy, out=out[2])
-            torch.mul(gx * wt, gx, out=out[3])
-            torch.mul(wz, gy, out=out[4])
-            torch.mul(wz, gx, out=out[5])
-            torch.mul(wy, gx, out=out[6])
-        torch.mul(gradient, weight * residual, out=out[-3:])
-        return apply_separable(out, self.window)
+            if lateral is not None:
+                gz = torch.gradient(warped, dim=0)[0] if warped.shape[0] > 1 else \
+                    torch.zeros_like(warped)
+                gz = gz.add_(gradient[0]).mul_(0.5)
+                gradient = torch.cat([gz[None], gradient[1:]])
+                wz = gz * wt
+                torch.mul(wz, gz, out=tensor[0])
+                torch.mul(wz, gradient[1], out=tensor[1])
+                torch.mul(wz, gradient[2], out=tensor[2])
+            elif kind != "reference":
+                gradient = torch.stack(_gradient(warped))
+                if kind == "symmetric":
+                    gradient = gradient.add_(self.gradient).mul_(0.5)
+                elif kind == "symmetric_axial":
+                    gradient[0].add_(self.gradient[0]).mul_(0.5)
+                    gradient[1:] = self.gradient[1:]
+                gz, gy, gx = gradient
+                wz, wy = gz * wt, gy * wt
+                torch.mul(wz, gz, out=tensor[0])
+                torch.mul(wy, gy, out=tensor[1])
+                torch.mul(gx * wt, gx, out=tensor[2])
+                torch.mul(wz, gy, out=tensor[3])
+                torch.mul(wz, gx, out=tensor[4])
+                torch.mul(wy, gx, out=tensor[5])
+            torch.mul(gradient, weight * residual, out=out[-3:])
+        sums = apply_separable(out, self.window)
+        energy = sums[0] if n_energy else None
+        if not with_step:
+            return energy, None
+        step = sums[n_energy:]
+        if lateral is not None:   # (zz, zy, zx) + the reference's (yy, xx, yx)
+            step = torch.stack([step[0], lateral[0], lateral[1], step[1], step[2],
+                                lateral[2], *step[3:]])
+        return energy, step
+
+    def _lateral_tensor(self):
+        """Window sums of the reference's weighted lateral tensor entries (yy, xx, yx), for
+        ``gradient="symmetric_axial"`` with the signal-weighted tensor; else None."""
+        if self.gradient_kind != "symmetric_axial" or self.params.tensor_weight != "signal":
+            return None
+        if getattr(self, "_lateral", None) is None:
+            import torch
+
+            _, gy, gx = self.gradient
+            wr = self.reference_weight
+            self._lateral = apply_separable(torch.stack([gy * gy * wr, gx * gx * wr,
+                                                         gy * gx * wr]), self.window)
+        return self._lateral
 
     def _update(self, flow, sums, confidence, scale):
         """The field after one regularised Gauss–Newton step from the window sums."""
