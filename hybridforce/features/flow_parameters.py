@@ -115,7 +115,7 @@ class FlowParameters:
     """
 
     levels: int | None = None
-    iterations: int | tuple[int, ...] = (4, 4, 3, 1)
+    iterations: int | tuple[int, ...] = (4, 4, 3, 2)
     window_sigma: float = 2.5
     smoothing_sigma: float = 2.0
     window_anisotropy: float = 0.5
