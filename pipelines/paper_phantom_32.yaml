@@ -19,6 +19,12 @@
 # DIFFCNNs (30 + 30 min), then the SURFCNNs (12 min each, one per worker) and the hybrid
 # fits (~3 min) -> ~75 min of pipelines after ~7 min of simulation and features, ~83 min
 # with the report. Converging runs end sooner.
+# Measured (one run, 2 cores, 72 min 41 s end to end with the data set cached): DIFFCNN-,
+# SURFCNN_MIP and SURFCNN_DEPTH stopped by early stopping (17, 13 and 18 epochs); SIAMCNN
+# (23 epochs, best at 21) and DIFFCNN+ (20 epochs, best at 20) were still improving when
+# their budgets stopped them, so they are marked "not converged". Test MAE: surface_gp
+# 4.35, flow_gp 5.57, flow_inversion 6.98, SIAMCNN 7.05, DIFFCNN+ 8.69, DIFFCNN- 8.86,
+# flow_ridge 10.59, SURFCNN_DEPTH 10.92, SURFCNN_MIP 12.75 mN.
 name: paper_phantom_32
 description: >-
   The paper's phantom protocol (~6,600 pairs, 80/10/10) at 32^3 on a CPU: SIAMCNN,

@@ -259,7 +259,13 @@ def _pool(volume, kernel, sigma: float):
         mats = gaussian_matrices(volume.shape, [sigma if k > 1 else 0.0 for k in kernel],
                                  volume)
         volume = apply_separable(volume[None], mats)[0]
-    return F.avg_pool3d(volume[None, None], kernel)[0, 0]
+    kz, ky, kx = kernel
+    if kz > 1:  # along Z as a mean over a reshape: many times faster than avg_pool3d there
+        nz = volume.shape[0] // kz
+        volume = volume[:nz * kz].reshape(nz, kz, *volume.shape[1:]).mean(1)
+    if ky > 1 or kx > 1:
+        volume = F.avg_pool3d(volume[None, None], (1, ky, kx))[0, 0]
+    return volume
 
 
 def _to_grid(flow, units, grid, new_units):

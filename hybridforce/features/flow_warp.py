@@ -45,13 +45,18 @@ class VolumeWarper:
         import torch
 
         targets = [c + f for c, f in zip(self.coords, flow)]
+        if self.use_cv:
+            # the clamped targets serve the lookups and, compared with the targets, the mask
+            clamped = [t.clamp(0.0, n - 1.0) for t, n in zip(targets, self.shape)]
+            inside = clamped[0] == targets[0]
+            inside &= clamped[1] == targets[1]
+            inside &= clamped[2] == targets[2]
+            return self._warp_cv(volume, clamped), inside.to(flow.dtype)
         inside = None
         for t, n in zip(targets, self.shape):
             ok = (t >= 0) & (t <= n - 1)
             inside = ok if inside is None else inside & ok
         inside = inside.to(flow.dtype)
-        if self.use_cv:
-            return self._warp_cv(volume, targets), inside
         import torch.nn.functional as F
 
         s = self.scale
@@ -60,24 +65,23 @@ class VolumeWarper:
                              padding_mode="border", align_corners=True)[0, 0], inside
 
     def _warp_cv(self, volume, targets):
+        """The lookups of ``targets`` (z, y, x), already clamped into the grid."""
         import cv2
         import torch
 
         nz, ny, nx = self.shape
-        z = targets[0].clamp_(0.0, nz - 1.0)
+        z, y, x = targets
         z0 = z.floor().clamp_(max=nz - 2)
         a = z - z0
-        y = targets[1].clamp_(0.0, ny - 1.0)
-        rows0 = (z0 * ny + y).numpy().reshape(nz * ny, nx)
-        cols = targets[2].clamp_(0.0, nx - 1.0).expand(nz, ny, nx).contiguous()
-        cols = cols.numpy().reshape(nz * ny, nx)
+        rows0 = z0.mul_(ny).add_(y).numpy().reshape(nz * ny, nx)
+        cols = x.expand(nz, ny, nx).contiguous().numpy().reshape(nz * ny, nx)
         image = np.ascontiguousarray(volume.numpy()).reshape(nz * ny, nx)
         low = cv2.remap(image, cols, rows0, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         high = cv2.remap(image, cols, rows0 + np.float32(ny), cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE)
         low = torch.from_numpy(low).reshape(nz, ny, nx)
         high = torch.from_numpy(high).reshape(nz, ny, nx)
-        return low + a * (high - low)
+        return high.sub_(low).mul_(a).add_(low)
 
 
 def _has_cv2() -> bool:
