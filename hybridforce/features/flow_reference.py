@@ -351,6 +351,13 @@ class _ReferenceLevel:
         import torch
 
         self.gradient = torch.stack(_gradient(r))
+        # with gradient="symmetric_axial" and the signal-weighted tensor the lateral entries
+        # (yy, xx, yx) of every step's tensor are the reference's: window-summed once here
+        self.lateral_sums = None
+        if self.gradient_kind == "symmetric_axial" and p.tensor_weight == "signal":
+            _, gy, gx = self.gradient
+            self.lateral_sums = apply_separable(torch.stack([gy * gy, gx * gx, gy * gx])
+                                                * weight, self.window)
         inverse, lam_min, self.mean_trace = _inverse_tensor(self.gradient, weight, self.window,
                                                             p.regularization, trace_floor)
         self.trace_floor = max(self.mean_trace, trace_floor)
@@ -399,10 +406,10 @@ class _ReferenceLevel:
         scale = torch.ones(self.field_shape, dtype=torch.float32, device=self.r.device)
         for step in range(n_iter + 1):
             warped, inside = self.warp(d, self.to_data(flow))
-            residual = self.r - warped
             confidence = self._confidence(warped)
             if step == n_iter and not self.trust:
                 break                     # the final warp gave the confidence; no energy
+            residual = self.r - warped
             energy, sums = self._window_sums(inside, warped, residual, confidence,
                                              with_step=step < n_iter)
             keep = None
@@ -431,7 +438,7 @@ class _ReferenceLevel:
 
         With ``gradient="symmetric_axial"`` and the signal-weighted tensor the lateral
         gradient is the reference's, so the tensor's lateral entries (yy, xx, yx) are the
-        reference's own window sums, computed once (:meth:`_lateral_tensor`); a step sums
+        reference's own window sums, computed once (``lateral_sums``); a step sums
         only the axial gradient's products and the right-hand side.
         """
         import torch
@@ -439,7 +446,7 @@ class _ReferenceLevel:
         p = self.params
         wr = self.reference_weight
         kind = self.gradient_kind
-        lateral = self._lateral_tensor()
+        lateral = self.lateral_sums
         n_step = 0 if not with_step else (3 if kind == "reference" else
                                           6 if lateral is not None else 9)
         n_energy = 1 if self.trust else 0
@@ -490,20 +497,6 @@ class _ReferenceLevel:
             step = torch.stack([step[0], lateral[0], lateral[1], step[1], step[2],
                                 lateral[2], *step[3:]])
         return energy, step
-
-    def _lateral_tensor(self):
-        """Window sums of the reference's weighted lateral tensor entries (yy, xx, yx), for
-        ``gradient="symmetric_axial"`` with the signal-weighted tensor; else None."""
-        if self.gradient_kind != "symmetric_axial" or self.params.tensor_weight != "signal":
-            return None
-        if getattr(self, "_lateral", None) is None:
-            import torch
-
-            _, gy, gx = self.gradient
-            wr = self.reference_weight
-            self._lateral = apply_separable(torch.stack([gy * gy * wr, gx * gx * wr,
-                                                         gy * gx * wr]), self.window)
-        return self._lateral
 
     def _update(self, flow, sums, confidence, scale):
         """The field after one regularised Gauss–Newton step from the window sums."""
