@@ -132,9 +132,11 @@ def _get(display, path, host=None):
         conn.close()
 
 
-def _events(display, first_update: threading.Event | None = None, timeout=10):
+def _events(display, first_update: threading.Event | None = None, timeout=10,
+            before_hang_up=None):
     """Read the event stream until ``end``; returns [(name, data)]. ``first_update`` is set
-    once the first update (the history) has arrived."""
+    once the first update (the history) has arrived; ``before_hang_up(events)`` is called
+    after ``end``, with the connection still open."""
     out = []
     with socket.create_connection(display.address, timeout=timeout) as s:
         host = f"127.0.0.1:{display.address[1]}"
@@ -158,6 +160,8 @@ def _events(display, first_update: threading.Event | None = None, timeout=10):
             if not chunk:
                 break
             data += chunk
+        if before_hang_up is not None:
+            before_hang_up(out)
     return out
 
 
@@ -214,6 +218,39 @@ def test_event_stream_sends_history_then_news_then_the_end():
               for e in data["estimates"]]
     assert frames == list(range(5, 13))
     assert display.clients == 0
+
+
+@pytest.mark.network
+def test_the_display_stays_up_until_the_page_has_its_last_images():
+    """After ``end`` the page still fetches the last announced images: closing the display
+    waits for the page to hang up (a browser fetched them from a server already shut down)."""
+    display = ForceDisplay("127.0.0.1", 0, send_timeout_s=5.0).start()
+    got, announced = {}, threading.Event()
+
+    def fetch_last_images(events):
+        announced.set()
+        time.sleep(0.3)                             # close() is running meanwhile
+        frame = [d["image"]["frame"] for name, d in events if name == "update" and d["image"]]
+        got["frame"] = frame[-1]
+        got["status"] = [_get(display, f"/image/{view}.png?frame={frame[-1]}")[0]
+                         for view in ("enface", "bscan")]
+
+    try:
+        display.offer_frame(7, np.random.default_rng(1).random((4, 6, 8)), (0.04, 0.15, 0.2))
+        display.push(_estimate(7))
+        reader = threading.Thread(target=lambda: got.update(
+            events=_events(display, before_hang_up=fetch_last_images)), daemon=True)
+        reader.start()
+        time.sleep(0.3)
+        started = time.monotonic()
+        display.close(linger_s=5.0)
+        waited = time.monotonic() - started
+        reader.join(10)
+    finally:
+        display.close()
+    assert announced.is_set() and got["events"][-1][0] == "end"
+    assert got["frame"] == 7 and got["status"] == [200, 200]
+    assert 0.3 <= waited < 5.0                      # waited for the hang-up, not the timeout
 
 
 @pytest.mark.network

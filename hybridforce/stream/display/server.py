@@ -305,6 +305,21 @@ class _Handler(BaseHTTPRequestHandler):
             display._leave(dropped)
             self.close_connection = True
 
+    def _await_hang_up(self, timeout_s: float) -> None:
+        """Wait (at most ``timeout_s``) for the browser to close its event stream.
+
+        The page hangs up once the last announced images have loaded, so that the display is
+        not shut down under their requests (the client count includes this connection).
+        """
+        deadline = time.monotonic() + timeout_s
+        try:
+            while (left := deadline - time.monotonic()) > 0:
+                self.connection.settimeout(left)
+                if not self.connection.recv(1024):
+                    return
+        except OSError:
+            pass
+
     def _stream(self, display: ForceDisplay) -> None:
         """Send the last ``window_s`` seconds, then what comes, until the stream ends."""
         buffer = display.buffer
@@ -328,6 +343,8 @@ class _Handler(BaseHTTPRequestHandler):
                 last_write = now
             if closed:
                 self.wfile.write(_encode_event("end", {"stats": display.counts()}))
+                self.wfile.flush()
+                self._await_hang_up(display.send_timeout_s)
                 return
             time.sleep(display.update_period_s)
             buffer.wait(seq, timeout=min(1.0, display.image_period_s))

@@ -97,13 +97,34 @@
     img.style.height = Math.round(h) + "px";
   }
 
+  // The newest frame shown per view: a slow older image never replaces a newer one. Every
+  // load in flight is a promise, so that the page waits for the last images before it lets
+  // the server go at the end of the stream.
+  const shownFrame = { enface: -Infinity, bscan: -Infinity };
+  const loading = new Set();
+
+  function loadImage(view, frame) {
+    const img = $(view);
+    const next = new Image();
+    const done = new Promise((resolve) => {
+      next.onload = () => {
+        if (frame >= shownFrame[view]) {
+          shownFrame[view] = frame;
+          img.src = next.src;
+        }
+        resolve();
+      };
+      next.onerror = () => resolve();
+    });
+    loading.add(done);
+    done.then(() => loading.delete(done));
+    next.src = "image/" + view + ".png?frame=" + frame;
+  }
+
   function showImage(image) {
     if (!image) return;
     for (const view of ["enface", "bscan"]) {
-      const img = $(view);
-      const next = new Image();
-      next.onload = () => { img.src = next.src; };
-      next.src = "image/" + view + ".png?frame=" + image.frame;
+      loadImage(view, image.frame);
       const mm = image[view + "_mm"];
       if (Array.isArray(mm) && mm.every(finite) && mm[0] > 0 && mm[1] > 0) {
         extents[view] = mm;
@@ -294,12 +315,18 @@
     showStats(update.stats);
     showImage(update.image);
   });
+  let ended = false;
   events.addEventListener("end", (ev) => {
+    ended = true;
     showStats(JSON.parse(ev.data).stats);
-    setStatus("ended", "stream ended");
-    events.close();
+    // the server stays up until this page hangs up: hang up once the last images are in
+    Promise.all([...loading]).then(() => {
+      setStatus("ended", "stream ended");
+      events.close();
+    });
   });
   events.onerror = () => {
+    if (ended) return;  // the server went first after the end: nothing more will come
     if (events.readyState !== EventSource.CLOSED) setStatus("connecting", "reconnecting…");
     else setStatus("ended", "disconnected");
   };
