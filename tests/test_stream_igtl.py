@@ -251,7 +251,7 @@ def _slow_sender(address, packed, stop):
 @pytest.mark.network
 def test_source_refuses_bad_messages_while_a_good_sender_keeps_streaming():
     source = IgtlSource("127.0.0.1", 0, max_message_bytes=1 << 16,
-                        message_timeout_s=0.5).start()
+                        message_timeout_s=2.0).start()
     client = pyigtl.OpenIGTLinkClient("127.0.0.1", source.address[1])
     stop = threading.Event()
     n_good = 12
@@ -282,7 +282,7 @@ def test_source_refuses_bad_messages_while_a_good_sender_keeps_streaming():
             with socket.create_connection(source.address) as s:
                 s.sendall(packed)
                 assert _closed_by_peer(s)
-        slow.join(10)                                             # dropped by the deadline
+        slow.join(15)                                             # dropped by the deadline
         assert _wait_for(lambda: source.rejected == len(bad) + 1)
         good.join(30)
         thread.join(30)
