@@ -24,6 +24,17 @@ def test_phases_follow_the_depth_and_the_contact():
     assert at == {name: PHASES.index(name) for name in at}
 
 
+def test_phases_of_a_grid_with_repeated_and_shuffled_times_are_those_of_its_times():
+    """An evaluation grid built from segments may repeat a time where two segments meet:
+    the rate there is finite and every sample keeps the phase of its time."""
+    t = np.linspace(0, 4, 401)
+    depth, force = _press_hold_release(t)
+    order = np.random.default_rng(0).permutation(np.r_[np.arange(401), [50, 150, 250]])
+    with np.errstate(all="raise"):                  # no division by a zero time step
+        phase = motion_phases(t[order], depth[order], force[order])
+    np.testing.assert_array_equal(phase, motion_phases(t, depth, force)[order])
+
+
 def test_prediction_beats_holding_the_last_estimate_on_a_ramp():
     t_truth = np.linspace(0, 4, 4001)
     depth, force = _press_hold_release(t_truth)

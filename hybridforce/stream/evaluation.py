@@ -31,7 +31,8 @@ def motion_phases(t, depth_mm, force_N, *, speed_mm_per_s: float = 0.02,
     Parameters
     ----------
     t : ndarray of shape (n,)
-        Times (s), increasing.
+        Times (s), in any order; a time that repeats (an evaluation grid whose segments
+        meet) has one depth rate, that of its first sample.
     depth_mm : ndarray of shape (n,)
         Indentation depth of the tool along its axis (mm).
     force_N : ndarray of shape (n, 3)
@@ -39,8 +40,10 @@ def motion_phases(t, depth_mm, force_N, *, speed_mm_per_s: float = 0.02,
     speed_mm_per_s : float
         Depth rates below this are steady (``hold``).
     """
-    rate = np.gradient(np.asarray(depth_mm, float), np.asarray(t, float)) if len(t) > 1 \
-        else np.zeros(len(t))
+    times, first, inverse = np.unique(np.asarray(t, float), return_index=True,
+                                      return_inverse=True)
+    depth = np.asarray(depth_mm, float)[first]
+    rate = (np.gradient(depth, times) if len(times) > 1 else np.zeros(len(times)))[inverse]
     phase = np.full(len(t), PHASES.index("hold"))
     phase[rate > speed_mm_per_s] = PHASES.index("press")
     phase[rate < -speed_mm_per_s] = PHASES.index("release")
