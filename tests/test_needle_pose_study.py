@@ -100,3 +100,30 @@ def test_predict_refuses_a_force_data_set(study, tmp_path, capsys):
     last = capsys.readouterr().err.splitlines()[-1]
     assert last.startswith("error: ") and "\n" not in last
     assert not (tmp_path / "p.csv").exists()
+
+
+def test_the_shipped_demo_runs_on_the_repository_sample_as_its_comment_says(
+        tmp_path, monkeypatch, capsys):
+    """pipelines/needle_pose_sample.yaml, run from a fresh folder with the two commands of
+    its header: every pipeline finishes, and the best is far below predicting the mean."""
+    root = Path(__file__).resolve().parents[1]
+    shipped = root / "pipelines" / "needle_pose_sample.yaml"
+    commands = [line.split("#", 1)[1].split()[1:] for line in shipped.read_text().splitlines()
+                if line.startswith("#   hybridforce ")]
+    assert [c[0] for c in commands] == ["import", "study"]
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "data").mkdir()
+    (tmp_path / "pipelines").mkdir()
+    (tmp_path / "pipelines" / shipped.name).write_text(shipped.read_text())
+    (tmp_path / "data" / SAMPLE.name).symlink_to(SAMPLE)
+    for command in commands:
+        assert main(command) == 0, capsys.readouterr().err
+    out = tmp_path / commands[1][commands[1].index("--out") + 1]
+    results = json.loads((out / "results.json").read_text())
+    assert {e["status"] for e in results["pipelines"]} == {"done"}
+    with load_dataset(tmp_path / commands[0][commands[0].index("-o") + 1]) as ds:
+        targets = ds.targets
+    spread_um = np.abs(targets[:, :3] - targets[:, :3].mean(axis=0)).mean() * 1e3
+    best_um = min(e["metrics"]["test"]["mae_um"] for e in results["pipelines"])
+    assert spread_um > 200 and best_um < 0.25 * spread_um
+    assert (out / "report.pdf").stat().st_size > 10_000

@@ -53,8 +53,9 @@ def test_shipped_study_validates(path, tmp_path, monkeypatch):
     assert cfg.name == path.stem
 
 
-def test_only_the_real_data_study_reads_an_imported_data_set():
-    assert _imported_dataset_paths() == {"needle_pose": Path("data/real/needle_poses.h5")}
+def test_only_the_real_data_studies_read_an_imported_data_set():
+    assert _imported_dataset_paths() == {"needle_pose": Path("data/real/needle_poses.h5"),
+                                         "needle_pose_sample": Path("data/needle-sample.h5")}
 
 
 def test_shipped_studies_follow_their_protocols():
