@@ -10,11 +10,14 @@ of its output went away. Heavy imports happen inside the command.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import json
 import logging
 import os
+import signal
 import sys
+import threading
 
 from hybridforce import __version__
 from hybridforce.errors import HybridforceError
@@ -326,23 +329,51 @@ def _add_stream(sub):
     p.set_defaults(func=_cmd_stream)
 
 
+@contextlib.contextmanager
+def _termination_as_interrupt():
+    """SIGTERM and SIGHUP end a stream as Ctrl-C does (summary printed, the ``--out`` tail
+    kept); yields the list that receives the signal's number."""
+    received: list[int] = []
+
+    def handler(signum, frame):
+        received.append(signum)
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    names = [n for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n)]
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+    saved = {n: signal.signal(getattr(signal, n), handler) for n in names}
+    try:
+        yield received
+    finally:
+        for n, old in saved.items():
+            signal.signal(getattr(signal, n), old)
+
+
 def _cmd_stream(args):
     from hybridforce.stream import run_stream
     from hybridforce.stream.summary import format_summary
 
-    summary = run_stream(model_dir=args.model, pipeline=args.pipeline, source=args.source,
-                         realtime=args.realtime, out=args.out, max_frames=args.max_frames,
-                         idle_timeout_s=args.idle_timeout,
-                         rebaseline_after=args.rebaseline_after, queue_size=args.queue_size,
-                         predict_to=args.predict_to, rate_hz=args.rate,
-                         display=args.display, display_host=args.display_host,
-                         overwrite=args.force)
+    with _termination_as_interrupt() as received:
+        summary = run_stream(model_dir=args.model, pipeline=args.pipeline, source=args.source,
+                             realtime=args.realtime, out=args.out, max_frames=args.max_frames,
+                             idle_timeout_s=args.idle_timeout,
+                             rebaseline_after=args.rebaseline_after,
+                             queue_size=args.queue_size, predict_to=args.predict_to,
+                             rate_hz=args.rate, display=args.display,
+                             display_host=args.display_host, overwrite=args.force)
     print(format_summary(summary), file=sys.stderr)
     print(json.dumps({"summary": summary}, default=str), file=sys.stderr)
     if summary.get("interrupted"):
-        print("error: interrupted (the estimates so far and the summary are kept)",
-              file=sys.stderr)
-        return 130
+        why = signal.Signals(received[0]).name if received else "interrupted"
+        print(f"error: {'terminated by ' + why if received else why} (the estimates so far "
+              "and the summary are kept)", file=sys.stderr)
+        return 128 + received[0] if received else 130
+    if summary.get("source_error"):
+        print(f"error: {summary['source_error']} (the estimates so far and the summary are "
+              "kept)", file=sys.stderr)
+        return 1
     return 0
 
 

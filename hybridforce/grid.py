@@ -49,12 +49,20 @@ def check_spacing(spacing_mm, *, what: str = "spacing_mm") -> tuple[float, float
     ok = (isinstance(values, (list, tuple)) and len(values) == 3
           and all(isinstance(v, Real) and not isinstance(v, bool) for v in values))
     if ok:
-        values = tuple(float(v) for v in values)
+        values = tuple(_to_float(v) for v in values)
         ok = all(math.isfinite(v) and v > 0 for v in values)
     if not ok:
         raise InputError(f"{what} must be three finite positive numbers (dz, dy, dx) in mm, "
                          f"got {spacing_mm!r}")
     return values
+
+
+def _to_float(value) -> float:
+    """``float(value)``; an integer beyond the float range (JSON, YAML) is infinite."""
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf if value > 0 else -math.inf
 
 
 def same_spacing(a, b, rtol: float = SPACING_RTOL) -> bool:

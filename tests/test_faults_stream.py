@@ -6,12 +6,16 @@ that is counted while the stream goes on, or a recovery.
 """
 
 import json
+import os
 import socket
+import struct
+import threading
 import time
 import zipfile
 
 import numpy as np
 import pytest
+from fault_checks import assert_one_line_error, run_main
 
 from hybridforce.cli import main
 from hybridforce.estimators import KalmanForceSmoother
@@ -56,6 +60,15 @@ def _exit_code(args) -> int:
     (["--source", "folder:x", "--idle-timeout", "0"], "expected a positive number"),
     (["--source", "tcp:127.0.0.1:0", "--rate", "0"], "expected a positive number"),
     (["--source", "tcp:127.0.0.1:0", "--predict-to", "soon"], "predict_to must be"),
+    (["--source", "tcp:127.0.0.1:0", "--predict-to", "1e200"], "predict_to must be"),
+    (["--source", "tcp:127.0.0.1:0", "--predict-to", "1e30"], "predict_to must be"),
+    (["--source", "tcp:127.0.0.1:0", "--rate", "1e-12"], "publishing rate must be in"),
+    (["--source", "tcp:127.0.0.1:0", "--queue-size", "100000000"], "queue size must be"),
+    (["--source", "tcp:127.0.0.1:0", "--out", "tcp:127.0.0.1:99999"],
+     "port must be a number in 0..65535"),
+    (["--source", "tcp:127.0.0.1:0", "--out", "igtl:127.0.0.1:99999"],
+     "port must be a number in 0..65535"),
+    (["--source", "igtl-client:127.0.0.1:0"], "port must be a number in 1..65535"),
 ])
 def test_bad_stream_options_are_one_line(stream_study, args, message, capsys):
     study_dir, _, _ = stream_study
@@ -156,6 +169,191 @@ def test_frames_beyond_the_buffer_budget_are_refused_and_the_budget_returns():
         source.close()
 
 
+def _raw_frame(header: bytes, payload: bytes = b"") -> bytes:
+    return struct.pack(">4sI", b"HFV1", len(header)) + header + payload
+
+
+_GOOD_HEAD = b'"shape": [4, 4, 4], "dtype": "float32"'
+_PAYLOAD = bytes(4 * 64)
+
+
+@pytest.mark.network
+@pytest.mark.parametrize("header, message", [
+    (b"{" + _GOOD_HEAD + b', "t": 0.2, "force_N": [' + b"9" * 400 + b", 0, 0]}",
+     b"'force_N' is beyond the range of a float"),
+    (b"{" + _GOOD_HEAD + b', "t": ' + b"9" * 400 + b"}", b"'t' is beyond the range of a float"),
+    (b"[" * 60000, b"nested too deeply"),
+    (b"{" + _GOOD_HEAD + b', "t": 0.2, "spacing_mm": [' + b"9" * 400 + b", 1, 1]}",
+     b"spacing_mm' must be three finite positive numbers"),
+    (b"{" + _GOOD_HEAD + b', "t": 0.2, "reference": "false"}',
+     b"'reference' must be true or false"),
+    (b"{" + _GOOD_HEAD + b', "t": true}', b"'t' must be a number"),
+    (b'{"shape": [' + b"1, " * 20000 + b'1], "dtype": "float32", "t": 0}',
+     b"'shape' must be three positive ints"),
+])
+def test_a_hostile_header_ends_its_sender_only(header, message):
+    """Refused with a reason, counted, its bytes given back; the next sender streams."""
+    source = TcpSource("127.0.0.1", 0).start()
+    try:
+        with socket.create_connection(source.address) as bad:
+            bad.sendall(_raw_frame(header, _PAYLOAD))
+            reply = _reply(bad)
+        assert message in reply and len(reply) < 1000, reply
+        with socket.create_connection(source.address) as good:
+            good.sendall(encode_frame(np.zeros(SHAPE, np.float32), 1.0))
+        frame = next(iter(source))
+        assert frame.t == 1.0 and source.rejected == 1 and source.budget.used == 0
+    finally:
+        source.close()
+
+
+@pytest.mark.network
+def test_the_estimate_publisher_serves_a_bounded_number_of_subscribers():
+    from hybridforce.stream.sinks import TcpPublisher
+
+    publisher = TcpPublisher("127.0.0.1", 0, max_subscribers=2)
+    try:
+        kept = [socket.create_connection(publisher.address) for _ in range(2)]
+        deadline = time.monotonic() + 5
+        while publisher.n_subscribers < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        with socket.create_connection(publisher.address) as extra:
+            assert b"too many subscribers" in _reply(extra)
+        publisher.write({"t": 0.0, "frame": 1, "force_N": [0.0, 0.0, 0.01]})
+        for conn in kept:
+            conn.settimeout(5)
+            assert json.loads(conn.recv(4096).decode())["frame"] == 1
+            conn.close()
+        assert publisher.refused == 1
+    finally:
+        publisher.close()
+
+
+@pytest.mark.network
+def test_igtl_source_limits_are_the_named_stream_limits(monkeypatch):
+    from hybridforce.stream.igtl import IgtlSource
+    from hybridforce.stream.igtl.wire import MESSAGE_OVERHEAD_BYTES
+
+    monkeypatch.setenv("HYBRIDFORCE_MAX_STREAM_CONNECTIONS", "1")
+    monkeypatch.setenv("HYBRIDFORCE_MAX_STREAM_FRAME_BYTES", "1000")
+    monkeypatch.setenv("HYBRIDFORCE_MAX_STREAM_FRAME_SECONDS", "3")
+    monkeypatch.setenv("HYBRIDFORCE_MAX_STREAM_BUFFER_BYTES", "5000")
+    source = IgtlSource("127.0.0.1", 0)
+    assert (source.max_connections, source.max_message_bytes, source.message_timeout_s,
+            source.budget.capacity) == (1, 1000 + MESSAGE_OVERHEAD_BYTES, 3.0, 5000)
+
+
+# -- files in a watched folder: odd contents, a folder that changes under the stream ------------
+@pytest.mark.parametrize("extras", [
+    {"t": np.array([0.1])}, {"t": np.array([0.1, 0.2])}, {"t": np.array(1 + 2j)},
+    {"t": np.array(True)}, {"t": np.array("0.1")}, {"reference": np.array("false")},
+    {"reference": np.array([True, False])}, {"force_N": np.array([1.0, 2.0])},
+    {"force_N": np.array(["a", "b", "c"])},
+])
+def test_an_npz_with_an_ill_typed_key_is_skipped_and_the_stream_goes_on(tmp_path, extras):
+    np.savez(tmp_path / "a0.npz", volume=np.zeros(SHAPE, np.float32), t=0.0, reference=True)
+    np.savez(tmp_path / "b1.npz", volume=np.full(SHAPE, 0.01, np.float32), **extras)
+    np.savez(tmp_path / "c2.npz", volume=np.full(SHAPE, 0.01, np.float32), t=1.0)
+    source = FolderSource(tmp_path, poll_s=0.01, idle_timeout_s=0.5)
+    summary = StreamEngine(_Model(), KalmanForceSmoother()).run(source)
+    assert (summary["rejected"], summary["valid"], summary["references"]) == (1, 1, 1)
+    assert summary["source_error"] is None
+
+
+def test_a_watched_folder_that_vanishes_ends_the_stream_with_its_summary(tmp_path):
+    folder = tmp_path / "incoming"
+    folder.mkdir()
+    np.savez(folder / "a0.npz", volume=np.zeros(SHAPE, np.float32), t=0.0, reference=True)
+    np.savez(folder / "b1.npz", volume=np.full(SHAPE, 0.01, np.float32), t=1.0)
+
+    def remove_the_folder(estimate):
+        for path in folder.iterdir():
+            path.unlink()
+        folder.rmdir()
+
+    source = FolderSource(folder, poll_s=0.01, idle_timeout_s=30)
+    summary = StreamEngine(_Model(), KalmanForceSmoother()).run(
+        source, on_estimate=remove_the_folder)
+    assert summary["valid"] == 1 and "can no longer be read" in summary["source_error"]
+
+
+def test_the_command_line_says_so_and_exits_1_when_the_folder_vanishes(stream_study, tmp_path,
+                                                                        capsys):
+    study_dir, _, _ = stream_study
+    folder = tmp_path / "incoming"
+    folder.mkdir()
+    timer = threading.Timer(1.5, folder.rmdir)
+    timer.start()
+    try:
+        code, _, err = run_main(capsys, "stream", "--model", study_dir, "--source",
+                                f"folder:{folder}", "--idle-timeout", "30")
+    finally:
+        timer.cancel()
+    assert_one_line_error(code, err, 1, "the watched folder can no longer be read")
+    assert '"summary"' in err
+
+
+def test_a_symlink_loop_and_a_file_gone_before_its_stat_are_passed_over(tmp_path):
+    np.savez(tmp_path / "a0.npz", volume=np.zeros(SHAPE, np.float32), t=0.0, reference=True)
+    (tmp_path / "loop.npy").symlink_to(tmp_path / "loop.npy")
+    np.savez(tmp_path / "b1.npz", volume=np.full(SHAPE, 0.01, np.float32), t=1.0)
+    source = FolderSource(tmp_path, poll_s=0.01, idle_timeout_s=0.5)
+    summary = StreamEngine(_Model(), KalmanForceSmoother()).run(source)
+    assert (summary["valid"], summary["references"], summary["source_error"]) == (1, 1, None)
+
+
+def test_a_name_replaced_by_new_volumes_is_read_each_time(tmp_path):
+    """A writer that replaces latest.npz for every volume loses none of them."""
+    np.savez(tmp_path / "a0.npz", volume=np.zeros(SHAPE, np.float32), t=0.0, reference=True)
+    source = FolderSource(tmp_path, poll_s=0.01, idle_timeout_s=1.0)
+    got = []
+
+    def write_next(estimate_or_none=None):
+        k = len(got) + 1
+        if k <= 3:
+            np.savez(tmp_path / ".next.npz", volume=np.full(SHAPE, 0.01 * k, np.float32),
+                     t=float(k))
+            os.replace(tmp_path / ".next.npz", tmp_path / "latest.npz")
+
+    engine = StreamEngine(_Model(), KalmanForceSmoother())
+    write_next()
+    summary = engine.run(source, on_estimate=lambda e: (got.append(e["t"]), write_next()))
+    assert got == [1.0, 2.0, 3.0] and summary["rejected"] == 0
+
+
+def test_a_file_read_while_still_written_is_not_counted_as_rejected(tmp_path):
+    """Read too early it fails; once whole it is read, and the early failure no longer
+    counts."""
+    np.savez(tmp_path / "a0.npz", volume=np.zeros(SHAPE, np.float32), t=0.0, reference=True)
+    np.savez(tmp_path / ".whole.npz", volume=np.full(SHAPE, 0.01, np.float32), t=1.0)
+    whole = (tmp_path / ".whole.npz").read_bytes()
+    (tmp_path / "b1.npz").write_bytes(whole[: len(whole) // 2])
+    source = FolderSource(tmp_path, poll_s=0.01, idle_timeout_s=1.0)
+    seen_refused = []
+
+    def complete_once_refused():
+        deadline = time.monotonic() + 10
+        while source.rejected == 0 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        seen_refused.append(source.rejected)
+        (tmp_path / "b1.npz").write_bytes(whole)
+
+    writer = threading.Thread(target=complete_once_refused, daemon=True)
+    writer.start()
+    summary = StreamEngine(_Model(), KalmanForceSmoother()).run(source)
+    writer.join(5)
+    assert seen_refused == [1]
+    assert (summary["valid"], summary["rejected"]) == (1, 0)
+
+
+def test_a_tiny_idle_timeout_still_reads_the_files_already_there(tmp_path):
+    np.savez(tmp_path / "a0.npz", volume=np.zeros(SHAPE, np.float32), t=0.0, reference=True)
+    np.savez(tmp_path / "b1.npz", volume=np.full(SHAPE, 0.01, np.float32), t=1.0)
+    source = FolderSource(tmp_path, poll_s=0.01, idle_timeout_s=1e-300)
+    summary = StreamEngine(_Model(), KalmanForceSmoother()).run(source)
+    assert (summary["references"], summary["valid"]) == (1, 1)
+
+
 # -- files in a watched folder that would not fit in memory -----------------------------------
 def _huge_npy(path):
     """A .npy whose header announces 4 GiB (a sparse file: nothing is really written)."""
@@ -206,3 +404,107 @@ def test_ctrl_c_ends_the_stream_with_its_summary_and_the_estimates_so_far():
     summary = StreamEngine(_Model(), KalmanForceSmoother()).run(frames(), Sink())
     assert summary["interrupted"] is True and summary["valid"] == 3 == len(written)
     json.dumps(summary)
+
+
+# -- a model folder carried to another machine or edited by hand ------------------------------
+def _edited_study(study_dir, tmp_path, edit):
+    import shutil
+
+    copy = tmp_path / "study"
+    shutil.copytree(study_dir, copy)
+    path = copy / "models" / "flow_gp_kalman" / "pipeline.json"
+    doc = json.loads(path.read_text())
+    edit(doc["features"][0]["params"])
+    path.write_text(json.dumps(doc))
+    return copy
+
+
+@pytest.mark.parametrize("edit, code, message", [
+    (lambda p: p["flow_params"].update(iterations=-5), 2, "iterations"),
+    (lambda p: p["flow_params"].update(levels=100), 2, "cannot estimate a volume of its grid"),
+    (lambda p: p.update(flow_method="farneback"), 2, "unknown flow method 'farneback'"),
+    (lambda p: p.update(device="cuda:7"), 0, None),           # computed on this machine's
+    (lambda p: p.update(cache_dir="/nonexistent/cache"), 0, None),   # a cache left behind
+])
+def test_a_model_that_cannot_run_here_is_refused_before_the_stream(stream_study, tmp_path,
+                                                                    capsys, edit, code,
+                                                                    message):
+    study_dir, data, sequence = stream_study
+    edited = _edited_study(study_dir, tmp_path, edit)
+    got, _, err = run_main(capsys, "stream", "--model", edited, "--source",
+                           f"dataset:{data}:{sequence}", "--max-frames", "3", "--out",
+                           tmp_path / "e.jsonl")
+    if message is None:
+        assert got == 0, err
+        assert len((tmp_path / "e.jsonl").read_text().splitlines()) == 2
+    else:
+        assert_one_line_error(got, err, code, message)
+        assert not (tmp_path / "e.jsonl").exists()
+
+
+def test_sigterm_ends_a_stream_with_its_summary_and_its_recording(stream_study, tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    from fault_checks import ROOT
+
+    study_dir, _, _ = stream_study
+    folder = tmp_path / "incoming"
+    folder.mkdir()
+    out = tmp_path / "e.jsonl"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT),
+                                                        os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-m", "hybridforce", "stream", "--model",
+                             str(study_dir), "--source", f"folder:{folder}", "--out",
+                             str(out)], env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not out.exists() and time.monotonic() < deadline:   # the sink is open
+            time.sleep(0.05)
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "Traceback" not in err and '"summary"' in err
+    assert err.strip().splitlines()[-1].startswith("error: terminated by SIGTERM")
+
+
+@pytest.mark.network
+def test_the_display_refuses_a_frame_number_that_is_not_one():
+    import http.client
+
+    from hybridforce.stream.display import ForceDisplay
+
+    display = ForceDisplay("127.0.0.1", 0).start()
+    try:
+        for query, status in [("9" * 5000, 400), ("abc", 400), ("12", 404)]:
+            conn = http.client.HTTPConnection(*display.address, timeout=10)
+            conn.request("GET", f"/image/enface.png?frame={query}")
+            assert conn.getresponse().status == status, query
+            conn.close()
+    finally:
+        display.close()
+
+
+@pytest.mark.network
+@pytest.mark.parametrize("metadata", [{"force_N": "[" * 100000},
+                                      {"force_N": "[" + "9" * 400 + ", 0, 0]"}])
+def test_igtl_metadata_that_breaks_the_parser_is_rejected_and_counted(metadata):
+    from hybridforce.stream.igtl import IgtlSource
+    from hybridforce.stream.igtl.image import image_message
+
+    source = IgtlSource("127.0.0.1", 0, message_timeout_s=5.0).start()
+    try:
+        message = image_message(np.zeros((4, 4, 4), np.float32), (0.04, 0.1, 0.1), t=1.0)
+        message.header_version = 2
+        message.metadata = dict(metadata)
+        with socket.create_connection(source.address) as s:
+            s.sendall(message.pack())
+            s.settimeout(5)
+            assert s.recv(1) == b""                      # closed by the source
+        assert source.rejected == 1
+    finally:
+        source.close()

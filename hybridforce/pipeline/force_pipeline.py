@@ -381,12 +381,8 @@ class ForcePipeline:
             contract = InputContract.from_dict(doc.get("contract"),
                                                where=f"{directory / PIPELINE_FILE}: contract")
         contract = contract if contract is not None else InputContract()
-        features = []
-        for stage in doc.get("features", []):
-            params = dict(stage.get("params") or {})
-            spacing = contract.spacing_mm or params.get("spacing_mm")
-            features.append(registry.build_component("feature", stage["name"], params,
-                                                     spacing_mm=spacing))
+        features = [_load_feature(stage, contract, directory)
+                    for stage in doc.get("features", [])]
         smoother = load_estimator(directory / "smoother") if doc.get("smoother") else None
         pipe = cls(features, load_estimator(directory / "estimator"), smoother,
                    name=doc.get("name"), contract=contract,
@@ -399,6 +395,38 @@ class ForcePipeline:
         if fill is not None:
             pipe.feature_fill_ = _feature_fill(fill, len(pipe.feature_names_), directory)
         return pipe
+
+
+def _load_feature(stage: dict, contract: InputContract, directory: Path):
+    """A saved feature stage, rebuilt for inference on this machine and checked.
+
+    Its feature cache is left behind (it belongs to the fit, and its folder may not exist
+    where the model is used); a torch device this machine lacks becomes the default one
+    (with a warning), as for the CNNs; parameters that could not run are refused here, not
+    on the first volume.
+    """
+    from hybridforce.estimators.nets.runtime import resolve_device
+
+    where = f"{directory / PIPELINE_FILE}: feature {stage.get('name')!r}"
+    params = dict(stage.get("params") or {})
+    if "cache_dir" in params:
+        params["cache_dir"] = None
+    if params.get("device") is not None:
+        try:
+            resolve_device(params["device"])
+        except InputError as exc:
+            logger.warning("%s: %s; computing on the default device instead", where, exc)
+            params["device"] = None
+    spacing = contract.spacing_mm or params.get("spacing_mm")
+    try:
+        feature = registry.build_component("feature", stage["name"], params,
+                                           spacing_mm=spacing)
+        check = getattr(feature, "_check_params", None)
+        if check is not None:
+            check()
+    except (InputError, TypeError, ValueError) as exc:
+        raise InputError(f"{where}: {exc}") from None
+    return feature
 
 
 def training_means(F: np.ndarray) -> np.ndarray:

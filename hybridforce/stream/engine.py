@@ -52,57 +52,94 @@ import numpy as np
 
 from hybridforce.errors import InputError
 from hybridforce.grid import format_spacing, same_spacing
-from hybridforce.limits import STREAM_TIME_JUMP_SECONDS
+from hybridforce.limits import STREAM_BUFFER_BYTES, STREAM_TIME_JUMP_SECONDS
 from hybridforce.stream.protocol import Frame
 from hybridforce.stream.sources import as_source
 from hybridforce.stream.summary import StreamSummary
 from hybridforce.stream.types import EstimateSink, ForceModel, FrameSource
 
-__all__ = ["StreamEngine", "FrameQueue", "RESYNC_FRAMES"]
+__all__ = ["StreamEngine", "FrameQueue", "RESYNC_FRAMES", "MAX_HORIZON_S", "MAX_QUEUE_SIZE",
+           "check_queue_size", "check_predict_to"]
 
 logger = logging.getLogger(__name__)
 
 #: Refused time stamps in a row, in order among themselves, that resynchronise the clock.
 RESYNC_FRAMES = 3
+#: Longest prediction horizon (s) of ``predict_to``: beyond a minute a force forecast from
+#: the filter's rate is its uncertainty alone.
+MAX_HORIZON_S = 60.0
+#: Most frames that may wait for the engine (``queue_size``); their bytes are bounded too
+#: (:data:`~hybridforce.limits.STREAM_BUFFER_BYTES`).
+MAX_QUEUE_SIZE = 1000
 #: What :meth:`FrameQueue.get` returns when it waited in vain (the stream goes on).
 WAITING = object()
+
+
+def check_queue_size(size) -> int:
+    """``size`` as an int in 1..:data:`MAX_QUEUE_SIZE`, else InputError."""
+    try:
+        value = int(size)
+    except (TypeError, ValueError, OverflowError):
+        value = 0
+    if not 1 <= value <= MAX_QUEUE_SIZE or value != size:
+        raise InputError(f"queue size must be a whole number in 1..{MAX_QUEUE_SIZE}, got "
+                         f"{size!r}")
+    return value
+
+
+def _volume_bytes(frame: Frame) -> int:
+    return int(getattr(frame.volume, "nbytes", 0))
 
 
 class FrameQueue:
     """A bounded queue that drops its oldest frame when a new one arrives and it is full.
 
+    Full means ``maxsize`` frames waiting, or their volumes holding more than ``max_bytes``
+    together with the new one.
+
     Parameters
     ----------
     maxsize : int
-        Frames kept waiting at most.
+        Frames kept waiting at most (1..:data:`MAX_QUEUE_SIZE`).
+    max_bytes : int, optional
+        Bytes of waiting volumes at most (default
+        :data:`~hybridforce.limits.STREAM_BUFFER_BYTES`); the newest frame is always kept.
     """
 
-    def __init__(self, maxsize: int = 2):
-        if maxsize < 1:
-            raise InputError(f"queue size must be at least 1, got {maxsize}")
-        self.maxsize = int(maxsize)
+    def __init__(self, maxsize: int = 2, max_bytes: int | None = None):
+        self.maxsize = check_queue_size(maxsize)
+        self.max_bytes = STREAM_BUFFER_BYTES.value() if max_bytes is None else int(max_bytes)
         self.dropped = 0
+        self.bytes = 0
         self._items: collections.deque = collections.deque()
         self._cond = threading.Condition()
         self._done = False
 
+    def _full(self, incoming: int) -> bool:
+        return bool(self._items) and (len(self._items) >= self.maxsize
+                                      or self.bytes + incoming > self.max_bytes)
+
     def put(self, frame: Frame) -> None:
-        """Add a frame; when full, the oldest waiting frame is dropped and counted.
+        """Add a frame; when full, the oldest waiting frames are dropped and counted.
 
         Reference frames are never dropped (the oldest ordinary frame goes instead).
         """
+        incoming = _volume_bytes(frame)
         with self._cond:
-            if len(self._items) >= self.maxsize:
+            while self._full(incoming):
                 at = next((i for i, f in enumerate(self._items) if not f.reference), None)
-                if at is not None:
-                    victim = self._items[at]
-                    del self._items[at]
-                    self.dropped += 1
-                    log = logger.warning if self.dropped == 1 or self.dropped % 100 == 0 \
-                        else logger.debug
-                    log("engine behind: dropped frame %d (%d dropped so far)", victim.index,
-                        self.dropped)
+                if at is None:
+                    break
+                victim = self._items[at]
+                del self._items[at]
+                self.bytes -= _volume_bytes(victim)
+                self.dropped += 1
+                log = logger.warning if self.dropped == 1 or self.dropped % 100 == 0 \
+                    else logger.debug
+                log("engine behind: dropped frame %d (%d dropped so far)", victim.index,
+                    self.dropped)
             self._items.append(frame)
+            self.bytes += incoming
             self._cond.notify()
 
     def get(self, timeout: float | None = None):
@@ -112,7 +149,11 @@ class FrameQueue:
             while not self._items and not self._done:
                 if not self._cond.wait(timeout):
                     return WAITING
-            return self._items.popleft() if self._items else None
+            if not self._items:
+                return None
+            frame = self._items.popleft()
+            self.bytes -= _volume_bytes(frame)
+            return frame
 
     def finish(self) -> None:
         """No more frames will come."""
@@ -125,17 +166,18 @@ class FrameQueue:
             return len(self._items)
 
 
-def _check_predict_to(value):
-    """``None``, ``"delivery"`` or a horizon in seconds (>= 0), else InputError."""
+def check_predict_to(value):
+    """``None``, ``"delivery"`` or a horizon in seconds in [0, :data:`MAX_HORIZON_S`], else
+    InputError."""
     if value is None or value == "delivery":
         return value
     try:
         horizon = float(value)
     except (TypeError, ValueError):
         horizon = float("nan")
-    if not np.isfinite(horizon) or horizon < 0:
-        raise InputError(f"predict_to must be 'delivery' or a horizon in seconds >= 0, got "
-                         f"{value!r}")
+    if not 0 <= horizon <= MAX_HORIZON_S:
+        raise InputError(f"predict_to must be 'delivery' or a horizon in seconds in "
+                         f"[0, {MAX_HORIZON_S:g}], got {value!r}")
     return horizon
 
 
@@ -165,9 +207,11 @@ class StreamEngine:
     contact_threshold_N : float
         No contact means a raw force magnitude below this.
     queue_size : int
-        Frames that may wait for a busy engine on a live source (socket, real-time replay);
-        older ones are dropped. Sources that are not live (a folder, a replay as fast as
-        possible) are read on demand and never lose a frame.
+        Frames that may wait for a busy engine on a live source (socket, real-time replay),
+        1..:data:`MAX_QUEUE_SIZE`, their volumes within
+        :data:`~hybridforce.limits.STREAM_BUFFER_BYTES`; older ones are dropped. Sources
+        that are not live (a folder, a replay as fast as possible) are read on demand and
+        never lose a frame.
 
     Notes
     -----
@@ -190,10 +234,10 @@ class StreamEngine:
         self.measurement_std_N = float(measurement_std_N)
         self.rebaseline_after = rebaseline_after
         self.contact_threshold_N = float(contact_threshold_N)
-        self.queue_size = int(queue_size)
+        self.queue_size = check_queue_size(queue_size)
         self.shape = model.contract.shape
         self.spacing_mm = model.contract.spacing_mm
-        self.predict_to = _check_predict_to(predict_to)
+        self.predict_to = check_predict_to(predict_to)
         self._lock = threading.Lock()          # the live filter is read by other threads
         self._doubted: list[float] = []
         self._clock: tuple[float, float] | None = None
@@ -489,6 +533,7 @@ class StreamEngine:
                 publisher.stop()
         self.summary.dropped = queue.dropped if queue is not None else 0
         self.summary.rejected += int(source.rejected)
+        self.summary.source_error = self.summary.source_error or getattr(source, "error", None)
         self.summary.wall_s = time.perf_counter() - started
         summary = self.summary.as_dict()
         if publisher is not None:
@@ -510,8 +555,10 @@ class StreamEngine:
                     if stop.is_set():
                         break
                     queue.put(frame)
-            except Exception:  # noqa: BLE001
-                logger.exception("source failed")
+            except Exception as exc:  # noqa: BLE001 - ends the stream with its summary
+                summary.source_error = f"the source failed: {exc!r:.300}"
+                logger.error("%s", summary.source_error)
+                logger.debug("source failure", exc_info=True)
             finally:
                 queue.finish()
 

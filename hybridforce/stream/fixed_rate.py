@@ -25,12 +25,26 @@ import numpy as np
 
 from hybridforce.errors import InputError
 
-__all__ = ["FixedRatePublisher", "MAX_RATE_HZ"]
+__all__ = ["FixedRatePublisher", "MIN_RATE_HZ", "MAX_RATE_HZ", "check_rate"]
 
 logger = logging.getLogger(__name__)
 
 #: Highest publishing rate accepted (Hz).
 MAX_RATE_HZ = 10_000.0
+#: Slowest publishing rate: one record every 100 s.
+MIN_RATE_HZ = 0.01
+
+
+def check_rate(rate_hz) -> float:
+    """``rate_hz`` as a float in [:data:`MIN_RATE_HZ`, :data:`MAX_RATE_HZ`], else InputError."""
+    try:
+        rate = float(rate_hz)
+    except (TypeError, ValueError):
+        rate = float("nan")
+    if not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
+        raise InputError(f"publishing rate must be in [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}] Hz, "
+                         f"got {rate_hz!r}")
+    return rate
 
 
 class FixedRatePublisher:
@@ -43,15 +57,11 @@ class FixedRatePublisher:
     sink : EstimateSink
         Receives the records.
     rate_hz : float
-        Publishing rate, (0, :data:`MAX_RATE_HZ`].
+        Publishing rate, [:data:`MIN_RATE_HZ`, :data:`MAX_RATE_HZ`].
     """
 
     def __init__(self, engine, sink, rate_hz: float):
-        rate = float(rate_hz)
-        if not 0 < rate <= MAX_RATE_HZ:
-            raise InputError(f"publishing rate must be in (0, {MAX_RATE_HZ:g}] Hz, got "
-                             f"{rate_hz!r}")
-        self.engine, self.sink, self.rate_hz = engine, sink, rate
+        self.engine, self.sink, self.rate_hz = engine, sink, check_rate(rate_hz)
         self.sent = 0
         self.skipped = 0
         self._last_frame: int | None = None
@@ -101,7 +111,8 @@ class FixedRatePublisher:
             deadline += period
             wait = deadline - time.perf_counter()
             if wait > 0:
-                time.sleep(wait)
+                if self._stop.wait(wait):
+                    break
             elif wait < -period:                 # late by more than a tick: skip ahead
                 missed = int(-wait / period)
                 self.skipped += missed

@@ -3,16 +3,32 @@ loop that admits a bounded number of senders, each served in its own thread."""
 
 from __future__ import annotations
 
+import logging
 import socket
 import threading
 from collections.abc import Callable
 
 from hybridforce.errors import InputError
 
-__all__ = ["ACCEPT_POLL_S", "listen", "accept_loop"]
+__all__ = ["ACCEPT_POLL_S", "check_port", "listen", "accept_loop"]
+
+logger = logging.getLogger(__name__)
 
 #: How often (s) a blocked ``accept`` wakes to see whether its server was closed.
 ACCEPT_POLL_S = 0.2
+
+
+def check_port(port, what: str, *, connect: bool = False) -> int:
+    """``port`` as an int in 0..65535 (0: any free port to listen on; a port to connect to
+    is 1..65535), else InputError naming ``what``."""
+    try:
+        value = int(port)
+    except (TypeError, ValueError):
+        value = -1
+    low = 1 if connect else 0
+    if not low <= value <= 65535:
+        raise InputError(f"{what}: port must be a number in {low}..65535, got {port!r}")
+    return value
 
 
 def listen(host: str, port: int, *, scheme: str,
@@ -34,6 +50,7 @@ def listen(host: str, port: int, *, scheme: str,
     InputError
         The address cannot be bound (in use, not an interface of this machine, ...).
     """
+    check_port(port, f"{scheme}:{host}:{port}")
     try:
         server = socket.create_server((host, int(port)))
     except OSError as exc:
@@ -58,8 +75,14 @@ def accept_loop(server: socket.socket, closed: threading.Event, *,
             conn, peer = server.accept()
         except TimeoutError:
             continue
-        except OSError:
-            return
+        except OSError as exc:
+            if closed.is_set() or server.fileno() == -1:
+                return                          # the server was closed
+            # out of file descriptors (or a sender gone before it was accepted): the
+            # senders already served go on, and new ones are accepted when it passes
+            logger.warning("cannot accept a connection: %s", exc.strerror or exc)
+            closed.wait(ACCEPT_POLL_S)
+            continue
         if not admit():
             refuse(conn, peer)
             continue

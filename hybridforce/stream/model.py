@@ -29,6 +29,7 @@ import time
 
 import numpy as np
 
+from hybridforce.errors import InputError
 from hybridforce.stream.types import ReferenceStagedFeatures
 
 __all__ = ["PipelineModel", "stage_name"]
@@ -64,6 +65,28 @@ class PipelineModel:
         self._staged = [isinstance(t, ReferenceStagedFeatures) for t in pipeline.features]
         self._fast = True
         self._names = [stage_name(t) for t in pipeline.features]
+
+    def self_check(self) -> None:
+        """Run the pipeline once on a volume of its grid (uniform noise as reference and
+        deformed), so that a model that cannot run (parameters edited by hand, a grid its
+        flow pyramid does not fit) is refused before the stream starts, not on every frame.
+
+        Raises
+        ------
+        InputError
+            The pipeline failed on that volume.
+        """
+        shape = self.contract.shape
+        if shape is None:
+            return
+        volume = np.random.default_rng(0).random(shape, dtype=np.float32)
+        try:
+            self.estimate(volume, volume)
+        except (InputError, ValueError, TypeError, RuntimeError) as exc:
+            raise InputError(f"the pipeline {self.pipeline.name!r} cannot estimate a volume "
+                             f"of its grid {tuple(shape)}: {exc}") from None
+        finally:
+            self._reference = None              # the stream's reference is prepared anew
 
     def prepare_reference(self, reference: np.ndarray) -> None:
         """Hold ``reference`` (Z, Y, X) and precompute what depends on it alone."""

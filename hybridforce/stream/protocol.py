@@ -165,6 +165,8 @@ def decode_header(raw: bytes, *, max_frame_bytes: int | None = None) -> dict:
         header = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise FrameError(f"frame header is not UTF-8 JSON: {exc}") from None
+    except RecursionError:
+        raise FrameError("frame header is nested too deeply") from None
     if not isinstance(header, dict):
         raise FrameError("frame header must be a JSON object")
     for key in ("shape", "dtype", "t"):
@@ -174,18 +176,23 @@ def decode_header(raw: bytes, *, max_frame_bytes: int | None = None) -> dict:
     if (not isinstance(shape, list) or len(shape) != 3
             or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0
                        for s in shape)):
-        raise FrameError(f"frame header 'shape' must be three positive ints, got {shape!r}")
+        raise FrameError(f"frame header 'shape' must be three positive ints, got "
+                         f"{_shorten(shape)}")
     dtype = header["dtype"]
     if dtype not in ALLOWED_DTYPES:
-        raise FrameError(f"frame header 'dtype' {dtype!r} not allowed (allowed: "
+        raise FrameError(f"frame header 'dtype' {_shorten(dtype)} not allowed (allowed: "
                          f"{', '.join(ALLOWED_DTYPES)})")
-    t = header["t"]
-    if isinstance(t, bool) or not isinstance(t, (int, float)):
-        raise FrameError(f"frame header 't' must be a number, got {t!r}")
+    header["t"] = _header_number(header["t"], "t")
     force = header.get("force_N")
-    if force is not None and (not isinstance(force, list) or len(force) != 3 or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) for v in force)):
-        raise FrameError(f"frame header 'force_N' must be three numbers, got {force!r}")
+    if force is not None:
+        if not isinstance(force, list) or len(force) != 3:
+            raise FrameError(f"frame header 'force_N' must be three numbers, got "
+                             f"{_shorten(force)}")
+        header["force_N"] = [_header_number(v, "force_N") for v in force]
+    reference = header.get("reference", False)
+    if not isinstance(reference, bool):
+        raise FrameError(f"frame header 'reference' must be true or false, got "
+                         f"{_shorten(reference)}")
     spacing = header.get("spacing_mm")
     if spacing is not None:
         try:
@@ -200,6 +207,21 @@ def decode_header(raw: bytes, *, max_frame_bytes: int | None = None) -> dict:
     header["nbytes"] = nbytes
     header["np_dtype"] = np_dtype
     return header
+
+
+def _shorten(value, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _header_number(value, key: str) -> float:
+    """A header number as a float (NaN and infinities pass: the engine flags them)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise FrameError(f"frame header {key!r} must be a number, got {_shorten(value)}")
+    try:
+        return float(value)
+    except OverflowError:
+        raise FrameError(f"frame header {key!r} is beyond the range of a float") from None
 
 
 class ByteBudget:

@@ -7,7 +7,8 @@ import logging
 import numpy as np
 
 from hybridforce.errors import InputError
-from hybridforce.stream.engine import StreamEngine
+from hybridforce.stream.engine import StreamEngine, check_predict_to, check_queue_size
+from hybridforce.stream.fixed_rate import check_rate
 from hybridforce.stream.model import PipelineModel
 from hybridforce.stream.sinks import open_sink
 from hybridforce.stream.sources import open_source
@@ -71,18 +72,25 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
     if rate_hz is not None and str(source).startswith("dataset:") and not realtime:
         raise InputError("--rate needs a source on a real clock: a dataset replayed with "
                          "--realtime, a folder or a socket")
+    # the options first: nothing is bound or loaded for a stream that cannot run
+    check_queue_size(queue_size)
+    check_predict_to(predict_to)
+    if rate_hz is not None:
+        check_rate(rate_hz)
     pipe = load_pipeline(model_dir, pipeline)
     _warn_if_uncalibrated(pipe)
+    model = PipelineModel(pipe)
+    model.self_check()
     src = _open_source_for(pipe, source, realtime, idle_timeout_s, model_dir)
-    engine = StreamEngine(PipelineModel(pipe), pipe.smoother,
-                          rebaseline_after=rebaseline_after, queue_size=queue_size,
-                          predict_to=predict_to)
     try:
+        engine = StreamEngine(model, pipe.smoother,
+                              rebaseline_after=rebaseline_after, queue_size=queue_size,
+                              predict_to=predict_to)
         engine.check_source(src)
-    except InputError:
+        sink = open_sink(out, fixed_rate=rate_hz is not None, overwrite=overwrite)
+    except BaseException:
         src.close()
         raise
-    sink = open_sink(out, fixed_rate=rate_hz is not None, overwrite=overwrite)
     shown, src = _open_display(engine, src, sink, display, display_host, pipe.name)
     logger.info("streaming %s with %s", source, pipe)
     try:

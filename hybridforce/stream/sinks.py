@@ -19,8 +19,9 @@ import threading
 from pathlib import Path
 
 from hybridforce.errors import InputError
+from hybridforce.limits import STREAM_CONNECTIONS
 from hybridforce.serialization import json_safe
-from hybridforce.stream.listener import listen
+from hybridforce.stream.listener import ACCEPT_POLL_S, listen
 
 __all__ = ["JsonLinesSink", "CsvSink", "TcpPublisher", "open_sink", "CSV_COLUMNS"]
 
@@ -96,10 +97,16 @@ class TcpPublisher:
 
     Binds to ``host:port`` (port 0 picks a free one: see :attr:`address`). A subscriber that
     cannot keep up (its socket buffer is full) is disconnected rather than slowing the
-    engine down.
+    engine down. At most ``max_subscribers`` at once (default
+    :data:`~hybridforce.limits.STREAM_CONNECTIONS`); one more is told so in a JSON line
+    (``{"error": ...}``) and closed.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 0):
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, *,
+                 max_subscribers: int | None = None):
+        self.max_subscribers = STREAM_CONNECTIONS.value() if max_subscribers is None \
+            else int(max_subscribers)
+        self.refused = 0
         self._server = listen(host, port, scheme="tcp")
         self.address = self._server.getsockname()[:2]
         self._clients: list[socket.socket] = []
@@ -115,11 +122,26 @@ class TcpPublisher:
                 conn, _ = self._server.accept()
             except TimeoutError:
                 continue
-            except OSError:
-                return
-            conn.setblocking(False)
+            except OSError as exc:
+                if self._closed.is_set() or self._server.fileno() == -1:
+                    return
+                logger.warning("cannot accept an estimate subscriber: %s", exc.strerror or exc)
+                self._closed.wait(ACCEPT_POLL_S)
+                continue
             with self._lock:
-                self._clients.append(conn)
+                full = len(self._clients) >= self.max_subscribers
+                if not full:
+                    conn.setblocking(False)
+                    self._clients.append(conn)
+            if full:
+                self.refused += 1
+                try:
+                    conn.sendall((json.dumps({"error": (
+                        f"too many subscribers ({self.max_subscribers} connected; "
+                        f"{STREAM_CONNECTIONS.variable})")}) + "\n").encode())
+                except OSError:
+                    pass
+                conn.close()
 
     @property
     def n_subscribers(self) -> int:

@@ -42,7 +42,7 @@ from hybridforce.limits import (
     STREAM_FRAME_BYTES,
     STREAM_FRAME_SECONDS,
 )
-from hybridforce.stream.listener import accept_loop, listen
+from hybridforce.stream.listener import accept_loop, check_port, listen
 from hybridforce.stream.protocol import (
     ByteBudget,
     Frame,
@@ -211,6 +211,14 @@ def check_volume_file(path: Path) -> None:
         raise InputError(f"{path}: not a readable volume file ({exc})") from None
 
 
+def _npz_number(value: np.ndarray, path: Path, key: str) -> float:
+    """One real number (an int or float scalar) of an ``.npz``, else InputError."""
+    if value.shape != () or value.dtype.kind not in "fiu":
+        raise InputError(f"{path}: {key!r} must be one real number, got {value.dtype} of "
+                         f"shape {value.shape}")
+    return float(value)
+
+
 def _load_volume_file(path: Path) -> tuple[np.ndarray, dict]:
     """Read a ``.npy`` or ``.npz`` volume without unpickling; returns (volume, extras)."""
     check_volume_file(path)
@@ -224,11 +232,19 @@ def _load_volume_file(path: Path) -> tuple[np.ndarray, dict]:
                                  f"{', '.join(z.files) or 'nothing'})")
             volume = z["volume"]
             if "t" in z.files:
-                extras["t"] = float(z["t"])
+                extras["t"] = _npz_number(z["t"], path, "t")
             if "reference" in z.files:
-                extras["reference"] = bool(z["reference"])
+                flag = z["reference"]
+                if flag.shape != () or flag.dtype.kind != "b":
+                    raise InputError(f"{path}: 'reference' must be one boolean, got "
+                                     f"{flag.dtype} of shape {flag.shape}")
+                extras["reference"] = bool(flag)
             if "force_N" in z.files:
-                extras["force_N"] = np.asarray(z["force_N"], dtype=np.float64).reshape(3)
+                force = z["force_N"]
+                if force.size != 3 or force.dtype.kind not in "fiu":
+                    raise InputError(f"{path}: 'force_N' must be three real numbers (N), got "
+                                     f"{force.dtype} of shape {force.shape}")
+                extras["force_N"] = force.astype(np.float64).reshape(3)
             if "spacing_mm" in z.files:
                 spacing = z["spacing_mm"]
                 if spacing.dtype.kind not in "fiu":
@@ -248,7 +264,10 @@ class FolderSource:
     (so a file still being written is left alone); names starting with ``.`` or ending in
     ``.partial`` / ``.tmp`` are ignored, so writers can also write-then-rename. Files
     already there when watching starts are taken too, oldest first. A file that cannot be
-    read is skipped (counted in :attr:`rejected`) and tried again if it changes.
+    read is skipped (counted once in :attr:`rejected`) and tried again if it changes (read
+    then, it no longer counts). A name that is replaced by another file (a new inode, e.g.
+    ``os.replace(tmp, "latest.npz")`` for every volume) is read again. When the folder itself
+    goes away the iteration ends and :attr:`error` says why.
 
     Files are not perishable, so none is ever dropped because the engine is slower than the
     writer: the folder is not a ``live`` source, the engine pulls the next file when it is
@@ -284,7 +303,9 @@ class FolderSource:
         self.poll_s = float(poll_s)
         self.idle_timeout_s = check_idle_timeout(idle_timeout_s)
         self.rejected = 0
-        self._seen: set[str] = set()
+        #: Why the folder could not be watched to the end (it vanished ...); None if it could.
+        self.error: str | None = None
+        self._seen: dict[str, int] = {}                  # name -> inode of the file read
         self._pending: dict[str, tuple[int, int]] = {}
         self._failed: dict[str, tuple[int, int]] = {}
         self._closed = threading.Event()
@@ -293,54 +314,80 @@ class FolderSource:
         return f"folder:{self.directory}"
 
     def _candidates(self) -> list[os.DirEntry]:
+        """Regular files not read yet: a name read before counts again once it names
+        another file (a writer that replaces ``latest.npz`` each time). Raises OSError when
+        the folder itself cannot be read."""
         out = []
         with os.scandir(self.directory) as it:
             for entry in it:
                 name = entry.name
-                if (name.startswith(".") or not name.endswith(self.suffixes)
-                        or name in self._seen or not entry.is_file()):
+                if name.startswith(".") or not name.endswith(self.suffixes):
+                    continue
+                try:
+                    if self._seen.get(name) == entry.inode() or not entry.is_file():
+                        continue
+                except OSError:   # a link loop, a file gone since the listing: not a volume
                     continue
                 out.append(entry)
         return out
 
-    def _ready_files(self) -> list[Path]:
+    def _ready_files(self) -> list[tuple[Path, tuple[int, int], int]]:
+        """(path, (size, mtime_ns), inode) of the files that stood still for one poll."""
         ready = []
-        for entry in self._candidates():
-            st = entry.stat()
+        candidates = self._candidates()
+        listed = {entry.name for entry in candidates}
+        for name in [n for n in self._pending if n not in listed]:
+            del self._pending[name]            # gone (or read) since the last poll
+        for entry in candidates:
+            try:
+                st = entry.stat()
+            except OSError:       # removed between the listing and now
+                self._pending.pop(entry.name, None)
+                continue
             sig = (st.st_size, st.st_mtime_ns)
             if self._failed.get(entry.name) == sig:
                 continue  # unreadable as it stands; retried if it changes
             if st.st_size > 0 and self._pending.get(entry.name) == sig:
-                ready.append((st.st_mtime_ns, entry.name))
+                ready.append((st.st_mtime_ns, entry.name, sig, st.st_ino))
             else:
                 self._pending[entry.name] = sig
         ready.sort()
-        return [self.directory / name for _, name in ready]
+        return [(self.directory / name, sig, inode) for _, name, sig, inode in ready]
 
     def __iter__(self) -> Iterator[Frame]:
         n = 0
         last_arrival = time.monotonic()
         while not self._closed.is_set():
-            files = self._ready_files()
-            for path in files:
-                sig = self._pending.pop(path.name, None)
+            try:
+                files = self._ready_files()
+            except OSError as exc:
+                self.error = (f"{self.directory}: the watched folder can no longer be read "
+                              f"({exc.strerror or exc}); stopping")
+                logger.error("%s", self.error)
+                return
+            for path, sig, inode in files:
+                self._pending.pop(path.name, None)
                 try:
                     volume, extras = _load_volume_file(path)
                 except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-                    self.rejected += 1
+                    if path.name not in self._failed:
+                        self.rejected += 1
                     self._failed[path.name] = sig
                     logger.warning("skipping %s: %s", path, exc)
                     continue
-                self._seen.add(path.name)
-                self._failed.pop(path.name, None)
-                t = extras.get("t", path.stat().st_mtime)
+                self._seen[path.name] = inode
+                if self._failed.pop(path.name, None) is not None:
+                    self.rejected -= 1              # it was still being written
+                t = extras.get("t", sig[1] / 1e9)
                 reference = extras.get("reference", path.name.startswith("reference"))
                 yield Frame(volume, t=float(t), index=n, reference=reference,
                             force_N=extras.get("force_N"), received=time.perf_counter(),
                             meta={"file": path.name}, spacing_mm=extras.get("spacing_mm"))
                 n += 1
                 last_arrival = time.monotonic()
-            if (self.idle_timeout_s is not None
+            if self._pending:
+                last_arrival = time.monotonic()     # a file is arriving: not idle
+            elif (self.idle_timeout_s is not None
                     and time.monotonic() - last_arrival > self.idle_timeout_s):
                 logger.info("no new file in %s for %.1f s: stopping", self.directory,
                             self.idle_timeout_s)
@@ -359,17 +406,6 @@ def _refuse(conn: socket.socket, reason: str) -> None:
         pass
     finally:
         conn.close()
-
-
-def check_port(port, what: str) -> int:
-    """``port`` as an int in 0..65535 (0: any free port), else InputError naming ``what``."""
-    try:
-        value = int(port)
-    except (TypeError, ValueError):
-        value = -1
-    if not 0 <= value <= 65535:
-        raise InputError(f"{what}: port must be a number in 0..65535, got {port!r}")
-    return value
 
 
 def check_idle_timeout(seconds) -> float | None:
@@ -502,11 +538,14 @@ class TcpSource:
         try:
             got = read_frame(conn, max_frame_bytes=self.max_frame_bytes, budget=self.budget,
                              frame_seconds=self.frame_timeout_s)
-        except FrameError as exc:
+        except (FrameError, TypeError, OverflowError, RecursionError) as exc:
+            # FrameError: the protocol's checks; the others: what they did not foresee
+            # still ends this sender only (read_frame gave back any reserved bytes)
             with self._lock:
                 self.rejected += 1
             logger.warning("rejected frame from %s:%d: %s", peer[0], peer[1], exc)
-            _refuse(conn, str(exc))
+            _refuse(conn, str(exc) if isinstance(exc, FrameError)
+                    else f"unreadable frame: {exc!r:.200}")
             return False
         except OSError as exc:  # resets
             logger.warning("connection from %s:%d dropped: %s", peer[0], peer[1], exc)
@@ -518,9 +557,10 @@ class TcpSource:
             index = self._count
             self._count += 1
         force = header.get("force_N")
-        frame = Frame(volume, t=float(header["t"]), index=index,
-                      reference=bool(header.get("reference", False)),
-                      force_N=None if force is None else np.asarray(force),
+        # decode_header checked and converted every key: nothing here can fail
+        frame = Frame(volume, t=header["t"], index=index,
+                      reference=header.get("reference", False),
+                      force_N=None if force is None else np.asarray(force, dtype=np.float64),
                       received=time.perf_counter(), meta={"peer": f"{peer[0]}:{peer[1]}"},
                       spacing_mm=header.get("spacing_mm"))
         self._frames.put((frame, reserved))
@@ -581,7 +621,7 @@ def open_source(spec: str, *, realtime: bool = False, **options):
     if kind in ("igtl", "igtl-client"):
         from hybridforce.stream.igtl import IgtlSource
 
-        check_port(port, spec)
+        check_port(port, spec, connect=kind == "igtl-client")
         source = IgtlSource(host or "127.0.0.1", int(port), connect=kind == "igtl-client",
                             **options)
         return source if kind == "igtl-client" else source.start()   # bind now

@@ -3,7 +3,8 @@
 :class:`StreamSummary` accumulates the engine's estimates (a few numbers per frame) and
 turns them into one JSON-ready dict (:meth:`StreamSummary.as_dict`)::
 
-    frames, estimates, valid, invalid, dropped, rejected, references, wall_s, rate_hz,
+    frames, estimates, valid, invalid, dropped, rejected, references, resyncs,
+    interrupted, source_error (why the source ended early, else None), wall_s, rate_hz,
     latency_ms_p50 / _p95 / _max, timings_ms_p50 {stage: ms} (the model's stages,
     ``filter``, and ``cpu``: the process's CPU time per frame, all its threads),
     mae_raw_mN, mae_smoothed_mN, smoothing_ratio, coverage_2sigma, coverage_2sigma_raw,
@@ -80,6 +81,8 @@ class StreamSummary:
         self.dropped = 0
         self.resyncs = 0
         self.interrupted = False
+        #: Why the source ended before its end (a watched folder gone, a reader failing).
+        self.source_error: str | None = None
         self.wall_s = 0.0
         self.n_estimates = 0
         self.n_invalid = 0
@@ -151,6 +154,7 @@ class StreamSummary:
             "references": self.references,
             "resyncs": self.resyncs,
             "interrupted": self.interrupted,
+            "source_error": self.source_error,
             "wall_s": round(self.wall_s, 3),
             "rate_hz": (self.n_estimates / self.wall_s) if self.wall_s > 0 else None,
             "latency_ms_p50": _percentile(lat, 50),

@@ -277,8 +277,12 @@ class _Handler(BaseHTTPRequestHandler):
             self.send_error(404, "not here")
 
     def _image(self, view: str, frame: str | None) -> None:
-        index = int(frame) if frame is not None and frame.lstrip("-").isdigit() else None
-        data = self.display.png(view, index)
+        # a frame number is a running count: 18 digits are far beyond any stream
+        number = frame is not None and len(frame) <= 18 and frame.lstrip("-").isdigit()
+        if frame is not None and not number:
+            self.send_error(400, "frame must be a frame number")
+            return
+        data = self.display.png(view, int(frame) if number else None)
         if data is None:
             self.send_error(404, "no volume yet")
         else:

@@ -110,11 +110,13 @@ def _metadata(message: IgtlMessage, meta: dict) -> dict:
             ok = (isinstance(force, list) and len(force) == 3
                   and all(isinstance(v, (int, float)) and not isinstance(v, bool)
                           and math.isfinite(v) for v in force))
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError, RecursionError):
             ok = False
         if not ok:
-            raise MessageError(f"IMAGE metadata 'force_N' {meta['force_N']!r} (expected a "
-                               "JSON list of three finite numbers, N)")
+            shown = repr(meta["force_N"])
+            shown = shown if len(shown) <= 80 else shown[:80] + "..."
+            raise MessageError(f"IMAGE metadata 'force_N' {shown} (expected a JSON list of "
+                               "three finite numbers, N)")
         out["force_N"] = np.asarray(force, dtype=np.float64)
     return out
 

@@ -23,7 +23,11 @@ What happens to each message:
   error reply); the server goes on serving the others.
 
 At most ``max_connections`` senders at once; more are closed on arrival (counted in
-:attr:`refused_connections`).
+:attr:`refused_connections`). The bodies of the messages being read and of the images not
+yet taken by the engine hold at most ``max_buffered_bytes`` together (a message beyond is
+rejected). The defaults are the stream limits of :mod:`hybridforce.limits`
+(``HYBRIDFORCE_MAX_STREAM_FRAME_BYTES``, ``..._FRAME_SECONDS``, ``..._CONNECTIONS``,
+``..._BUFFER_BYTES``), as for the TCP source.
 
 With ``connect=True`` (``--source igtl-client:HOST:PORT``) the source is the client
 instead: it connects to an OpenIGTLink server that pushes images — PlusServer, or a 3D
@@ -41,17 +45,18 @@ import time
 from collections.abc import Iterator
 
 from hybridforce.errors import InputError
+from hybridforce.limits import STREAM_BUFFER_BYTES, STREAM_CONNECTIONS, STREAM_FRAME_SECONDS
 from hybridforce.stream.igtl.image import check_axes, decode_image
 from hybridforce.stream.igtl.wire import (
-    DEFAULT_MAX_MESSAGE_BYTES,
     QUERY_PREFIXES,
     STANDARD_TYPES,
     IgtlMessage,
     MessageError,
+    message_limit_bytes,
     read_message,
 )
 from hybridforce.stream.listener import accept_loop, listen
-from hybridforce.stream.protocol import Frame
+from hybridforce.stream.protocol import ByteBudget, Frame
 
 __all__ = ["IgtlSource", "DEFAULT_IGTL_PORT"]
 
@@ -77,13 +82,16 @@ class IgtlSource:
     axes : str
         The IGTL axes that become Z, Y, X (default ``"kji"``; see
         :mod:`hybridforce.stream.igtl.image`).
-    max_message_bytes : int
-        Largest message body accepted.
-    message_timeout_s : float
+    max_message_bytes : int, optional
+        Largest message body accepted (default: the stream's frame limit plus 4 KiB for the
+        image header).
+    message_timeout_s : float, optional
         A message must arrive whole within this long from its first byte (between
         messages a sender may stay silent as long as it likes).
-    max_connections : int
+    max_connections : int, optional
         Senders served at once.
+    max_buffered_bytes : int, optional
+        Message bodies held at once by all connections and the queue of images.
     idle_timeout_s : float, optional
         Stop when no frame arrived for this long (default: serve until closed).
     check_crc : bool
@@ -101,23 +109,30 @@ class IgtlSource:
 
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_IGTL_PORT, *,
                  device: str | None = None, reference_device: str | None = None,
-                 axes: str = "kji", max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-                 message_timeout_s: float = 10.0, max_connections: int = 4,
+                 axes: str = "kji", max_message_bytes: int | None = None,
+                 message_timeout_s: float | None = None, max_connections: int | None = None,
+                 max_buffered_bytes: int | None = None,
                  idle_timeout_s: float | None = None, check_crc: bool = True,
                  connect: bool = False, reconnect_s: float = 1.0):
         try:
             self.axes = check_axes(axes)
         except ValueError as exc:
             raise InputError(str(exc)) from None
+        max_connections = STREAM_CONNECTIONS.value() if max_connections is None \
+            else int(max_connections)
         if max_connections < 1:
             raise InputError(f"max_connections must be at least 1, got {max_connections}")
         self.host = host
         self.port = int(port)
         self.device = device
         self.reference_device = reference_device
-        self.max_message_bytes = int(max_message_bytes)
-        self.message_timeout_s = float(message_timeout_s)
-        self.max_connections = int(max_connections)
+        self.max_message_bytes = message_limit_bytes() if max_message_bytes is None \
+            else int(max_message_bytes)
+        self.message_timeout_s = float(STREAM_FRAME_SECONDS.value()) \
+            if message_timeout_s is None else float(message_timeout_s)
+        self.max_connections = max_connections
+        self.budget = ByteBudget(STREAM_BUFFER_BYTES.value() if max_buffered_bytes is None
+                                 else int(max_buffered_bytes))
         self.idle_timeout_s = idle_timeout_s
         self.check_crc = bool(check_crc)
         self.connect = bool(connect)
@@ -222,12 +237,21 @@ class IgtlSource:
                     try:
                         message = read_message(conn, max_message_bytes=self.max_message_bytes,
                                                timeout_s=self.message_timeout_s,
-                                               check_crc=self.check_crc)
+                                               check_crc=self.check_crc, budget=self.budget)
                         if message is None:
                             return
-                        self._handle(message, peer)
+                        handed_on = False
+                        try:
+                            handed_on = self._handle(message, peer)
+                        finally:
+                            if not handed_on:
+                                self.budget.release(message.reserved)
                     except MessageError as exc:
                         self._reject(peer, exc)
+                        return
+                    except (ValueError, TypeError, OverflowError, RecursionError) as exc:
+                        # what the checks above did not foresee still ends one sender only
+                        self._reject(peer, MessageError(f"unreadable message: {exc!r:.200}"))
                         return
                     except OSError as exc:  # resets
                         logger.warning("OpenIGTLink sender %s:%d dropped: %s", peer[0],
@@ -237,14 +261,16 @@ class IgtlSource:
             with self._lock:
                 self._open -= 1
 
-    def _handle(self, message: IgtlMessage, peer) -> None:
+    def _handle(self, message: IgtlMessage, peer) -> bool:
+        """Queue an image as a frame (True: its reserved bytes go with it) or ignore a
+        message (False); MessageError for one that breaks the protocol."""
         kind = message.type
         if kind != "IMAGE" or (self.device is not None and message.device != self.device):
             if kind in STANDARD_TYPES or kind.startswith(QUERY_PREFIXES):
                 with self._lock:
                     self.ignored += 1
                 logger.debug("ignoring %s message from %r", kind, message.device)
-                return
+                return False
             raise MessageError(f"unknown message type {kind!r}")
         image = decode_image(message, self.axes)
         meta = image.metadata
@@ -253,18 +279,19 @@ class IgtlSource:
         with self._lock:
             index = self._count
             self._count += 1
-        self._frames.put(Frame(image.volume, t=image.timestamp or time.time(), index=index,
-                               reference=bool(reference), force_N=meta.get("force_N"),
-                               received=time.perf_counter(),
-                               meta={"peer": f"{peer[0]}:{peer[1]}", "device": image.device},
-                               spacing_mm=image.spacing_mm))
+        self._frames.put((Frame(image.volume, t=image.timestamp or time.time(), index=index,
+                                reference=bool(reference), force_N=meta.get("force_N"),
+                                received=time.perf_counter(),
+                                meta={"peer": f"{peer[0]}:{peer[1]}", "device": image.device},
+                                spacing_mm=image.spacing_mm), message.reserved))
+        return True
 
     def __iter__(self) -> Iterator[Frame]:
         self.start()
         last_arrival = time.monotonic()
         while not self._closed.is_set():
             try:
-                frame = self._frames.get(timeout=0.05)
+                frame, reserved = self._frames.get(timeout=0.05)
             except queue.Empty:
                 if (self.idle_timeout_s is not None
                         and time.monotonic() - last_arrival > self.idle_timeout_s):
@@ -272,10 +299,16 @@ class IgtlSource:
                                 self.idle_timeout_s)
                     return
                 continue
+            self.budget.release(reserved)      # the frame is the engine's from here on
             last_arrival = time.monotonic()
             yield frame
 
     def close(self) -> None:
         self._closed.set()
+        while True:                             # images never taken give their bytes back
+            try:
+                self.budget.release(self._frames.get_nowait()[1])
+            except queue.Empty:
+                break
         if self._server is not None:
             self._server.close()

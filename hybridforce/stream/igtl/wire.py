@@ -28,13 +28,24 @@ import struct
 import time
 from dataclasses import dataclass
 
-__all__ = ["HEADER_SIZE", "DEFAULT_MAX_MESSAGE_BYTES", "STANDARD_TYPES", "QUERY_PREFIXES",
-           "MessageError", "IgtlMessage", "parse_header", "read_message", "crc64"]
+from hybridforce.limits import STREAM_BUFFER_BYTES, STREAM_FRAME_BYTES
+
+__all__ = ["HEADER_SIZE", "DEFAULT_MAX_MESSAGE_BYTES", "message_limit_bytes", "STANDARD_TYPES",
+           "QUERY_PREFIXES", "MessageError", "IgtlMessage", "parse_header", "read_message", "crc64"]
 
 HEADER_SIZE = 58
 _HEADER = struct.Struct(">H12s20sIIQQ")
-#: Default largest body accepted: a 256³ float32 volume and its image header.
-DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024 + 4096
+#: Bytes a message body may hold besides the volume (the IMAGE header and its metadata).
+MESSAGE_OVERHEAD_BYTES = 4096
+#: Default largest body accepted: a 256³ float32 volume and its image header (the limit in
+#: force is :data:`~hybridforce.limits.STREAM_FRAME_BYTES` plus the overhead, see
+#: :func:`message_limit_bytes`).
+DEFAULT_MAX_MESSAGE_BYTES = STREAM_FRAME_BYTES.default + MESSAGE_OVERHEAD_BYTES
+
+
+def message_limit_bytes() -> int:
+    """Largest message body accepted now: the stream's frame limit plus the overhead."""
+    return STREAM_FRAME_BYTES.value() + MESSAGE_OVERHEAD_BYTES
 #: Message types of the OpenIGTLink 3 standard (a receiver may ignore those it does not use).
 STANDARD_TYPES = frozenset({
     "TRANSFORM", "POSITION", "QTRANS", "IMAGE", "IMGMETA", "LBMETA", "COLORT", "STATUS",
@@ -61,10 +72,13 @@ class IgtlMessage:
         ``timestamp`` (s, 0.0 when the sender left it unset), ``body_size``.
     body : bytes or bytearray
         The body, its CRC already checked.
+    reserved : int
+        Bytes taken from the reader's budget for it (0 without one).
     """
 
     header: dict
     body: bytes | bytearray
+    reserved: int = 0
 
     @property
     def type(self) -> str:
@@ -150,20 +164,26 @@ def _recv_exact(sock: socket.socket, n: int, deadline: float, started: bool) -> 
     return buf
 
 
-def read_message(sock: socket.socket, *, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-                 timeout_s: float = 10.0, check_crc: bool = True) -> IgtlMessage | None:
+def read_message(sock: socket.socket, *, max_message_bytes: int | None = None,
+                 timeout_s: float = 10.0, check_crc: bool = True,
+                 budget=None) -> IgtlMessage | None:
     """Read one message whose first byte is waiting on ``sock``.
 
     Parameters
     ----------
     sock : socket.socket
         A connected socket (its timeout is changed).
-    max_message_bytes : int
-        Largest body accepted; a larger one is refused from its header, unread.
+    max_message_bytes : int, optional
+        Largest body accepted (default :func:`message_limit_bytes`); a larger one is refused
+        from its header, unread.
     timeout_s : float
         Deadline for the whole message, from its first byte.
     check_crc : bool
         Compare the body's CRC-64 with the header's.
+    budget : ByteBudget, optional
+        Shared by a source's connections: the body's bytes are reserved before it is read
+        (refused with MessageError when the budget is spent); the caller releases
+        ``message.reserved`` once it has handed the message on.
 
     Returns
     -------
@@ -176,14 +196,25 @@ def read_message(sock: socket.socket, *, max_message_bytes: int = DEFAULT_MAX_ME
         See :func:`parse_header`; also a message not complete within ``timeout_s``, a
         connection closed mid-message and a CRC mismatch.
     """
+    if max_message_bytes is None:
+        max_message_bytes = message_limit_bytes()
     deadline = time.monotonic() + float(timeout_s)
     raw = _recv_exact(sock, HEADER_SIZE, deadline, started=False)
     if raw is None:
         return None
     fields, crc = parse_header(bytes(raw), max_message_bytes=max_message_bytes)
-    body = _recv_exact(sock, fields["body_size"], deadline, started=True) \
-        if fields["body_size"] else bytearray()
-    if check_crc and crc64(body) != crc:
-        raise MessageError(f"{fields['message_type']} message from {fields['device_name']!r}: "
-                           "CRC mismatch")
-    return IgtlMessage(fields, body)
+    size = fields["body_size"]
+    if budget is not None and not budget.acquire(size):
+        raise MessageError(f"server busy: {budget.used} bytes buffered by other senders, this "
+                           f"message needs {size} more (limit {budget.capacity}, "
+                           f"{STREAM_BUFFER_BYTES.variable})")
+    try:
+        body = _recv_exact(sock, size, deadline, started=True) if size else bytearray()
+        if check_crc and crc64(body) != crc:
+            raise MessageError(f"{fields['message_type']} message from "
+                               f"{fields['device_name']!r}: CRC mismatch")
+    except BaseException:
+        if budget is not None:
+            budget.release(size)
+        raise
+    return IgtlMessage(fields, body, reserved=size if budget is not None else 0)
