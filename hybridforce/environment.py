@@ -10,7 +10,14 @@ import os
 import platform
 from datetime import UTC, datetime
 
-__all__ = ["environment", "load_average"]
+__all__ = ["environment", "load_average", "available_cpus"]
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity mask where the system has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
 
 
 def load_average() -> float | None:
@@ -36,8 +43,7 @@ def environment() -> dict:
         "machine": platform.machine(),
         "processor": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
-        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
-        else os.cpu_count(),
+        "cpu_affinity": available_cpus(),
         "load_avg": load_average(),
         "numpy": numpy.__version__,
         "scipy": scipy.__version__,

@@ -271,6 +271,15 @@ class GaussianProcessForceEstimator(RegressorMixin, BaseEstimator):
                      self.approximation_, len(basis), self.log_marginal_likelihood_value_)
         return self
 
+    def _check_params(self) -> None:
+        """scikit-learn's declarative checks and the hyperparameter bounds (so that a study's
+        validation catches them before any fit)."""
+        try:
+            self._validate_params()
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
+        self._log_bounds(1)
+
     def _log_bounds(self, n_features):
         bounds = {}
         for name in ("length_scale_bounds", "noise_level_bounds"):

@@ -201,7 +201,9 @@ def tool_shadow_mask(reference, deformed, *, signal_ratio: float = 0.5,
     return has_tissue & (dfm_level < signal_ratio * ref_level)
 
 
-_KERNELS = ("tukey", "huber", "cauchy", "none")
+#: Robust losses of the point-to-plane ICP.
+ICP_KERNELS = ("tukey", "huber", "cauchy", "none")
+_KERNELS = ICP_KERNELS
 
 
 def register_surfaces(reference_depth, deformed_depth, spacing_mm, *, exclude=None,

@@ -26,7 +26,13 @@ import numpy as np
 from sklearn.base import BaseEstimator, TransformerMixin
 
 from hybridforce.errors import InputError, look_up_option
-from hybridforce.features._validation import check_pair, check_pairs_input
+from hybridforce.features._validation import (
+    check_cache_dir,
+    check_number,
+    check_pair,
+    check_pairs_input,
+    check_torch_device,
+)
 from hybridforce.features.cache import pair_feature_matrix
 from hybridforce.features.descriptors import (
     FLOW_FEATURE_NAMES,
@@ -37,10 +43,10 @@ from hybridforce.features.descriptors import (
     inversion_descriptors,
     surface_descriptors,
 )
-from hybridforce.features.flow import optical_flow_3d
+from hybridforce.features.flow import FLOW_METHODS, optical_flow_3d
 from hybridforce.features.flow_parameters import FlowParameters
 from hybridforce.features.flow_reference import FlowReference
-from hybridforce.features.surfaces import surface_depth_map
+from hybridforce.features.surfaces import ICP_KERNELS, surface_depth_map
 from hybridforce.grid import check_spacing
 
 __all__ = ["FlowFeatures", "SurfaceFeatures", "InversionFeatures", "HybridFeatures",
@@ -56,6 +62,15 @@ FAMILIES = {"flow": FLOW_FEATURE_NAMES, "surface": SURFACE_FEATURE_NAMES,
 PAPER_FOV_MM = (2.66, 10.0, 10.0)
 
 _LOADS = ("point", "hertz")
+#: (name, low, high, low included) of the numeric parameters, as physics allows them:
+#: lengths in voxels or mm, the modulus in Pa, Poisson's ratio of a solid below 1/2.
+_NUMERIC_PARAMS = (
+    ("moved_threshold_vox", 0.0, 1e6, True),
+    ("exclusion_radius_mm", 0.0, 1e3, True),
+    ("contact_radius_mm", 0.0, 1e3, False),
+    ("modulus_pa", 0.0, 1e12, False),
+    ("poisson", 0.0, 0.5, True),
+)
 
 
 class _PairFeatures(TransformerMixin, BaseEstimator):
@@ -104,6 +119,15 @@ class _PairFeatures(TransformerMixin, BaseEstimator):
                              f"got {flow_params!r}")
         if self._param("flow_method") == "hybridforce":
             FlowParameters.from_mapping(flow_params)  # unknown keys name the nearest one
+        if hasattr(self, "flow_method"):
+            look_up_option(self.flow_method, FLOW_METHODS, what="flow method")
+        if hasattr(self, "kernel"):
+            look_up_option(self.kernel, ICP_KERNELS, what="ICP kernel")
+        for name, low, high, closed_low in _NUMERIC_PARAMS:
+            if hasattr(self, name):
+                check_number(name, getattr(self, name), low, high, closed_low)
+        check_torch_device(self._param("device"))
+        check_cache_dir(getattr(self, "cache_dir", None))
 
     def resolve_spacing(self, X) -> tuple[float, float, float]:
         """The spacing used for ``X``: ``spacing_mm``, the dataset's, or the paper's grid."""

@@ -165,17 +165,23 @@ def _restore_tuples(cls, kwargs: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+#: Estimator parameters that a pipeline sets from its features (not from the YAML).
+_SET_BY_THE_PIPELINE = frozenset({"feature_names"})
+
+
 def check_params(kind: str, name: str, params: Mapping[str, Any], what: str) -> list[str]:
     """Problems with ``params`` for component ``name`` (empty list when fine).
 
     Unknown keys (with the nearest valid one), keys the builder sets itself, and the
-    component's own declarative checks (scikit-learn ``_parameter_constraints``) that would
-    otherwise fail only in ``fit``.
+    component's own checks (its ``_check_params``, else scikit-learn's
+    ``_parameter_constraints``) that would otherwise fail only in ``fit``.
     """
     item = entry(kind, name)
     cls = item.load()
     valid = _parameter_names(cls)
     reserved = set(item.fixed) | ({"spacing_mm"} if item.spacing else set())
+    if kind == "estimator":
+        reserved |= _SET_BY_THE_PIPELINE & (valid or set())
     problems = []
     for key in params:
         if key in reserved:
@@ -186,9 +192,15 @@ def check_params(kind: str, name: str, params: Mapping[str, Any], what: str) -> 
             did = f"; did you mean {hint!r}?" if hint else ""
             problems.append(f"unknown parameter {key!r} of {what}{did} "
                             f"(valid: {', '.join(sorted(valid - reserved))})")
-    if not problems and params and hasattr(cls, "_parameter_constraints"):
+    if not problems and params:
         try:
-            cls(**_restore_tuples(cls, {**item.fixed, **params}))._validate_params()
+            component = cls(**_restore_tuples(cls, {**item.fixed, **params}))
+            # the component's own checks (InputError is a ValueError), else scikit-learn's
+            check = getattr(component, "_check_params", None)
+            if check is None and hasattr(cls, "_parameter_constraints"):
+                check = component._validate_params
+            if check is not None:
+                check()
         except (TypeError, ValueError) as exc:
             problems.append(f"{what}: {exc}")
     return problems

@@ -22,6 +22,7 @@ A minimal study::
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Annotated, Any, Literal
 
@@ -36,8 +37,18 @@ from pydantic import (
 
 __all__ = [
     "ComponentSpec", "SimulateSpec", "DatasetSpec", "SplitSpec", "CNNSpec", "PipelineSpec",
-    "MetricsSpec", "ExecutorSpec", "ReportSpec", "StudyConfig",
+    "MetricsSpec", "ExecutorSpec", "ReportSpec", "StudyConfig", "NAME_PATTERN", "MAX_RUNS",
 ]
+
+#: Study and pipeline names: they become file and folder names, so letters, digits and
+#: ``_ . + -``, not starting with a dot (``.`` and ``..`` name folders that exist), at most
+#: 100 characters (file systems allow 255 bytes for a whole name with its suffix).
+NAME_PATTERN = r"^[A-Za-z0-9_+-][A-Za-z0-9_.+-]{0,99}$"
+#: Most fits of one pipeline (``repeats``, ``seeds``) in a study.
+MAX_RUNS = 1000
+
+
+logger = logging.getLogger(__name__)
 
 
 class _Model(BaseModel):
@@ -142,7 +153,7 @@ class SplitSpec(_Model):
     ratios: tuple[float, float, float] = Field(
         (0.8, 0.1, 0.1), description="Fractions [train, val, test], summing to 1 (of samples "
         "or of groups).")
-    seed: int = Field(0, description="Seed of the shuffle.")
+    seed: int = Field(0, ge=0, description="Seed of the shuffle.")
     test_subjects: list[int] | None = Field(
         None, description="kind 'subject': these subject ids form the test set (the ratios "
         "then divide the others into train and val).")
@@ -187,7 +198,8 @@ class PipelineSpec(_Model):
     """One pipeline: feature stages and an estimator (hybrid), or a CNN."""
 
     name: str = Field(description="Unique name; also the file name of its predictions and "
-                      "model.", pattern=r"^[A-Za-z0-9_.+-]+$")
+                      "model: letters, digits and _ . + -, not starting with a dot, at most "
+                      "100 characters.", pattern=NAME_PATTERN)
     description: str = Field("", description="One line shown in the report.")
     features: list[Component] | None = Field(
         None, description="Feature stages, each a name or {name: {param: value}}; their "
@@ -243,6 +255,18 @@ class ExecutorSpec(_Model):
                                   "tcp://10.0.0.5:8786 (workers must see the same files).")
     feature_chunk: int = Field(16, ge=1, description="Samples per feature cell.")
 
+    @field_validator("threads_per_worker")
+    @classmethod
+    def _at_most_one_thread_per_cpu(cls, threads):
+        from hybridforce.environment import available_cpus
+
+        cpus = available_cpus()
+        if threads > cpus:
+            logger.warning(
+                "executor.threads_per_worker: %d asked for, %d CPUs available: using %d",
+                threads, cpus, cpus)
+        return min(threads, cpus)
+
 
 class ReportSpec(_Model):
     """The PDF report built at the end of a study."""
@@ -253,8 +277,9 @@ class ReportSpec(_Model):
 class StudyConfig(_Model):
     """A comparative study: data, split, pipelines, metrics, repeats, executor, report."""
 
-    name: str = Field(description="Study name; default output folder reports/<name>.",
-                      pattern=r"^[A-Za-z0-9_.+-]+$")
+    name: str = Field(description="Study name; default output folder reports/<name>: "
+                      "letters, digits and _ . + -, not starting with a dot, at most 100 "
+                      "characters.", pattern=NAME_PATTERN)
     description: str = Field("", description="What the study compares.")
     target: Literal["force", "pose"] = Field(
         "force", description="What the pipelines estimate: force (fx_N, fy_N, fz_N) or pose "
@@ -263,10 +288,11 @@ class StudyConfig(_Model):
     split: SplitSpec = Field(default_factory=SplitSpec, description="Train/val/test split.")
     pipelines: list[PipelineSpec] = Field(min_length=1, description="The compared pipelines.")
     metrics: MetricsSpec = Field(default_factory=MetricsSpec, description="Measurements.")
-    repeats: int = Field(1, ge=1, description="Fits of every pipeline with seeds 0..repeats-1 "
-                         "(ignored when 'seeds' is given).")
-    seeds: list[int] | None = Field(None, min_length=1, description="Explicit seeds, one fit "
-                                    "each.")
+    repeats: int = Field(1, ge=1, le=MAX_RUNS, description="Fits of every pipeline with seeds "
+                         "0..repeats-1 (ignored when 'seeds' is given).")
+    seeds: list[Annotated[int, Field(ge=0)]] | None = Field(
+        None, min_length=1, max_length=MAX_RUNS, description="Explicit seeds (distinct, "
+        "non-negative), one fit each.")
     train_sizes: list[int | Literal["all"]] | None = Field(
         None, min_length=1, description="Data efficiency: also fit every pipeline on nested "
         "subsets of the training split of these sizes (training pairs; 'all' is the whole "
@@ -303,6 +329,14 @@ class StudyConfig(_Model):
                 raise ValueError(f"metrics.table: {key!r} is not a metric of target "
                                  f"{self.target!r}{did} (valid: {', '.join(valid)})")
         return self
+
+    @field_validator("seeds")
+    @classmethod
+    def _distinct_seeds(cls, seeds):
+        if seeds is not None and len(set(seeds)) != len(seeds):
+            raise ValueError(f"seeds must be distinct (a repeated seed repeats a fit and "
+                             f"shrinks the spread), got {seeds}")
+        return seeds
 
     @field_validator("train_sizes")
     @classmethod

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 import os
 import time
 from numbers import Integral, Real
@@ -50,8 +51,9 @@ from hybridforce.estimators.nets.data import (
     iter_batches,
     training_batches,
 )
-from hybridforce.estimators.nets.network import ForceResNet, count_parameters
+from hybridforce.estimators.nets.network import ForceResNet, block_plan, count_parameters
 from hybridforce.estimators.persistence import register_model_class
+from hybridforce.limits import GRID_VOXELS
 from hybridforce.progress import progress
 
 __all__ = ["CNNForceEstimator"]
@@ -62,6 +64,8 @@ _STATE_PREFIX = "network."
 
 #: Values of ``stopped_by_``.
 STOP_REASONS = ("early_stopping", "budget", "max_epochs")
+#: Most weights a CNN may have (about 0.4 GB in float32); the paper's have about 1e6.
+MAX_NETWORK_WEIGHTS = 100_000_000
 
 
 def train_step(network, optimizer, grad_scaler, x, y, device, precision: str,
@@ -284,6 +288,19 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
             raise InputError(f"The 'concat_after' parameter of CNNForceEstimator must lie in "
                              f"[0, n_blocks={self.n_blocks}]. Got {self.concat_after!r} "
                              "instead.")
+        plan = block_plan(int(self.width), int(self.n_blocks), int(self.concat_after),
+                          siamese=True)
+        weights = sum(c_in * c_out + 27 * (c_out // 4) ** 2 for c_in, c_out, _ in plan)
+        if weights > MAX_NETWORK_WEIGHTS:
+            raise InputError(f"a CNN of width {self.width} and {self.n_blocks} blocks has "
+                             f"about {weights:.2g} weights (at most {MAX_NETWORK_WEIGHTS:.0e}: "
+                             "the paper's networks have ~1e6); choose a smaller width or fewer "
+                             "blocks")
+        if self.input_shape is not None:
+            GRID_VOXELS.check(math.prod(int(v) for v in self.input_shape),
+                              f"CNN input_shape {tuple(self.input_shape)}")
+        if self.device != "auto":
+            runtime.resolve_device(self.device)       # InputError for a device not here
 
     def _grid(self, volume_shape) -> tuple[int, int, int]:
         """The grid the network reads for pairs on ``volume_shape``: ``input_shape`` when
@@ -554,7 +571,6 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
             if isinstance(params.get("input_shape"), list):  # JSON has no tuples
                 params["input_shape"] = tuple(params["input_shape"])
             est = cls(**params)  # saved before input_shape: None, the data's grid
-            est._check_params()
             try:
                 device = runtime.resolve_device(est.device)
             except InputError:
@@ -562,6 +578,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                                "loading it on the CPU", est.device)
                 device = torch.device("cpu")
                 est.device = "cpu"
+            est._check_params()
             est.build(config["volume_shape"], device, n_outputs=len(arrays["y_min"]))
             state = {key[len(_STATE_PREFIX):]: torch.from_numpy(np.asarray(value))
                      for key, value in arrays.items() if key.startswith(_STATE_PREFIX)}

@@ -81,10 +81,17 @@ def seed_everything(seed: int) -> torch.Generator:
 
 @contextlib.contextmanager
 def num_threads(n: int | None):
-    """Set torch's CPU thread count to ``n`` inside the block (None: leave it)."""
+    """Set torch's CPU thread count to ``n`` inside the block (None: leave it), at most one
+    thread per CPU available (more only add memory: 100,000 threads crash the process)."""
+    from hybridforce.environment import available_cpus
+
     previous = torch.get_num_threads()
     if n is not None:
-        torch.set_num_threads(int(n))
+        cpus = available_cpus()
+        if int(n) > cpus:
+            logger.warning("n_threads: %d asked for, %d CPUs available: using %d", n, cpus,
+                           cpus)
+        torch.set_num_threads(max(1, min(int(n), cpus)))
     try:
         yield
     finally:
