@@ -8,6 +8,12 @@ one comparison every consumer uses.
 A working grid has at least :data:`MIN_GRID_EDGE` voxels along every axis
 (:func:`check_grid_shape`): the optical flow's single-level Lucas–Kanade window and the
 simulator's grid need four.
+
+A voxel spacing lies in :data:`MIN_SPACING_MM` .. :data:`MAX_SPACING_MM` along every axis
+(:func:`check_spacing`): 1 nm to 1 m per voxel spans every imaging device, from electron
+microscopy to whole-body scans (OCT voxels are 1-100 µm), and a value outside it is a unit
+error (metres or nanometres taken as millimetres) or a damaged file, which would otherwise
+fail much later as an overflow in the features.
 """
 
 from __future__ import annotations
@@ -19,13 +25,18 @@ import numpy as np
 
 from hybridforce.errors import InputError
 
-__all__ = ["MIN_GRID_EDGE", "SPACING_RTOL", "check_spacing", "check_grid_shape",
+__all__ = ["MIN_GRID_EDGE", "SPACING_RTOL", "MIN_SPACING_MM", "MAX_SPACING_MM",
+           "check_spacing", "check_grid_shape",
            "same_spacing", "format_spacing"]
 
 #: Fewest voxels along any axis of a working grid.
 MIN_GRID_EDGE = 4
 #: Relative tolerance within which two voxel spacings are the same.
 SPACING_RTOL = 1e-3
+#: Smallest voxel spacing along any axis, mm (1 nm).
+MIN_SPACING_MM = 1e-6
+#: Largest voxel spacing along any axis, mm (1 m).
+MAX_SPACING_MM = 1e3
 
 
 def check_spacing(spacing_mm, *, what: str = "spacing_mm") -> tuple[float, float, float]:
@@ -41,7 +52,8 @@ def check_spacing(spacing_mm, *, what: str = "spacing_mm") -> tuple[float, float
     Raises
     ------
     InputError
-        (a ``ValueError``) Not three finite, positive real numbers.
+        (a ``ValueError``) Not three finite, positive real numbers (booleans are not
+        numbers here), or one outside :data:`MIN_SPACING_MM` .. :data:`MAX_SPACING_MM`.
     """
     values = spacing_mm
     if isinstance(values, np.ndarray):
@@ -54,6 +66,11 @@ def check_spacing(spacing_mm, *, what: str = "spacing_mm") -> tuple[float, float
     if not ok:
         raise InputError(f"{what} must be three finite positive numbers (dz, dy, dx) in mm, "
                          f"got {spacing_mm!r}")
+    outside = [v for v in values if not MIN_SPACING_MM <= v <= MAX_SPACING_MM]
+    if outside:
+        raise InputError(f"{what} {format_spacing(values)}: {outside[0]:g} mm is outside the "
+                         f"physical range {MIN_SPACING_MM:g} .. {MAX_SPACING_MM:g} mm per "
+                         "voxel (1 nm .. 1 m); give the spacing in millimetres")
     return values
 
 

@@ -119,6 +119,23 @@ CSVS = [
      r"f\.csv line 3: fx = '' is not a number$"),
     ("a_field_over_128_kib", HEADER + b"\nv1.npy,0,0,0." + b"1" * 200_000 + b"\n",
      r"f\.csv: not a readable CSV file \(field larger than field limit \(131072\)\)$"),
+    ("subject_beyond_int64", HEADER + b",subject\nv1.npy,0,0,0.1,99999999999999999999999\n"
+     b"v2.npy,0,0,0.2,1\n", r"f\.csv line 2: subject = '99999999999999999999999' is outside "
+     r"the range of an id \(-9223372036854775808 \.\. 9223372036854775807\)$"),
+    ("subject_not_whole", HEADER + b",subject\nv1.npy,0,0,0.1,1\nv2.npy,0,0,0.2,1.5\n",
+     r"f\.csv line 3: subject = '1\.5' is not an integer; a subject is an integer id or a "
+     r"label that is not a number \(pig03\)$"),
+    ("subject_nan", HEADER + b",subject\nv1.npy,0,0,0.1,nan\nv2.npy,0,0,0.2,1\n",
+     r"f\.csv line 2: subject = 'nan' is not a finite number$"),
+    ("sequence_beyond_int64", HEADER + b",sequence\nv1.npy,0,0,0.1,1e30\nv2.npy,0,0,0.2,1\n",
+     r"f\.csv line 2: sequence = '1e30' is outside the range of an id"),
+    ("misspelt_subject", HEADER + b",subjcet\nv1.npy,0,0,0.1,1\nv2.npy,0,0,0.2,2\n",
+     r"f\.csv line 1: unknown column 'subjcet'; did you mean 'subject'\? \(valid: 'file', "),
+    ("misspelt_sequence", HEADER + b",Sequnce\nv1.npy,0,0,0.1,1\nv2.npy,0,0,0.2,2\n",
+     r"f\.csv line 1: unknown column 'sequnce'; did you mean 'sequence'\?"),
+    ("unknown_column", HEADER + b",operator\nv1.npy,0,0,0.1,ab\nv2.npy,0,0,0.2,cd\n",
+     r"f\.csv line 1: unknown column 'operator' \(valid: 'file', 'fx', 'fy', 'fz', "
+     r"'reference', 'sequence', 'subject', 't'\)$"),
 ]
 
 
@@ -140,6 +157,13 @@ SOUND = [
     ("time_restarts_in_another_sequence", HEADER + b",t,sequence\nv1.npy,0,0,0.1,5,0\n"
      b"v2.npy,0,0,0.2,1,1\n"),
     ("empty_time", HEADER + b",t\nv1.npy,0,0,0.1,\nv2.npy,0,0,0.2,\n"),
+    ("whole_subjects_written_as_floats", HEADER + b",subject\nv1.npy,0,0,0.1,1.0\n"
+     b"v2.npy,0,0,0.2,2\n"),
+    ("negative_subject_and_sequence", HEADER + b",subject,sequence\nv1.npy,0,0,0.1,-3,-1\n"
+     b"v2.npy,0,0,0.2,-3,2\n"),
+    # data/README.md: "a reference with a row is also a sample (paired with itself)"
+    ("a_reference_naming_its_own_row", HEADER + b",reference\nv1.npy,0,0,0.1,v1.npy\n"
+     b"v2.npy,0,0,0.2,v0.npy\n"),
 ]
 
 
@@ -340,6 +364,27 @@ def _attr(name, value):
     return damage
 
 
+def _as_group(key):
+    def damage(f):
+        del f[key]
+        f.create_group(key)
+    return damage
+
+
+def _as_array(key):
+    def damage(f):
+        del f[key]
+        f.create_dataset(key, data=np.zeros(3))
+    return damage
+
+
+def _infinite_target(sample, column):
+    def damage(f):
+        _targets_with_rows(6)(f)
+        f["samples/targets"][sample, column] = -np.inf
+    return damage
+
+
 def _targets_with_rows(n):
     def damage(f):
         d = f["samples"].create_dataset("targets", data=np.zeros((n, 2)))
@@ -386,6 +431,62 @@ DAMAGED = [
      r"\(spacing_mm \(0\.01, 0\.0, 0\.1\) is not three finite positive numbers\)$"),
     ("spacing_two_numbers", _attr("spacing_mm", np.array([0.01, 0.1])),
      r"\(spacing_mm \(0\.01, 0\.1\) is not three finite positive numbers\)$"),
+    # nodes of the wrong kind and attributes of the wrong type, refused when opened
+    ("deformed_as_a_group", _as_group("deformed"),
+     r"d\.h5: damaged hybridforce dataset \(/deformed is an HDF5 group, expected an HDF5 "
+     r"dataset\)$"),
+    ("references_as_a_group", _as_group("references"),
+     r"\(/references is an HDF5 group, expected an HDF5 dataset\)$"),
+    ("force_as_a_group", _as_group("samples/force"),
+     r"\(/samples/force is an HDF5 group, expected an HDF5 dataset\)$"),
+    ("samples_as_an_array", _as_array("samples"),
+     r"\(/samples is an HDF5 dataset, expected an HDF5 group\)$"),
+    ("force_missing", lambda f: f.__delitem__("samples/force"),
+     r"d\.h5: damaged hybridforce dataset \(dataset lacks /samples/force\)$"),
+    ("format_version_text", _attr("format_version", "abc"),
+     r"d\.h5: damaged hybridforce dataset \(attribute format_version = 'abc' is not an "
+     r"integer\)$"),
+    ("format_an_array", _attr("format", np.array([1, 2])),
+     r"d\.h5: not a hybridforce dataset \(HDF5 attribute 'format' is \[1, 2\], not "
+     r"'hybridforce-dataset'\); use 'hybridforce import' for foreign data$"),
+    ("complete_an_array", _attr("complete", np.array([1, 2])),
+     r"\(attribute complete = \[1, 2\] is not true or false\)$"),
+    ("shape_of_fractions", _attr("shape", np.array([16.5, 16, 16])),
+     r"\(attribute shape \[16\.5, 16\.0, 16\.0\] is not three integer sizes \(Z, Y, X\)\)$"),
+    # NaN marks an unknown label; infinity is refused
+    ("force_infinite", _set("samples/force", (1, 2), np.inf),
+     r"d\.h5: damaged hybridforce dataset \(/samples/force is inf at sample 1, column fz \(1 "
+     r"infinite value\(s\)\); an unknown value is NaN, never infinite\)$"),
+    ("force_clean_minus_infinite", _set("samples/force_clean", (4, 0), -np.inf),
+     r"\(/samples/force_clean is -inf at sample 4, column fx \(1 infinite value\(s\)\)"),
+    ("time_infinite", _set("samples/time_s", 3, np.inf),
+     r"\(/samples/time_s is inf at sample 3 \(1 infinite value\(s\)\)"),
+    ("target_infinite", _infinite_target(2, 1),
+     r"\(/samples/targets is -inf at sample 2, column b \(1 infinite value\(s\)\)"),
+    # a spacing that is not numbers, or outside 1 nm .. 1 m
+    ("spacing_booleans", _attr("spacing_mm", np.array([True, True, True])),
+     r"\(spacing_mm \[True, True, True\] is not three finite positive numbers\)$"),
+    ("spacing_text", _attr("spacing_mm", "0.1 0.1 0.1"),
+     r"\(spacing_mm '0\.1 0\.1 0\.1' is not three finite positive numbers\)$"),
+    ("spacing_huge", _attr("spacing_mm", np.array([1e300, 0.1, 0.1])),
+     r"\(spacing_mm \(1e\+300, 0\.1, 0\.1\) mm: 1e\+300 mm is outside the physical range "
+     r"1e-06 \.\. 1000 mm per voxel \(1 nm \.\. 1 m\); give the spacing in millimetres\)$"),
+    ("spacing_tiny", _attr("spacing_mm", np.array([0.01, 1e-300, 0.1])),
+     r"1e-300 mm is outside the physical range 1e-06 \.\. 1000 mm per voxel"),
+    # root attributes that disagree with the arrays
+    ("n_samples_disagrees", _attr("n_samples", 99),
+     r"d\.h5: damaged hybridforce dataset \(attribute n_samples = 99 disagrees with the 6 "
+     r"samples of /deformed\)$"),
+    ("n_samples_text", _attr("n_samples", "six"),
+     r"\(attribute n_samples = 'six' is not an integer\)$"),
+    ("n_references_disagrees", _attr("n_references", 99),
+     r"\(attribute n_references = 99 disagrees with the \d+ references of /references\)$"),
+    ("volume_dtype_disagrees", _attr("volume_dtype", "uint8"),
+     r"\(attribute volume_dtype = 'uint8' disagrees with /deformed, stored as float16\)$"),
+    ("references_of_another_dtype", lambda f: _replace(
+        f, "references", f["references"][()].astype(np.float32)),
+     r"\(/references are stored as float32 and /deformed as float16; a dataset stores both "
+     r"alike\)$"),
 ]
 
 
@@ -439,6 +540,36 @@ def test_a_study_on_a_damaged_dataset_is_one_line(damage, pattern, dataset, tmp_
     assert not (tmp_path / "out" / "results.json").exists()
 
 
+@pytest.mark.parametrize("damage, pattern", [c[1:] for c in DAMAGED if c[0] in (
+    "force_infinite", "target_infinite", "deformed_as_a_group")],
+    ids=["force_infinite", "target_infinite", "deformed_as_a_group"])
+def test_a_study_on_an_infinite_label_or_a_forged_node_is_one_line(
+        damage, pattern, dataset, tmp_path, capsys, monkeypatch):
+    _damaged(dataset, tmp_path, damage)
+    (tmp_path / "s.yaml").write_text(
+        "name: s\ndataset: {path: d.h5}\n"
+        "pipelines: [{name: p, features: [flow], estimator: ridge}]\n"
+        "report: {enabled: false}\n")
+    monkeypatch.chdir(tmp_path)
+    code, _, err = run_main(capsys, "study", "run", "s.yaml", "--out", "out")
+    assert_one_line_error(code, err, 2, pattern.replace("d\\.h5: ", ""))
+    assert not (tmp_path / "out" / "results.json").exists()
+
+
+@pytest.mark.parametrize("command", [["info"], ["info", "--json"], ["view", "--index", "0"]],
+                         ids=["info", "info_json", "view"])
+def test_a_named_pipe_is_refused_before_it_is_opened(command, tmp_path, capsys):
+    import os
+
+    pipe = tmp_path / "fifo.h5"
+    os.mkfifo(pipe)                # opening it to read would wait for a writer for ever
+    extra = ["-o", tmp_path / "v.png"] if command[0] == "view" else []
+    code, out, err = run_main(capsys, command[0], pipe, *command[1:], *extra)
+    assert_one_line_error(code, err, 2, r"fifo\.h5: is a named pipe, not a dataset file "
+                          r"\(\.h5\); give a regular file$")
+    assert not (tmp_path / "v.png").exists()
+
+
 def test_the_undamaged_dataset_still_opens(dataset, capsys):
     code, out, err = run_main(capsys, "info", dataset)
     assert code == 0, err
@@ -480,3 +611,187 @@ def test_the_dataset_writer_refuses_a_spacing_that_is_not_finite_and_positive(tm
     with pytest.raises(InputError, match=r"spacing_mm must be three finite positive"):
         DatasetWriter(tmp_path / "d.h5", shape=SHAPE, spacing_mm=(0.0, 0.1, 0.1),
                       n_references=1, n_samples=1)
+
+
+@pytest.mark.parametrize("damage, pattern", [c[1:] for c in DAMAGED if c[0] in (
+    "deformed_as_a_group", "references_as_a_group", "format_version_text", "format_an_array")],
+    ids=["deformed_as_a_group", "references_as_a_group", "format_version_text",
+         "format_an_array"])
+def test_view_on_a_forged_dataset_is_one_line(damage, pattern, dataset, tmp_path, capsys):
+    path = _damaged(dataset, tmp_path, damage)
+    code, _, err = run_main(capsys, "view", path, "-o", tmp_path / "v.png")
+    assert_one_line_error(code, err, 2, pattern)
+    assert not (tmp_path / "v.png").exists()
+
+
+# -- volume files whose headers claim more than they hold, or than a volume may be ---------
+def _npy_header(shape, descr="<f8") -> bytes:
+    """A version 1.0 .npy header (no data) claiming ``shape`` of ``descr``: 128 bytes."""
+    import struct
+
+    text = f"{{'descr': '{descr}', 'fortran_order': False, 'shape': {tuple(shape)!r}, }}"
+    text += " " * (128 - 10 - len(text) - 1) + "\n"
+    return b"\x93NUMPY\x01\x00" + struct.pack("<H", len(text)) + text.encode()
+
+
+def _forged_npy(shape):
+    def setup(vols):
+        (vols / "v1.npy").write_bytes(_npy_header(shape))
+        return "v1.npy"
+    return setup
+
+
+def _forged_npz(shape=None, declared=None):
+    """v1.npz whose ``data.npy`` member claims ``shape`` in its header, or whose archive
+    declares ``declared`` bytes uncompressed for it."""
+    def setup(vols):
+        import zipfile
+
+        path = vols / "v1.npz"
+        if shape is not None:
+            with zipfile.ZipFile(path, "w") as archive:
+                archive.writestr("data.npy", _npy_header(shape))
+        else:
+            np.savez(path, data=np.zeros(SHAPE, np.uint8))
+            _forge_declared_size(path, "data.npy", declared)
+        return "v1.npz"
+    return setup
+
+
+LIMIT = (r"exceeds the limit of 2\.0 GiB \(uncompressed size of one imported volume\); "
+         r"raise it with HYBRIDFORCE_MAX_IMPORT_VOLUME_BYTES=N if you mean it$")
+FORGED_VOLUMES = [
+    ("npy_claims_40_gib", _forged_npy((4096, 1024, 1280)),
+     r"vols/v1\.npy: header 4096 x 1024 x 1280 x 8 B: 40\.0 GiB " + LIMIT),
+    ("npy_claims_3_gib", _forged_npy((1024, 1024, 384)),
+     r"vols/v1\.npy: header 1024 x 1024 x 384 x 8 B: 3\.0 GiB " + LIMIT),
+    ("npy_claims_more_than_it_holds", _forged_npy(SHAPE),
+     r"vols/v1\.npy: header 8 x 6 x 4 x 8 B declares 1\.5 KiB of data, the file holds 0 B; "
+     r"it is truncated or damaged$"),
+    ("npz_member_claims_40_gib", _forged_npz(shape=(4096, 1024, 1280)),
+     r"vols/v1\.npz: data\.npy: header 4096 x 1024 x 1280 x 8 B: 40\.0 GiB " + LIMIT),
+    ("npz_member_claims_more_than_it_holds", _forged_npz(shape=SHAPE),
+     r"vols/v1\.npz: data\.npy: header 8 x 6 x 4 x 8 B declares 1\.5 KiB of data, the file "
+     r"holds 0 B"),
+    ("npz_member_declares_4_gib", _forged_npz(declared=0xFFFF_FFF0),
+     r"vols/v1\.npz: data\.npy \(uncompressed, as the archive declares it\): 4\.0 GiB " + LIMIT),
+]
+
+
+@pytest.mark.parametrize("setup, pattern", [c[1:] for c in FORGED_VOLUMES],
+                         ids=[c[0] for c in FORGED_VOLUMES])
+def test_a_volume_header_claiming_too_much_is_one_line(setup, pattern, folder, tmp_path,
+                                                       capsys):
+    (folder / "v1.npy").unlink()
+    name = setup(folder)
+    _csv(tmp_path / "f.csv", f"file,fx,fy,fz\n{name},0,0,0.1\nv2.npy,0,0,0.2\n")
+    before = snapshot(tmp_path)
+    code, _, err = _import(capsys, "folder", folder, tmp_path / "d.h5", "--forces",
+                           tmp_path / "f.csv")
+    assert_one_line_error(code, err, 2, pattern)
+    assert snapshot(tmp_path) == before
+
+
+def test_the_volume_limit_applies_to_npy_headers(folder, tmp_path, monkeypatch):
+    from hybridforce.data.readers import read_volume
+    from hybridforce.errors import InputError
+
+    monkeypatch.setenv("HYBRIDFORCE_MAX_IMPORT_VOLUME_BYTES", "191")     # v0 holds 192 B
+    with pytest.raises(InputError, match=r"v0\.npy: header 8 x 6 x 4 x 1 B: 192 B exceeds "
+                                         r"the limit of 191 B"):
+        read_volume(folder / "v0.npy")
+    monkeypatch.setenv("HYBRIDFORCE_MAX_IMPORT_VOLUME_BYTES", "192")
+    assert read_volume(folder / "v0.npy")[0].shape == SHAPE
+
+
+# -- voxel spacings outside 1 nm .. 1 m, not numbers, or mixed ------------------------------
+@pytest.mark.parametrize("spacing, pattern", [
+    ((1e300, 0.1, 0.1), r"spacing \(1e\+300, 0\.1, 0\.1\) mm: 1e\+300 mm is outside the "
+     r"physical range 1e-06 \.\. 1000 mm per voxel \(1 nm \.\. 1 m\); give the spacing in "
+     r"millimetres$"),
+    ((0.01, 1e-300, 0.1), r"spacing \(0\.01, 1e-300, 0\.1\) mm: 1e-300 mm is outside"),
+    ((0.01, 0.1, 2e3), r"2000 mm is outside the physical range"),
+], ids=["huge", "tiny", "two_metres"])
+def test_an_absurd_spacing_option_is_one_line(spacing, pattern, folder, tmp_path, capsys):
+    before = snapshot(tmp_path)
+    code, _, err = run_main(capsys, "import", "folder", folder, "-o", tmp_path / "d.h5",
+                            "--forces", tmp_path / "f.csv", "--spacing", *spacing)
+    assert_one_line_error(code, err, 2, pattern)
+    assert snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("spacing, ok", [
+    ((1e-6, 0.1, 1e3), True), ((0.5e-6, 0.1, 0.1), False), ((0.1, 1001.0, 0.1), False),
+    (np.array([True, True, True]), False), ([True, 1.0, 1.0], False),
+], ids=["bounds", "below", "above", "boolean_array", "a_boolean"])
+def test_check_spacing_bounds_and_booleans(spacing, ok):
+    from hybridforce.errors import InputError
+    from hybridforce.grid import check_spacing
+
+    if ok:
+        assert check_spacing(spacing) == tuple(float(v) for v in spacing)
+    else:
+        with pytest.raises(InputError, match=r"spacing_mm"):
+            check_spacing(spacing)
+
+
+def _npz_volumes(vols, spacings):
+    rng = np.random.default_rng(0)
+    for k, spacing in enumerate(spacings):
+        entries = {} if spacing is None else {"spacing_mm": np.asarray(spacing)}
+        np.savez(vols / f"v{k}.npz", data=rng.integers(0, 256, SHAPE, dtype=np.uint8),
+                 **entries)
+
+
+NPZ_SPACINGS = [
+    ("mixed", [(0.01, 0.1, 0.2), (0.01, 0.1, 0.2), (0.02, 0.1, 0.2)],
+     r"vols/v2\.npz: spacing_mm \(0\.02, 0\.1, 0\.2\) mm differs from \(0\.01, 0\.1, 0\.2\) mm "
+     r"of .*vols/v0\.npz; import volumes of one spacing together \(or pass --spacing DZ DY DX "
+     r"to override what the files carry\)$"),
+    ("booleans", [np.array([True, True, True])] * 3,
+     r"vols/v0\.npz: 'spacing_mm' must be three numbers, got array\(\[ True,  True,  True\]\)$"),
+    ("huge", [(1e300, 0.1, 0.1)] * 3, r"vols/v0\.npz: 'spacing_mm' \(1e\+300, 0\.1, 0\.1\) mm: "
+     r"1e\+300 mm is outside the physical range"),
+]
+
+
+@pytest.mark.parametrize("spacings, pattern", [c[1:] for c in NPZ_SPACINGS],
+                         ids=[c[0] for c in NPZ_SPACINGS])
+def test_a_bad_or_mixed_npz_spacing_is_one_line(spacings, pattern, tmp_path, capsys):
+    vols = tmp_path / "vols"
+    vols.mkdir()
+    _npz_volumes(vols, spacings)
+    _csv(tmp_path / "f.csv", "file,fx,fy,fz\nv1.npz,0,0,0.1\nv2.npz,0,0,0.2\n")
+    before = snapshot(tmp_path)
+    code, _, err = run_main(capsys, "import", "folder", vols, "-o", tmp_path / "d.h5",
+                            "--forces", tmp_path / "f.csv")
+    assert_one_line_error(code, err, 2, pattern)
+    assert snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("spacings, extra", [
+    ([(0.01, 0.1, 0.2), (0.01, 0.1, 0.2), None], []),
+    ([(0.01, 0.1, 0.2), (0.01, 0.1, 0.2), (0.01 * (1 + 1e-4), 0.1, 0.2)], []),
+    ([(0.01, 0.1, 0.2), (0.02, 0.1, 0.2), (0.03, 0.1, 0.2)], ["--spacing", 0.01, 0.1, 0.2]),
+], ids=["a_file_without_spacing", "within_the_tolerance", "overridden_by_spacing"])
+def test_npz_spacings_that_agree_or_are_overridden_import(spacings, extra, tmp_path, capsys):
+    from hybridforce.data import load_dataset
+
+    vols = tmp_path / "vols"
+    vols.mkdir()
+    _npz_volumes(vols, spacings)
+    _csv(tmp_path / "f.csv", "file,fx,fy,fz\nv1.npz,0,0,0.1\nv2.npz,0,0,0.2\n")
+    code, _, err = run_main(capsys, "import", "folder", vols, "-o", tmp_path / "d.h5",
+                            "--forces", tmp_path / "f.csv", *extra)
+    assert code == 0, err
+    assert load_dataset(tmp_path / "d.h5").spacing_mm == pytest.approx((0.01, 0.1, 0.2))
+
+
+def test_a_recording_with_a_boolean_spacing_attribute_is_one_line(tmp_path, capsys):
+    _recording(tmp_path / "r.h5", np.array([True, True, True]))
+    before = snapshot(tmp_path)
+    code, _, err = run_main(capsys, "import", "recording4d", tmp_path / "r.h5", "-o",
+                            tmp_path / "d.h5")
+    assert_one_line_error(code, err, 2, r"r\.h5: attribute spacing_mm must be three numbers "
+                          r"\(dz, dy, dx\) in mm, got array\(\[ True,  True,  True\]\)$")
+    assert snapshot(tmp_path) == before

@@ -37,9 +37,9 @@ import numpy as np
 
 from hybridforce.data.container import DatasetWriter, check_output_path
 from hybridforce.data.preprocess import resample_volume
-from hybridforce.grid import check_grid_shape, check_spacing
-from hybridforce.data.readers import read_volume, to_unit_intensity, volume_suffixes
+from hybridforce.data.readers import npz_member, read_volume, to_unit_intensity, volume_suffixes
 from hybridforce.errors import InputError, look_up_option
+from hybridforce.grid import check_grid_shape, check_spacing, format_spacing, same_spacing
 from hybridforce.progress import progress
 
 __all__ = ["IMPORTERS", "import_dataset", "import_folder", "import_thorlabs",
@@ -66,6 +66,8 @@ NEEDLE_POSES_TARGET_UNITS = ("mm", "mm", "mm", "deg", "deg", "deg")
 
 _REQUIRED_COLUMNS = ("file", "fx", "fy", "fz")
 _OPTIONAL_COLUMNS = ("t", "subject", "reference", "sequence")
+#: Integer ids (``subject``, ``sequence``) are stored as int64.
+_ID_RANGE = (-(2**63), 2**63 - 1)
 
 
 # --- the forces CSV -------------------------------------------------------------------------
@@ -96,8 +98,10 @@ def read_forces_csv(path: str | os.PathLike) -> list[ForceRow]:
     name), ``fx``, ``fy``, ``fz`` (force of the tool on the tissue in newtons, volume frame,
     pressing in gives fz > 0); optional ``t`` (acquisition time, s), ``subject`` (an id or
     label), ``reference`` (file name of this sample's reference volume), ``sequence`` (an
-    integer id). Blank lines are ignored. The file is UTF-8 text (a byte-order mark is
-    allowed).
+    integer id). Other columns are refused (a misspelt one would silently drop its
+    values). A ``subject`` that reads as a number is an integer id (``2.0`` is 2; ``1.5``
+    is refused); any other text is a label. Blank lines are ignored. The file is UTF-8
+    text (a byte-order mark is allowed).
 
     Returns
     -------
@@ -106,9 +110,11 @@ def read_forces_csv(path: str | os.PathLike) -> list[ForceRow]:
     Raises
     ------
     InputError
-        Missing file or column, text that is not UTF-8, a column given twice, a row with
+        Missing file or column, text that is not UTF-8, a column given twice, a column
+        that is none of the above (a typo: the message names the nearest), a row with
         more fields than the header, a value that is not a finite number (naming the
-        line), a file listed twice, or no rows.
+        line), a ``sequence`` or numeric ``subject`` that is not a whole number or does
+        not fit int64, a file listed twice, or no rows.
     """
     path = Path(path)
     if not path.is_file():
@@ -149,6 +155,10 @@ def _parse_forces(path: Path, text: str) -> list[ForceRow]:
             first = reader.fieldnames.index(columns[key]) + 1
             raise InputError(f"{path} line 1: column {key!r} appears twice (columns {first} "
                              f"and {k + 1}); keep one")
+        try:
+            look_up_option(key, _REQUIRED_COLUMNS + _OPTIONAL_COLUMNS, what="column")
+        except InputError as exc:      # a typo (subjcet) would silently drop its values
+            raise InputError(f"{path} line 1: {exc}") from None
         columns[key] = name
     missing = [c for c in _REQUIRED_COLUMNS if c not in columns]
     if missing:
@@ -176,17 +186,51 @@ def _parse_forces(path: Path, text: str) -> list[ForceRow]:
         force = np.array([_finite(values[c], c, where) for c in ("fx", "fy", "fz")])
         sequence = values.get("sequence") or None
         if sequence is not None:
-            number = _finite(sequence, "sequence", where)
-            if number != int(number):
-                raise InputError(f"{where}: sequence = {sequence!r} is not an integer")
-            sequence = int(number)
+            sequence = _integer_id(sequence, "sequence", where)
+        subject = values.get("subject") or None
+        if subject is not None and _is_number(subject):
+            subject = str(_integer_id(subject, "subject", where))
         rows.append(ForceRow(
             line=reader.line_num, file=name, force=force,
             time_s=_finite(values["t"], "t", where) if values.get("t") else float("nan"),
-            subject=values.get("subject") or None,
+            subject=subject,
             reference=values.get("reference") or None,
             sequence=sequence))
     return rows
+
+
+def _is_number(text: str) -> bool:
+    """Whether ``text`` reads as a number (``3``, ``1.5``, ``nan``), not as a label."""
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _integer_id(text: str, column: str, where: str) -> int:
+    """An integer id (``sequence``, a numeric ``subject``) that int64 holds; ``2.0`` is 2.
+
+    Raises
+    ------
+    InputError
+        Not a finite number, not whole (``1.5``), or outside the int64 range.
+    """
+    try:
+        number = int(text)                       # exact for long digit strings
+    except ValueError:
+        value = _finite(text, column, where)
+        if value != int(value):
+            hint = ("; a subject is an integer id or a label that is not a number (pig03)"
+                    if column == "subject" else "")
+            raise InputError(f"{where}: {column} = {text!r} is not an integer{hint}") \
+                from None
+        number = int(value)
+    low, high = _ID_RANGE
+    if not low <= number <= high:
+        raise InputError(f"{where}: {column} = {text!r} is outside the range of an id "
+                         f"({low} .. {high})")
+    return number
 
 
 def _finite(text: str, column: str, where: str) -> float:
@@ -387,7 +431,7 @@ def _subject_ids(labels: list[str]) -> dict[str, int]:
     """Subject id of each label: integers keep their value, otherwise all labels are
     numbered in order of first appearance."""
     unique = list(dict.fromkeys(labels))
-    if all(label.lstrip("-").isdigit() for label in unique):
+    if all(label.lstrip("-").isascii() and label.lstrip("-").isdigit() for label in unique):
         return {label: int(label) for label in unique}
     return {label: k for k, label in enumerate(unique)}
 
@@ -424,13 +468,36 @@ def import_folder(sources, output, *, forces_csv=None, spacing_mm=None, referenc
     ref_paths, samples, labels = _plan_from_csv(volumes, forces_csv, reference, "folder")
     first, found = read_volume(ref_paths[0])
     spacing = _spacing_or_error(spacing_mm, found, str(ref_paths[0]))
+
+    def load(path):
+        volume, carried = read_volume(path)
+        if spacing_mm is None:             # --spacing overrides what the files carry
+            _check_same_spacing(ref_paths[0], found, path, carried)
+        return volume
+
     return _write_dataset(
         output, kind="folder", references=ref_paths,
         reference_names=[p.name for p in ref_paths], samples=samples,
-        load=lambda p: read_volume(p)[0], shape=first.shape, spacing_mm=spacing,
+        load=load, shape=first.shape, spacing_mm=spacing,
         target_shape=shape, compression=compression,
         config={"sources": [str(s) for s in np.atleast_1d(sources)],
                 "forces_csv": str(forces_csv), "subject_labels": labels})
+
+
+def _check_same_spacing(first: Path, spacing, path: Path, carried) -> None:
+    """Refuse a volume file that carries another spacing than the first reference's (the
+    spacing the dataset is written with); a file that carries none is taken at it.
+
+    Raises
+    ------
+    InputError
+        Naming both files and their spacings.
+    """
+    if carried is None or same_spacing(carried, spacing):
+        return
+    raise InputError(f"{path}: spacing_mm {format_spacing(carried)} differs from "
+                     f"{format_spacing(spacing)} of {first}; import volumes of one spacing "
+                     "together (or pass --spacing DZ DY DX to override what the files carry)")
 
 
 def import_thorlabs(sources, output, *, forces_csv=None, spacing_mm=None, reference=None,
@@ -538,6 +605,8 @@ def import_recording4d(sources, output, *, forces_csv=None, spacing_mm=None, ref
             spacing = f.attrs.get("spacing_mm", vols.attrs.get("spacing_mm"))
             if found_spacing is None and spacing is not None:
                 try:
+                    if np.asarray(spacing).dtype.kind not in "iuf":   # text, booleans
+                        raise TypeError(spacing)
                     found_spacing = tuple(float(s) for s in
                                           np.asarray(spacing, dtype=np.float64).reshape(3))
                 except (TypeError, ValueError):
@@ -688,8 +757,11 @@ def _read_needle_npz(path: Path, shape=None) -> tuple[np.ndarray, np.ndarray]:
             if "data" not in archive.files or "pos" not in archive.files:
                 raise InputError(f"{path}: expected arrays 'data' and 'pos', found "
                                  f"{archive.files}")
-            data, pos = archive["data"], np.asarray(archive["pos"], np.float64).reshape(-1)
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            data = npz_member(archive, "data", path)
+            pos = np.asarray(npz_member(archive, "pos", path), np.float64).reshape(-1)
+    except (OSError, ValueError, EOFError, AttributeError, zipfile.BadZipFile) as exc:
+        if isinstance(exc, InputError):
+            raise
         raise InputError(f"{path}: not a readable .npz archive ({exc})") from None
     if pos.shape != (6,):
         raise InputError(f"{path}: 'pos' has {pos.size} values, expected 6 (x, y, z mm; three "

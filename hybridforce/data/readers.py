@@ -24,6 +24,11 @@ Intensities: ``uint8`` is scaled by 1/255, other integer types by their type's m
 (negative values clip to 0), floats are kept and clipped to [0, 1]; NaN or infinity is an
 error. Leading singleton axes (a channel of one) are dropped.
 
+Sizes: the data a ``.npy`` header (or a ``.npz`` member's) declares, shape x item size, is
+checked against :data:`~hybridforce.limits.IMPORT_VOLUME_BYTES` and against the bytes the
+file holds before anything is allocated, so a forged 128-byte header never asks for
+gigabytes.
+
 The optional backends (pynrrd, tifffile) are imported on first use and fail with an install
 hint (``pip install hybridforce[io]``).
 """
@@ -32,7 +37,10 @@ from __future__ import annotations
 
 import importlib
 import logging
+import math
 import os
+import zipfile
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -40,9 +48,10 @@ import numpy as np
 
 from hybridforce.errors import HybridforceError, InputError, nearest_name
 from hybridforce.grid import check_spacing
+from hybridforce.limits import IMPORT_VOLUME_BYTES, format_bytes
 
 __all__ = ["READERS", "MissingBackendError", "register_reader", "reader_for", "read_volume",
-           "to_unit_intensity", "volume_suffixes"]
+           "to_unit_intensity", "volume_suffixes", "check_declared_npy", "npz_member"]
 
 logger = logging.getLogger(__name__)
 
@@ -123,21 +132,93 @@ def _as_volume(array, path: Path) -> np.ndarray:
 
 
 def _spacing(values, path: Path, what: str):
+    """A spacing entry of a file as ``(dz, dy, dx)`` mm; booleans and text are refused (a
+    ``[True, True, True]`` would otherwise read as 1 mm)."""
     try:
-        spacing = np.asarray(values, dtype=np.float64).reshape(-1)
+        spacing = np.asarray(values)
+        if spacing.dtype.kind not in "iuf":
+            raise TypeError(spacing.dtype)
+        spacing = spacing.astype(np.float64).reshape(-1)
     except (TypeError, ValueError):
         raise InputError(f"{path}: {what} must be three numbers, got {values!r}") from None
     return check_spacing(spacing, what=f"{path}: {what}")
+
+
+def _npy_header(fp) -> tuple[tuple[int, ...], np.dtype]:
+    """``(shape, dtype)`` from the ``.npy`` header at the position of ``fp``, which is
+    left at the first data byte; ValueError when it is not one."""
+    version = np.lib.format.read_magic(fp)
+    read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+            else np.lib.format.read_array_header_2_0)      # 2.0 and 3.0: 4-byte length
+    shape, _, dtype = read(fp)
+    return tuple(int(n) for n in shape), np.dtype(dtype)
+
+
+def check_declared_npy(fp, available: int, subject: str) -> None:
+    """Refuse a ``.npy`` stream whose header declares more data than the import volume
+    limit allows, or than the ``available`` bytes that follow the header.
+
+    Parameters
+    ----------
+    fp : binary file object
+        Positioned at the start of the ``.npy`` data (its magic string).
+    available : int
+        Bytes of the stream from the start of ``fp``'s ``.npy`` data to its end.
+    subject : str
+        The file (and member) at fault; starts the message.
+
+    Raises
+    ------
+    InputError
+        The header is unreadable, declares more than
+        :data:`~hybridforce.limits.IMPORT_VOLUME_BYTES`, or more than the stream holds.
+    ValueError, EOFError
+        From numpy, on a header it cannot parse (the callers turn them into InputError).
+    """
+    start = fp.tell()
+    shape, dtype = _npy_header(fp)
+    declared = math.prod(shape) * dtype.itemsize
+    sizes = " x ".join(str(n) for n in (*shape, dtype.itemsize))
+    IMPORT_VOLUME_BYTES.check(declared, f"{subject}: header {sizes} B")
+    holds = available - (fp.tell() - start)
+    if declared > holds:
+        raise InputError(f"{subject}: header {sizes} B declares {format_bytes(declared)} of "
+                         f"data, the file holds {format_bytes(holds)}; it is truncated or "
+                         "damaged")
 
 
 @register_reader(".npy")
 def read_npy(path: Path):
     """Read a ``.npy`` array as ``(Z, Y, X)``; no spacing."""
     try:
+        with open(path, "rb") as fp:
+            check_declared_npy(fp, os.fstat(fp.fileno()).st_size, str(path))
         array = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as exc:
+        if isinstance(exc, InputError):
+            raise
         raise InputError(f"{path}: not a readable .npy file ({exc})") from None
     return _as_volume(array, path), None
+
+
+def npz_member(archive, name: str, path: Path) -> np.ndarray:
+    """``archive[name]`` of an open ``np.load`` archive, after checking what the member
+    declares: its uncompressed size (a zip bomb's few bytes can claim gigabytes) and its
+    ``.npy`` header, against :data:`~hybridforce.limits.IMPORT_VOLUME_BYTES`.
+
+    Raises
+    ------
+    InputError
+        A declared size over the limit, or a header that declares more than the member.
+    """
+    member = f"{name}.npy"
+    if member in archive.zip.namelist():
+        info = archive.zip.getinfo(member)
+        IMPORT_VOLUME_BYTES.check(info.file_size, f"{path}: {member} (uncompressed, as the "
+                                  "archive declares it)")
+        with archive.zip.open(member) as fp:
+            check_declared_npy(fp, info.file_size, f"{path}: {member}")
+    return archive[name]
 
 
 @register_reader(".npz")
@@ -151,10 +232,11 @@ def read_npz(path: Path):
                 key = names[0]
             if key is None:
                 raise InputError(f"{path}: no 'data' or 'volume' array among {names}")
-            array = archive[key]
-            spacing = (_spacing(archive["spacing_mm"], path, "'spacing_mm'")
-                       if "spacing_mm" in names else None)
-    except (OSError, ValueError, EOFError) as exc:
+            array = npz_member(archive, key, path)
+            spacing = (_spacing(npz_member(archive, "spacing_mm", path), path,
+                                "'spacing_mm'") if "spacing_mm" in names else None)
+    except (OSError, ValueError, EOFError, AttributeError, zipfile.BadZipFile,
+            zlib.error) as exc:        # AttributeError: a .npy renamed .npz is no archive
         if isinstance(exc, InputError):
             raise
         raise InputError(f"{path}: not a readable .npz archive ({exc})") from None

@@ -194,7 +194,7 @@ def _spacing(root, attrs, sizes, path):
     bad = [f"{k}={v:g}" for k, v in given.items() if not (np.isfinite(v) and v > 0)]
     spacing = (rz * n / nz, ry / ny, rx / nx)
     if not bad and all(np.isfinite(d) and d > 0 for d in spacing):
-        return check_spacing(spacing)
+        return check_spacing(spacing, what=f"{path}: Header.xml spacing")
     detail = ", ".join(bad) or "spacing " + " x ".join(f"{d:g}" for d in spacing) + " mm"
     raise InputError(f"{path}: Header.xml gives no usable voxel spacing ({detail}; ranges and "
                      "the refractive index must be finite and positive); pass --spacing DZ DY "
