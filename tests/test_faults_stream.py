@@ -508,3 +508,23 @@ def test_igtl_metadata_that_breaks_the_parser_is_rejected_and_counted(metadata):
         assert source.rejected == 1
     finally:
         source.close()
+
+
+def test_a_model_folder_mixing_two_pipelines_is_refused_when_loaded(stream_study, tmp_path):
+    """Another pipeline's estimator (fitted on other features) copied into the folder."""
+    import shutil
+
+    from hybridforce.errors import InputError
+    from hybridforce.estimators import LinearForceEstimator, save_estimator
+    from hybridforce.results import load_pipeline
+
+    study_dir, _, _ = stream_study
+    copy = tmp_path / "study"
+    shutil.copytree(study_dir, copy)
+    rng = np.random.default_rng(0)
+    other = LinearForceEstimator().fit(rng.normal(size=(20, 80)), rng.normal(size=(20, 3)))
+    estimator_dir = copy / "models" / "flow_gp_kalman" / "estimator"
+    shutil.rmtree(estimator_dir)
+    save_estimator(other, estimator_dir)
+    with pytest.raises(InputError, match="fitted on 80 features but pipeline.json describes"):
+        load_pipeline(copy)

@@ -398,3 +398,43 @@ def test_local_workers_are_capped_at_the_cpus_available(asked, caplog):
     available = len(os.sched_getaffinity(0))
     assert local_workers(asked) == min(asked, available)
     assert ("CPUs available" in caplog.text) == (asked > available)
+
+
+# -- --resume pointed at another data set or into another study's folder ----------------------
+def _edited_copy_of_the_data(work: Path) -> None:
+    """d2.h5: a copy of d.h5 (the same HDF5 file uid) whose volumes were changed."""
+    import h5py
+
+    shutil.copy(work / "d.h5", work / "d2.h5")
+    with h5py.File(work / "d2.h5", "r+") as f:
+        f["deformed"][...] = np.roll(f["deformed"][()], 3, axis=2)
+
+
+@pytest.mark.slow
+def test_resume_on_an_edited_copy_of_the_data_recomputes_its_features(copy, capsys):
+    """The copy keeps the file's uid; the features and fits follow its content instead."""
+    _edited_copy_of_the_data(copy)
+    before = _results(copy)["pipelines"][0]["metrics"]["test"]["mae_mN"]
+    doc = yaml.safe_load((copy / "s.yaml").read_text())
+    doc["dataset"]["path"] = "d2.h5"
+    (copy / "s.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+    code, _, err = _resume(capsys)
+    assert code == 0, err
+    resumed = _results(copy)["pipelines"][0]["metrics"]["test"]["mae_mN"]
+    # a fresh study on the edited copy scores what the resumed one scores
+    code, _, err = run_main(capsys, "study", "run", "s.yaml", "--out", "fresh")
+    assert code == 0, err
+    fresh = json.loads((copy / "fresh" / "results.json").read_text())
+    assert resumed == pytest.approx(fresh["pipelines"][0]["metrics"]["test"]["mae_mN"])
+    assert resumed != pytest.approx(before)
+
+
+def test_resume_into_the_folder_of_another_study_is_one_line(copy, capsys):
+    before = _kept(copy / "out")
+    doc = yaml.safe_load((copy / "s.yaml").read_text())
+    doc["name"] = "another"
+    (copy / "s.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+    code, _, err = _resume(capsys)
+    assert_one_line_error(code, err, 2, r"^error: out: holds the study 'faults', not "
+                                        r"'another'; --resume continues the same study")
+    assert _kept(copy / "out") == before

@@ -391,6 +391,12 @@ class ForcePipeline:
             pipe.std_scale_ = _positive_scales(doc["std_scale"], contract.target.n_columns,
                                                directory)
         pipe.feature_names_ = list(doc.get("feature_names", []))
+        expected = getattr(pipe.estimator, "n_features_in_", None)
+        if features and expected is not None and pipe.feature_names_ and \
+                int(expected) != len(pipe.feature_names_):
+            raise InputError(f"{directory}: its estimator was fitted on {int(expected)} "
+                             f"features but {PIPELINE_FILE} describes "
+                             f"{len(pipe.feature_names_)}; the folder mixes two pipelines")
         fill = doc.get("feature_fill")
         if fill is not None:
             pipe.feature_fill_ = _feature_fill(fill, len(pipe.feature_names_), directory)

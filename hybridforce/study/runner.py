@@ -127,16 +127,35 @@ def _create_out(out: Path) -> None:
         raise InputError(f"{out}: cannot create the output folder ({exc.strerror})") from None
 
 
-def _prepare_out(out: Path, resume: bool) -> None:
-    """Under the folder's lock: refuse a used folder without ``resume``; make the subfolders."""
+def _prepare_out(out: Path, resume: bool, name: str) -> None:
+    """Under the folder's lock: refuse a used folder without ``resume``, and one that holds
+    another study (by its name) with it; make the subfolders."""
     if not resume and any(p.name != LOCK_FILE for p in out.iterdir()):
         raise InputError(f"{out}: output folder exists and is not empty; rerun with --resume "
                          "to continue it or choose another --out")
+    earlier = _earlier_study_name(out)
+    if resume and earlier is not None and earlier != name:
+        raise InputError(f"{out}: holds the study {earlier!r}, not {name!r}; --resume "
+                         "continues the same study (choose another --out)")
     try:
         for sub in _SUBDIRS:
             (out / sub).mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(f"{out}: cannot create the output folder ({exc.strerror})") from None
+
+
+def _earlier_study_name(out: Path) -> str | None:
+    """The name in the folder's resolved configuration, or None (none there, unreadable;
+    read with the study files' limits)."""
+    from hybridforce.study.yaml_file import read_study_yaml
+
+    if not (out / CONFIG_FILE).is_file():
+        return None
+    try:
+        doc, _ = read_study_yaml(out / CONFIG_FILE)
+    except InputError:
+        return None
+    return str(doc["name"]) if isinstance(doc, dict) and "name" in doc else None
 
 
 def label_noise_mae_mN(ds) -> float | None:
@@ -230,18 +249,21 @@ def _dataset_section(study: _Study, y: np.ndarray) -> dict:
 
 
 # -- step 2: features ------------------------------------------------------------------------
-def _stage_key(stage_spec, ds) -> str:
+def _stage_key(stage_spec, study: _Study) -> str:
+    """The feature stage's chunk-file key: its parameters and the data set's content (the
+    file's SHA-256: a copy whose volumes were edited keeps the HDF5 file's uid)."""
     from hybridforce.features.cache import FEATURES_VERSION
 
     stage = {"name": stage_spec.name, "params": stage_spec.params}
-    key = config_hash([stage, ds.fingerprint, list(ds.spacing_mm), FEATURES_VERSION])
+    key = config_hash([stage, study.ds.fingerprint, study.identity["sha256"],
+                       list(study.ds.spacing_mm), FEATURES_VERSION])
     return f"{stage_spec.name}-{key}"
 
 
 def _feature_jobs(study: _Study) -> tuple[list[dict], dict[str, list[str]]]:
     """Chunk specs still to compute, and every stage's chunk files."""
     cfg, ds, chunk = study.cfg, study.ds, study.cfg.executor.feature_chunk
-    stages = {_stage_key(s, ds): {"name": s.name, "params": s.params}
+    stages = {_stage_key(s, study): {"name": s.name, "params": s.params}
               for p in cfg.pipelines for s in p.features or []}
     n = len(ds)
     jobs, files = [], {}
@@ -287,7 +309,7 @@ def _cell_spec(study: _Study, p, repeat: int, seed: int, files, subset=None) -> 
         "dataset_identity": study.identity, "pipeline": description, "seed": seed,
         "contract": study.contract.to_dict(),
         "split": split,
-        "feature_files": [files[_stage_key(s, ds)] for s in p.features or []],
+        "feature_files": [files[_stage_key(s, study)] for s in p.features or []],
         "latency_pairs": cfg.metrics.latency_pairs,
         "coverage_sigma": cfg.metrics.coverage_sigma,
         "streaming": bool(np.any(ds.sequences >= 0)),
@@ -297,7 +319,8 @@ def _cell_spec(study: _Study, p, repeat: int, seed: int, files, subset=None) -> 
     spec["key"] = config_hash({k: spec[k] for k in ("pipeline", "seed", "split", "contract",
                                                     "latency_pairs", "coverage_sigma",
                                                     "dataset")}
-                              | {"fingerprint": ds.fingerprint})
+                              | {"fingerprint": ds.fingerprint,
+                                 "content_sha256": study.identity["sha256"]})
     return spec
 
 
@@ -437,7 +460,7 @@ def run_study(file: str | os.PathLike, out: str | os.PathLike | None = None, res
     out = Path(out) if out is not None else Path("reports") / cfg.name
     _create_out(out)
     with study_lock(out):
-        _prepare_out(out, resume)
+        _prepare_out(out, resume, cfg.name)
         _run_locked(_Study(cfg=cfg, file=file, out=out, started=_now()), resume, executor,
                     scheduler)
     return out
