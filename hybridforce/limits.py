@@ -123,7 +123,8 @@ TENSOR_HEADER_BYTES = Limit("HYBRIDFORCE_MAX_TENSOR_HEADER_BYTES", 16 << 20, "by
 GRID_VOXELS = Limit("HYBRIDFORCE_MAX_GRID_VOXELS", 1 << 24, "voxels",
                     "voxels of one volume of the working grid")
 #: Uncompressed size of one imported volume's data as a source file declares it (a
-#: Thorlabs .oct member, a .npy header, a .npz member): 2 GiB is a 512 x 1024 x 1024 float32 volume; the raw scanner grid
+#: Thorlabs .oct member, a .npy header, a .npz member): 2 GiB is a 512 x 1024 x 1024
+#: float32 volume; the raw scanner grid
 #: (512 x 128 x 128 float32) is 32 MiB.
 IMPORT_VOLUME_BYTES = Limit("HYBRIDFORCE_MAX_IMPORT_VOLUME_BYTES", 2 << 30, "bytes",
                             "uncompressed size of one imported volume")

@@ -71,6 +71,14 @@ CASES = [
     ("estimator_feature_names", _study("{name: p, features: [flow], estimator: {ridge: "
                                        "{feature_names: [a]}}}"),
      r"parameter 'feature_names' is set by the study"),
+    ("n_pairs_true", _study(head="name: s\ndataset: {simulate: {n_pairs: true}}\n"),
+     r"n_pairs: expected a whole number, got true"),
+    ("repeats_false", _study(extra="repeats: false\n"), r"expected a whole number, got false"),
+    ("infinite_coverage_sigma", _study(extra="metrics: {coverage_sigma: .inf}\n"),
+     r"coverage_sigma.*finite number"),
+    ("scheduler_without_dask", _study(extra="executor: {kind: local, scheduler: "
+                                             "'tcp://10.0.0.5:8786'}\n"),
+     r"a scheduler needs kind: dask"),
     ("cnn_concat_after_beyond_blocks", _cnn("concat_after: 50"), r"'concat_after'"),
     ("cnn_device_unknown", _cnn("device: nope"), r"device 'nope'"),
     ("cnn_huge_width", _cnn("width: 100000"), r"weights \(at most 1e\+08"),

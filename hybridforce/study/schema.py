@@ -51,6 +51,19 @@ MAX_RUNS = 1000
 logger = logging.getLogger(__name__)
 
 
+def _not_a_boolean(value):
+    """YAML's ``true``/``false`` are no counts or seeds (pydantic would read them as 1/0)."""
+    if isinstance(value, bool):
+        raise ValueError(f"expected a whole number, got {str(value).lower()}")
+    return value
+
+
+#: An integer field that refuses booleans.
+Int = Annotated[int, BeforeValidator(_not_a_boolean)]
+#: A float field that refuses booleans.
+Float = Annotated[float, BeforeValidator(_not_a_boolean)]
+
+
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_default=True)
 
@@ -96,11 +109,11 @@ class SimulateSpec(_Model):
 
     preset: str = Field("phantom", description="Simulator preset: phantom, tissue, sequence "
                         "or sequence_fast.")
-    n_pairs: int | None = Field(None, ge=1, description="Number of samples (default: the "
+    n_pairs: Int | None = Field(None, ge=1, description="Number of samples (default: the "
                                 "preset's).")
-    shape: tuple[int, int, int] | None = Field(None, description="Working grid (Z, Y, X) in "
+    shape: tuple[Int, Int, Int] | None = Field(None, description="Working grid (Z, Y, X) in "
                                                "voxels (default: the preset's).")
-    seed: int = Field(0, ge=0, description="Seed of the simulation.")
+    seed: Int = Field(0, ge=0, description="Seed of the simulation.")
     store_displacement: bool = Field(False, description="Also store ground-truth displacement.")
 
     @field_validator("preset")
@@ -150,11 +163,11 @@ class SplitSpec(_Model):
         "meeting later acquisitions of the same set-up); "
         "subject: whole subjects (unseen subjects in test); sequence: whole time series; "
         "reference: all pairs of one reference volume together.")
-    ratios: tuple[float, float, float] = Field(
+    ratios: tuple[Float, Float, Float] = Field(
         (0.8, 0.1, 0.1), description="Fractions [train, val, test], summing to 1 (of samples "
         "or of groups).")
-    seed: int = Field(0, ge=0, description="Seed of the shuffle.")
-    test_subjects: list[int] | None = Field(
+    seed: Int = Field(0, ge=0, description="Seed of the shuffle.")
+    test_subjects: list[Int] | None = Field(
         None, description="kind 'subject': these subject ids form the test set (the ratios "
         "then divide the others into train and val).")
 
@@ -237,10 +250,10 @@ class MetricsSpec(_Model):
     table: list[str] | None = Field(
         None, description="Metric keys shown in the summary table (default: the target's "
         "per-sample MAE with its std, then acc, rmae, r2).")
-    latency_pairs: int = Field(5, ge=1, description="Test pairs timed one at a time through "
+    latency_pairs: Int = Field(5, ge=1, description="Test pairs timed one at a time through "
                                "the whole pipeline for the inference latency.")
-    coverage_sigma: float = Field(2.0, gt=0, description="Width (in predicted std) of the "
-                                  "interval whose coverage is reported.")
+    coverage_sigma: Float = Field(2.0, gt=0, allow_inf_nan=False, description="Width (in "
+                                  "predicted std) of the interval whose coverage is reported.")
 
 
 class ExecutorSpec(_Model):
@@ -248,12 +261,18 @@ class ExecutorSpec(_Model):
 
     kind: Literal["local", "dask"] = Field("local", description="local: a process pool on this "
                                            "machine; dask: a dask.distributed cluster.")
-    workers: int = Field(1, ge=1, description="Worker processes (local pool, or the local dask "
+    workers: Int = Field(1, ge=1, description="Worker processes (local pool, or the local dask "
                          "cluster started when no scheduler is given).")
-    threads_per_worker: int = Field(1, ge=1, description="torch / BLAS threads in each worker.")
+    threads_per_worker: Int = Field(1, ge=1, description="torch / BLAS threads in each worker.")
     scheduler: str | None = Field(None, description="Address of a running dask scheduler, e.g. "
                                   "tcp://10.0.0.5:8786 (workers must see the same files).")
-    feature_chunk: int = Field(16, ge=1, description="Samples per feature cell.")
+    feature_chunk: Int = Field(16, ge=1, description="Samples per feature cell.")
+
+    @model_validator(mode="after")
+    def _scheduler_only_for_dask(self):
+        if self.scheduler is not None and self.kind != "dask":
+            raise ValueError("a scheduler needs kind: dask (kind: local runs on this machine)")
+        return self
 
     @field_validator("threads_per_worker")
     @classmethod
@@ -288,9 +307,9 @@ class StudyConfig(_Model):
     split: SplitSpec = Field(default_factory=SplitSpec, description="Train/val/test split.")
     pipelines: list[PipelineSpec] = Field(min_length=1, description="The compared pipelines.")
     metrics: MetricsSpec = Field(default_factory=MetricsSpec, description="Measurements.")
-    repeats: int = Field(1, ge=1, le=MAX_RUNS, description="Fits of every pipeline with seeds "
+    repeats: Int = Field(1, ge=1, le=MAX_RUNS, description="Fits of every pipeline with seeds "
                          "0..repeats-1 (ignored when 'seeds' is given).")
-    seeds: list[Annotated[int, Field(ge=0)]] | None = Field(
+    seeds: list[Annotated[Int, Field(ge=0)]] | None = Field(
         None, min_length=1, max_length=MAX_RUNS, description="Explicit seeds (distinct, "
         "non-negative), one fit each.")
     train_sizes: list[int | Literal["all"]] | None = Field(
