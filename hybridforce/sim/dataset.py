@@ -20,6 +20,7 @@ import numpy as np
 from hybridforce.data.container import COMPRESSIONS, DatasetWriter, check_output_path
 from hybridforce.errors import InputError, look_up_option
 from hybridforce.grid import check_grid_shape
+from hybridforce.interrupts import worker_pool
 from hybridforce.limits import GRID_VOXELS, format_bytes
 from hybridforce.progress import progress
 from hybridforce.sim.geometry import Grid
@@ -179,7 +180,8 @@ def _render_into(writer, plan, preset, grid, raw: bool, store_displacement: bool
                 "x".join(map(str, grid.shape)), n_workers)
     if n_workers > 1:
         ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
-        with ctx.Pool(n_workers, initializer=_worker_init) as pool:
+        # workers ignore Ctrl-C; the interrupt stops the pool here (see hybridforce.interrupts)
+        with worker_pool(ctx, n_workers, initializer=_worker_init) as pool:
             results = pool.imap(_render_task, tasks, chunksize=1)
             _write_all(writer, plan, results, len(tasks))
     else:

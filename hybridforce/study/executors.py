@@ -23,6 +23,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
 
+from hybridforce.interrupts import ignore_interrupts, starting_workers, stop_executor
 from hybridforce.progress import progress
 
 __all__ = ["Executor", "LocalExecutor", "DaskExecutor", "make_executor", "limit_threads",
@@ -147,8 +148,10 @@ class LocalExecutor(Executor):
 
     def _get_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
+            # workers ignore Ctrl-C: the interrupt stops them from here (hybridforce.interrupts)
             self._pool = ProcessPoolExecutor(self.workers,
-                                             mp_context=multiprocessing.get_context("spawn"))
+                                             mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=ignore_interrupts)
         return self._pool
 
     def run(self, fn, specs, *, desc=""):
@@ -158,22 +161,36 @@ class LocalExecutor(Executor):
             return
         # workers start on submit and inherit the environment: OpenMP libraries read their
         # thread count from it once, when the worker first loads them
-        with _environment({var: str(self.threads_per_worker) for var in _THREAD_VARIABLES}):
+        with _environment({var: str(self.threads_per_worker) for var in _THREAD_VARIABLES}), \
+                starting_workers("spawn"):
             pool = self._get_pool()
             futures = {pool.submit(_run_cell, fn, spec, self.threads_per_worker, True): i
                        for i, spec in enumerate(specs)}
         try:
             for fut in progress(as_completed(futures), total=len(futures), desc=desc):
                 yield futures[fut], _replay(fut.result())
-        except BaseException:
+        except BaseException as exc:
             for fut in futures:
                 fut.cancel()
+            if isinstance(exc, KeyboardInterrupt):
+                self._stop()
             raise
+
+    def _stop(self):
+        """Stop the workers now, without waiting for the cells they run (Ctrl-C)."""
+        if self._pool is not None:
+            pool, self._pool = self._pool, None
+            stop_executor(pool)
 
     def close(self):
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+
+    def __exit__(self, exc_type, exc, tb):
+        if isinstance(exc, KeyboardInterrupt):
+            self._stop()
+        self.close()
 
     def describe(self):
         return {**super().describe(), "workers": self.workers}
@@ -208,8 +225,9 @@ class DaskExecutor(Executor):
             else:
                 logger.info("starting a local dask cluster of %d worker processes",
                             self.workers)
+                # its worker processes ignore Ctrl-C (the interrupt closes the cluster)
                 with _environment({var: str(self.threads_per_worker)
-                                   for var in _THREAD_VARIABLES}):
+                                   for var in _THREAD_VARIABLES}), starting_workers("spawn"):
                     self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
                                                  processes=True, dashboard_address=":0")
                 self._client = Client(self._cluster)
