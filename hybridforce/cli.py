@@ -370,10 +370,11 @@ def _cmd_stream(args):
         print(f"error: {'terminated by ' + why if received else why} (the estimates so far "
               "and the summary are kept)", file=sys.stderr)
         return 128 + received[0] if received else 130
-    if summary.get("source_error"):
-        print(f"error: {summary['source_error']} (the estimates so far and the summary are "
-              "kept)", file=sys.stderr)
-        return 1
+    for key in ("source_error", "sink_error"):
+        if summary.get(key):
+            print(f"error: {summary[key]} (the estimates so far and the summary are kept)",
+                  file=sys.stderr)
+            return 1
     return 0
 
 
@@ -459,6 +460,9 @@ def _resource_error(exc: BaseException) -> str | None:
     disk space ran out. None for any other error."""
     if isinstance(exc, MemoryError):
         return f"out of memory ({exc})" if str(exc) else "out of memory"
+    if isinstance(exc, OSError) and exc.errno == errno.EFBIG:
+        where = f": {exc.filename}" if exc.filename else ""
+        return f"a file grew beyond what its file system allows{where} ({os.strerror(exc.errno)})"
     if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
         where = f": {exc.filename}" if exc.filename else ""
         return f"no space left on the device{where} ({os.strerror(exc.errno)})"

@@ -480,7 +480,8 @@ def test_the_display_refuses_a_frame_number_that_is_not_one():
 
     display = ForceDisplay("127.0.0.1", 0).start()
     try:
-        for query, status in [("9" * 5000, 400), ("abc", 400), ("12", 404)]:
+        for query, status in [("9" * 5000, 400), ("abc", 400), ("--1", 400),
+                              ("%C2%B2", 400), ("%D9%A3", 400), ("12", 404), ("-3", 404)]:
             conn = http.client.HTTPConnection(*display.address, timeout=10)
             conn.request("GET", f"/image/enface.png?frame={query}")
             assert conn.getresponse().status == status, query
@@ -528,3 +529,95 @@ def test_a_model_folder_mixing_two_pipelines_is_refused_when_loaded(stream_study
     save_estimator(other, estimator_dir)
     with pytest.raises(InputError, match="fitted on 80 features but pipeline.json describes"):
         load_pipeline(copy)
+
+
+# -- second round: time stamps, absurd truths, failing sinks, the display's queries -----------
+def test_igtl_estimates_of_a_clock_in_milliseconds_are_still_sent():
+    """An OpenIGTLink header holds seconds as a uint32: a time beyond it is stamped now."""
+    from hybridforce.stream.igtl.sink import estimate_messages
+
+    before = time.time()
+    for t in (1.7e12, 1e300, 2.0 ** 32):
+        packed = estimate_messages({"t": t, "frame": 1, "force_N": [0.0, 0.0, 0.01],
+                                    "valid": True})
+        seconds = struct.unpack(">I", packed[34:38])[0]
+        assert before - 1 <= seconds <= time.time() + 1, t
+
+
+def test_an_absurd_true_force_is_left_out_of_the_accuracy_and_the_summary_prints():
+    from hybridforce.stream.summary import StreamSummary, format_summary
+
+    summary = StreamSummary()
+    for k, truth in enumerate([[0.0, 0.0, 0.01], [1e307, 0.0, 0.0], [0.0, 0.0, 0.02]]):
+        summary.add({"t": 0.1 * k, "frame": k, "valid": True, "latency_ms": 1.0,
+                     "force_N": [0.0, 0.0, 0.015], "std_N": [0.01] * 3,
+                     "raw_force_N": [0.0, 0.0, 0.015], "raw_std_N": [0.01] * 3,
+                     "true_force_N": truth})
+    out = summary.as_dict()
+    assert out["n_truth"] == 2 and out["mae_raw_mN"] == pytest.approx(5.0 / 3)
+    assert "MAE raw 1.67 mN" in format_summary(out)
+
+
+class _FullDisk:
+    def __init__(self, after: int):
+        self.after, self.written = after, 0
+
+    def write(self, estimate):
+        if self.written >= self.after:
+            raise OSError(28, "No space left on device")
+        self.written += 1
+
+    def close(self):
+        pass
+
+
+def test_a_sink_that_fails_ends_the_stream_with_its_summary():
+    frames = [_frame(0.0, 0, reference=True)] + [_frame(0.1 * k, k, value=0.01)
+                                                 for k in range(1, 6)]
+    summary = StreamEngine(_Model(), KalmanForceSmoother()).run(frames, _FullDisk(after=2))
+    assert summary["valid"] == 3 and "No space left on device" in summary["sink_error"]
+
+
+def test_the_command_line_keeps_the_summary_when_the_disk_is_full(stream_study, tmp_path,
+                                                                  capsys):
+    study_dir, data, sequence = stream_study
+    full = tmp_path / "full.jsonl"
+    full.symlink_to("/dev/full")
+    code, _, err = run_main(capsys, "stream", "--model", study_dir, "--source",
+                            f"dataset:{data}:{sequence}", "--max-frames", "4", "--out", full,
+                            "--force")
+    assert_one_line_error(code, err, 1, r"the estimates could not be written \(No space left")
+    assert '"summary"' in err
+
+
+def test_an_existing_recording_is_refused_before_the_source_is_bound(stream_study, tmp_path,
+                                                                     capsys):
+    study_dir, _, _ = stream_study
+    (tmp_path / "e.jsonl").write_text("kept\n")
+    with socket.create_server(("127.0.0.1", 0)) as busy:      # binding would fail too
+        port = busy.getsockname()[1]
+        code, _, err = run_main(capsys, "stream", "--model", study_dir, "--source",
+                                f"tcp:127.0.0.1:{port}", "--out", tmp_path / "e.jsonl")
+    assert_one_line_error(code, err, 2, r"e\.jsonl: exists; use --force")
+    assert (tmp_path / "e.jsonl").read_text() == "kept\n"
+
+
+def test_a_fixed_rate_sink_that_never_takes_a_record_is_an_error():
+    from hybridforce.stream.fixed_rate import FixedRatePublisher
+
+    class Broken:
+        def write(self, record):
+            raise ValueError("cannot pack this")
+
+    class Engine:
+        def source_time(self, wall=None):
+            return 1.0
+
+        def forecast_at(self, t):
+            return np.zeros(3), np.ones(3), 0.0
+
+    publisher = FixedRatePublisher(Engine(), Broken(), 200.0).start()
+    time.sleep(0.2)
+    publisher.stop()
+    assert publisher.sent == 0 and publisher.failed > 5
+    assert "cannot pack this" in publisher.last_error

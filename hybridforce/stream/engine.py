@@ -518,7 +518,13 @@ class StreamEngine:
                     if publisher is not None:
                         publisher.notify(estimate)
                     elif sink is not None:
-                        sink.write(estimate)
+                        try:
+                            sink.write(estimate)
+                        except OSError as exc:    # a full disk, a file too large, ...
+                            self.summary.sink_error = (f"the estimates could not be written "
+                                                       f"({exc.strerror or exc})")
+                            logger.error("%s: ending the stream", self.summary.sink_error)
+                            break
                     if on_estimate is not None:
                         on_estimate(estimate)
                 if max_frames is not None and n >= max_frames:
@@ -538,7 +544,10 @@ class StreamEngine:
         summary = self.summary.as_dict()
         if publisher is not None:
             summary["fixed_rate"] = {"rate_hz": publisher.rate_hz, "sent": publisher.sent,
-                                     "skipped": publisher.skipped}
+                                     "skipped": publisher.skipped, "failed": publisher.failed}
+            if publisher.failed and not publisher.sent and not summary["sink_error"]:
+                summary["sink_error"] = (f"no fixed-rate record could be written "
+                                         f"({publisher.failed} failed: {publisher.last_error})")
         return summary
 
     @staticmethod

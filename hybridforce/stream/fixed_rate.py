@@ -64,6 +64,9 @@ class FixedRatePublisher:
         self.engine, self.sink, self.rate_hz = engine, sink, check_rate(rate_hz)
         self.sent = 0
         self.skipped = 0
+        #: Records the sink refused, and the last reason.
+        self.failed = 0
+        self.last_error: str | None = None
         self._last_frame: int | None = None
         self._last_valid = True
         self._new_estimate = threading.Event()
@@ -123,4 +126,8 @@ class FixedRatePublisher:
                     self.sink.write(record)
                     self.sent += 1
                 except Exception as exc:  # noqa: BLE001 - a sink failure must not stop the loop
-                    logger.warning("fixed-rate sink failed: %s", exc)
+                    self.failed += 1
+                    self.last_error = f"{exc!r:.200}"
+                    if self.failed == 1 or self.failed % 1000 == 0:
+                        logger.warning("fixed-rate sink failed (%d so far): %s", self.failed,
+                                       exc)

@@ -10,7 +10,7 @@ from hybridforce.errors import InputError
 from hybridforce.stream.engine import StreamEngine, check_predict_to, check_queue_size
 from hybridforce.stream.fixed_rate import check_rate
 from hybridforce.stream.model import PipelineModel
-from hybridforce.stream.sinks import open_sink
+from hybridforce.stream.sinks import check_sink, open_sink
 from hybridforce.stream.sources import open_source
 
 __all__ = ["run_stream"]
@@ -75,6 +75,7 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
     # the options first: nothing is bound or loaded for a stream that cannot run
     check_queue_size(queue_size)
     check_predict_to(predict_to)
+    check_sink(out, overwrite=overwrite)
     if rate_hz is not None:
         check_rate(rate_hz)
     pipe = load_pipeline(model_dir, pipeline)
@@ -97,9 +98,18 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
         summary = engine.run(src, sink, max_frames=max_frames, rate_hz=rate_hz,
                              on_estimate=None if shown is None else shown.push)
     finally:
-        sink.close()
+        try:
+            sink.close()
+        except OSError as exc:                 # the last buffered lines did not fit
+            engine.summary.sink_error = engine.summary.sink_error or (
+                f"the estimates could not be written ({exc.strerror or exc})")
+            close_error = engine.summary.sink_error
+        else:
+            close_error = None
         if shown is not None:
             shown.close()
+    if close_error is not None:
+        summary["sink_error"] = summary.get("sink_error") or close_error
     if shown is not None:
         summary["display_url"] = shown.url
     summary["pipeline"] = pipe.name

@@ -23,7 +23,8 @@ from hybridforce.limits import STREAM_CONNECTIONS
 from hybridforce.serialization import json_safe
 from hybridforce.stream.listener import ACCEPT_POLL_S, listen
 
-__all__ = ["JsonLinesSink", "CsvSink", "TcpPublisher", "open_sink", "CSV_COLUMNS"]
+__all__ = ["JsonLinesSink", "CsvSink", "TcpPublisher", "open_sink", "check_sink",
+           "CSV_COLUMNS"]
 
 logger = logging.getLogger(__name__)
 
@@ -180,6 +181,15 @@ def _check_output_file(path: Path, overwrite: bool) -> None:
         raise InputError(f"{path}: exists; use --force to replace the recording")
     if not path.parent.is_dir() and str(path.parent) not in ("", "."):
         raise InputError(f"{path}: its folder {path.parent} does not exist")
+
+
+def check_sink(spec: str | None, *, overwrite: bool = False) -> None:
+    """What :func:`open_sink` would refuse about a file sink (an existing recording without
+    ``overwrite``, a folder, a missing folder), checked before anything is bound or loaded."""
+    if spec is None or spec == "-" or str(spec).startswith(("tcp:", "igtl:")):
+        return
+    if Path(str(spec)).suffix.lower() in (".csv", ".jsonl", ".json", ".ndjson"):
+        _check_output_file(Path(str(spec)), overwrite)
 
 
 def open_sink(spec: str | None, *, fixed_rate: bool = False, overwrite: bool = False):

@@ -4,7 +4,8 @@
 turns them into one JSON-ready dict (:meth:`StreamSummary.as_dict`)::
 
     frames, estimates, valid, invalid, dropped, rejected, references, resyncs,
-    interrupted, source_error (why the source ended early, else None), wall_s, rate_hz,
+    interrupted, source_error / sink_error (why the source ended early or the sink failed,
+    else None), wall_s, rate_hz,
     latency_ms_p50 / _p95 / _max, timings_ms_p50 {stage: ms} (the model's stages,
     ``filter``, and ``cpu``: the process's CPU time per frame, all its threads),
     mae_raw_mN, mae_smoothed_mN, smoothing_ratio, coverage_2sigma, coverage_2sigma_raw,
@@ -32,7 +33,11 @@ import numpy as np
 
 from hybridforce.metrics import coverage, force_metrics
 
-__all__ = ["StreamSummary", "format_summary", "error_whiteness"]
+__all__ = ["StreamSummary", "format_summary", "error_whiteness", "MAX_TRUE_FORCE_N"]
+
+#: Largest true force (N, per component) a frame may carry into the accuracy figures: far
+#: above any surgical instrument's, far below what overflows a mean.
+MAX_TRUE_FORCE_N = 1e6
 
 
 def _percentile(values, q) -> float | None:
@@ -83,6 +88,8 @@ class StreamSummary:
         self.interrupted = False
         #: Why the source ended before its end (a watched folder gone, a reader failing).
         self.source_error: str | None = None
+        #: Why the estimates could not be delivered to the end (a sink that failed).
+        self.sink_error: str | None = None
         self.wall_s = 0.0
         self.n_estimates = 0
         self.n_invalid = 0
@@ -121,7 +128,9 @@ class StreamSummary:
         truth = np.stack(self._truth)
         raw = np.stack(self._raw)
         smooth = np.stack(self._smooth)
-        ok = np.isfinite(truth).all(axis=1)
+        # a "true" force beyond any instrument's (a sender's garbage) would overflow the
+        # metrics: such frames are left out of the accuracy figures
+        ok = np.isfinite(truth).all(axis=1) & (np.abs(truth) <= MAX_TRUE_FORCE_N).all(axis=1)
         truth, raw, smooth = truth[ok], raw[ok], smooth[ok]
         if not len(truth):
             return {}
@@ -133,7 +142,8 @@ class StreamSummary:
             "n_truth": int(len(truth)),
             "mae_raw_mN": mae_raw,
             "mae_smoothed_mN": mae_smooth,
-            "smoothing_ratio": mae_smooth / mae_raw if mae_raw > 0 else None,
+            "smoothing_ratio": mae_smooth / mae_raw if mae_raw and mae_smooth is not None
+            else None,
             "coverage_2sigma": coverage(truth, smooth, smooth_std, 2.0),
         }
         if np.isfinite(raw_std).all():
@@ -155,6 +165,7 @@ class StreamSummary:
             "resyncs": self.resyncs,
             "interrupted": self.interrupted,
             "source_error": self.source_error,
+            "sink_error": self.sink_error,
             "wall_s": round(self.wall_s, 3),
             "rate_hz": (self.n_estimates / self.wall_s) if self.wall_s > 0 else None,
             "latency_ms_p50": _percentile(lat, 50),
@@ -179,7 +190,7 @@ def format_summary(summary: dict) -> str:
         f"latency ms: p50 {_ms(summary['latency_ms_p50'])}, p95 "
         f"{_ms(summary['latency_ms_p95'])}, max {_ms(summary['latency_ms_max'])}",
     ]
-    if "mae_raw_mN" in summary:
+    if summary.get("mae_raw_mN") is not None and summary.get("mae_smoothed_mN") is not None:
         ratio = summary.get("smoothing_ratio")
         lines.append(
             f"MAE raw {summary['mae_raw_mN']:.2f} mN, smoothed {summary['mae_smoothed_mN']:.2f} "

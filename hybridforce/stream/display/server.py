@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import json
 import logging
+import re
+import sys
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -123,7 +125,7 @@ class ForceDisplay:
             return self
         handler = type("Handler", (_Handler,), {"display": self})
         try:
-            self._server = ThreadingHTTPServer((self.host, self.port), handler)
+            self._server = _DisplayServer((self.host, self.port), handler)
         except OSError as exc:
             raise InputError(f"display {self.host}:{self.port}: cannot listen: {exc}") from None
         self._server.daemon_threads = True
@@ -226,6 +228,22 @@ def _encode_event(event: str, data: dict) -> bytes:
     return f"event: {event}\ndata: {body}\n\n".encode()
 
 
+class _DisplayServer(ThreadingHTTPServer):
+    """The display's HTTP server: a request that fails (a browser that reset its connection,
+    a request the handler did not foresee) is one log line, never a traceback on stderr."""
+
+    daemon_threads = True
+
+    def handle_error(self, request, client_address):
+        exc = sys.exc_info()[1]
+        log = logger.debug if isinstance(exc, OSError) else logger.warning
+        log("display request from %s failed: %r", client_address[0], exc)
+
+
+#: A frame number in a query: ASCII digits with one optional minus, at most 18 of them.
+_FRAME_NUMBER = re.compile(r"-?[0-9]{1,18}")
+
+
 class _Handler(BaseHTTPRequestHandler):
     """One request of the display's server; ``display`` is set on a per-server subclass."""
 
@@ -278,7 +296,7 @@ class _Handler(BaseHTTPRequestHandler):
 
     def _image(self, view: str, frame: str | None) -> None:
         # a frame number is a running count: 18 digits are far beyond any stream
-        number = frame is not None and len(frame) <= 18 and frame.lstrip("-").isdigit()
+        number = frame is not None and _FRAME_NUMBER.fullmatch(frame) is not None
         if frame is not None and not number:
             self.send_error(400, "frame must be a frame number")
             return

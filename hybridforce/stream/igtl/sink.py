@@ -48,6 +48,7 @@ __all__ = ["IgtlPublisher", "estimate_messages"]
 logger = logging.getLogger(__name__)
 
 _MAX_STRING_BYTES = 65535  # STRING length is a uint16
+_MAX_STAMP_S = 2.0 ** 32  # an OpenIGTLink header's seconds are a uint32
 
 
 def _dumps(estimate: dict) -> str:
@@ -60,8 +61,11 @@ def estimate_messages(estimate: dict, *, force_device: str = "Force",
     from pyigtl import StringMessage, TransformMessage
 
     t = estimate.get("t")
-    stamp = float(t) if isinstance(t, (int, float)) and math.isfinite(t) and t > 0 \
-        else time.time()
+    # the header's time stamp holds whole seconds as a uint32 (until 2106): a time outside
+    # it (a sender's clock in milliseconds, a relative 0) is stamped with now; the JSON
+    # STRING carries the estimate's own t in any case
+    stamp = float(t) if isinstance(t, (int, float)) and math.isfinite(t) \
+        and 0 < t < _MAX_STAMP_S else time.time()
     out = b""
     force = estimate.get("force_N")
     if force is not None and all(v is not None and math.isfinite(v) for v in force):
