@@ -21,7 +21,41 @@ import numpy as np
 from hybridforce.serialization import dumps
 
 __all__ = ["atomic_path", "atomic_directory", "atomic_write_text", "atomic_write_bytes",
-           "atomic_write_json", "atomic_savez"]
+           "atomic_write_json", "atomic_savez", "check_replaceable"]
+
+
+def check_replaceable(path: str | os.PathLike) -> None:
+    """Refuse to write over ``path`` when it is not a regular file (or nothing yet).
+
+    A rename replaces whatever has the name: a named pipe, a device (``/dev/full`` as root)
+    or a socket would become a plain file, and a dangling link would be replaced by one.
+    Links to regular files are fine (the link is replaced, its target left alone).
+
+    Raises
+    ------
+    InputError
+        ``path`` is a folder, a named pipe, a device, a socket or a dangling link.
+    """
+    import stat
+
+    from hybridforce.errors import InputError
+
+    path = Path(path)
+    try:
+        mode = path.lstat().st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        return                                 # nothing there (the writer says why not)
+    if stat.S_ISLNK(mode):
+        try:
+            mode = path.stat().st_mode
+        except OSError:
+            raise InputError(f"{path}: is a link to nothing; remove it or write elsewhere") \
+                from None
+    if not stat.S_ISREG(mode):
+        kind = ("a folder" if stat.S_ISDIR(mode) else "a named pipe" if stat.S_ISFIFO(mode)
+                else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
+                else "a socket" if stat.S_ISSOCK(mode) else "not a regular file")
+        raise InputError(f"{path}: is {kind}, not a file that can be replaced")
 
 
 def _temporary_sibling(path: Path, suffix: str = "") -> Path:
@@ -48,6 +82,7 @@ def atomic_path(path: str | os.PathLike, *, suffix: str = "") -> Iterator[Path]:
         left as it was.
     """
     path = Path(path)
+    check_replaceable(path)
     tmp = _temporary_sibling(path, suffix)
     try:
         yield tmp

@@ -44,6 +44,27 @@ def _positive_int(text: str) -> int:
     return value
 
 
+#: Bounds of the benchmark options: timing repeats, and training sets of the estimators
+#: benchmark (10^6 samples of 64 features are 0.5 GB; the GP's own sparse basis caps its
+#: cost).
+MAX_BENCH_REPEATS = 10_000
+MAX_BENCH_SAMPLES = 1_000_000
+
+
+def _bounded_int(low: int, high: int):
+    """An argparse type: a whole number in ``low..high``."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"expected a whole number in {low:,}..{high:,}, "
+                                             f"got {text!r}")
+        return value
+    return parse
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -266,8 +287,14 @@ def _add_predict(sub):
 
 
 def _cmd_predict(args):
-    from hybridforce.prediction import predict_dataset, write_predictions_csv
+    from hybridforce.prediction import (
+        check_predictions_output,
+        predict_dataset,
+        write_predictions_csv,
+    )
 
+    check_predictions_output(args.output, dataset=args.dataset, model_dir=args.model,
+                             overwrite=args.force)
     result = predict_dataset(args.model, args.dataset, pipeline=args.pipeline)
     path = write_predictions_csv(result, args.output, overwrite=args.force)
     print(f"wrote {path} ({len(result['index'])} estimates by {result['pipeline']})")
@@ -384,11 +411,13 @@ def _add_bench(sub):
     p.add_argument("name", help="benchmark name")
     p.add_argument("--sizes", type=_grid_edge, nargs="+", default=None,
                    help="edges of the cubic working grid (default: 32 64)")
-    p.add_argument("--repeats", type=_positive_int, default=None,
-                   help="timing repeats (default: the benchmark's)")
+    p.add_argument("--repeats", type=_bounded_int(1, MAX_BENCH_REPEATS), default=None,
+                   help=f"timing repeats, at most {MAX_BENCH_REPEATS:,} (default: the "
+                   "benchmark's)")
     p.add_argument("--device", default=None, help="torch device for cnn/stream (cpu, cuda)")
-    p.add_argument("--samples", type=_positive_int, nargs="+", default=None,
-                   help="estimators: training-set sizes (default: 5000)")
+    p.add_argument("--samples", type=_bounded_int(1, MAX_BENCH_SAMPLES), nargs="+",
+                   default=None, help=f"estimators: training-set sizes, at most "
+                   f"{MAX_BENCH_SAMPLES:,} (default: 5000)")
     p.add_argument("--suite", choices=["simulator", "generalisation"], default=None,
                    help="flow: the simulator's pairs (default) or the generalisation suite "
                    "(analytic fields on speckle and real needle textures, every peer)")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridforce.atomic import atomic_write_text
+from hybridforce.atomic import atomic_write_text, check_replaceable
 from hybridforce.errors import InputError
 from hybridforce.metrics import coverage, target_metrics
 from hybridforce.progress import progress
@@ -114,12 +114,31 @@ def _metrics(truth, mean, std, target) -> dict | None:
     return metrics
 
 
+def check_predictions_output(output, *, dataset, model_dir, overwrite: bool = False) -> Path:
+    """Refuse, before any work, an output that would replace what predict reads (its data
+    set, a file of the study folder), a folder or special file, or an existing file without
+    ``overwrite``; returns ``Path(output)``."""
+    output = Path(output)
+    target = output.resolve()
+    if target == Path(dataset).resolve():
+        raise InputError(f"{output}: is the data set being predicted; write elsewhere")
+    if Path(model_dir).resolve() in target.parents:
+        raise InputError(f"{output}: lies in the study folder {model_dir}; write elsewhere")
+    if output.is_dir():
+        raise InputError(f"{output}: is a folder; give a CSV file name")
+    check_replaceable(output)
+    if (output.exists() or output.is_symlink()) and not overwrite:
+        raise InputError(f"{output}: exists; use --force to replace it")
+    return output
+
+
 def write_predictions_csv(result: dict, output, *, overwrite: bool = False) -> Path:
     """Write :func:`predict_dataset`'s result as CSV (see the module docstring)."""
     output = Path(output)
     if output.is_dir():
         raise InputError(f"{output}: is a folder; give a CSV file name")
-    if output.exists() and not overwrite:
+    check_replaceable(output)
+    if (output.exists() or output.is_symlink()) and not overwrite:
         raise InputError(f"{output}: exists; use --force to replace it")
     columns = result["target"].columns
     buffer = io.StringIO()

@@ -795,3 +795,172 @@ def test_a_recording_with_a_boolean_spacing_attribute_is_one_line(tmp_path, caps
     assert_one_line_error(code, err, 2, r"r\.h5: attribute spacing_mm must be three numbers "
                           r"\(dz, dy, dx\) in mm, got array\(\[ True,  True,  True\]\)$")
     assert snapshot(tmp_path) == before
+
+
+# -- recordings whose values would be silently wrong, or make a file its reader rejects ----
+def _recording4d(path, change):
+    """A sound 4D recording (5 frames of 16³, reference frame 0, spacing attribute) with
+    ``change`` (a dict: dataset keys, or ``attr:NAME`` for root attributes) applied."""
+    import h5py
+
+    entries = {"vols": np.random.default_rng(0).random((5, 16, 16, 16), dtype=np.float32),
+               "forces_t_mean": np.zeros((5, 3)), "indices_0": np.array([0]),
+               "attr:spacing_mm": np.array([0.01, 0.1, 0.1]), **change}
+    with h5py.File(path, "w") as f:
+        for key, value in entries.items():
+            if key.startswith("attr:"):
+                f.attrs[key[5:]] = value
+            else:
+                f[key] = value
+    return path
+
+
+RATE = (r"r\.h5: attribute volume_rate_hz must be one finite number of volumes per second "
+        r"in 0\.001 \.\. 1e\+06 Hz, got ")
+RECORDINGS = [
+    ("forces_infinite", {"forces_t_mean": np.full((5, 3), np.inf)},
+     r"r\.h5 frame 0: the imported values would make a damaged hybridforce dataset "
+     r"\(/samples/force is inf at sample 0, column fx \(15 infinite value\(s\)\); an unknown "
+     r"value is NaN, never infinite\); .*d\.h5 was not written$"),
+    ("time_infinite", {"time_s": np.array([0, np.inf, 2, 3, 4])},
+     r"r\.h5: time_s\[1\] = inf s is not a finite number; an unknown time is NaN$"),
+    ("time_goes_back", {"time_s": np.array([0, 1, 3, 2, 4.0])},
+     r"r\.h5: time_s\[3\] = 2 s goes back from time_s\[2\] = 3 s; the times of a recording "
+     r"must not decrease$"),
+    ("forces_as_bytes", {"forces_t_mean": np.array([[b"a"] * 3] * 5)},
+     r"r\.h5: 'forces_t_mean' holds string values, not numbers$"),
+    ("time_as_bytes", {"time_s": np.array([b"a"] * 5)},
+     r"r\.h5: 'time_s' holds string values, not numbers$"),
+    ("rate_text", {"attr:volume_rate_hz": "fast"}, RATE + r"'fast'$"),
+    ("rate_two_numbers", {"attr:volume_rate_hz": np.array([1.0, 2.0])}, RATE + r"\[1\.0, 2\.0\]$"),
+    ("rate_zero", {"attr:volume_rate_hz": 0.0}, RATE + r"0\.0$"),
+    ("rate_negative", {"attr:volume_rate_hz": -10.0}, RATE + r"-10\.0$"),
+    ("rate_infinite", {"attr:volume_rate_hz": np.inf}, RATE + r"inf$"),
+    ("rate_absurdly_slow", {"attr:volume_rate_hz": 1e-300}, RATE + r"1e-300$"),
+    ("frames_before_the_first_reference", {"indices_0": np.array([2])},
+     r"r\.h5: 'indices_0' = \[2\]: frame\(s\) 0\.\.1 come before the first reference frame 2, "
+     r"and a frame pairs with the latest reference at or before it"),
+    ("grid_too_small", {"vols": np.zeros((5, 2, 2, 2), np.float32)},
+     r"r\.h5 frame 0: volume shape \(2, 2, 2\) is too small: need at least 4 voxels along "
+     r"every axis"),
+]
+
+
+@pytest.mark.parametrize("change, pattern", [c[1:] for c in RECORDINGS],
+                         ids=[c[0] for c in RECORDINGS])
+def test_a_bad_recording4d_is_one_line(change, pattern, tmp_path, capsys):
+    _recording4d(tmp_path / "r.h5", change)
+    before = snapshot(tmp_path)
+    code, _, err = run_main(capsys, "import", "recording4d", tmp_path / "r.h5", "-o",
+                            tmp_path / "d.h5")
+    assert_one_line_error(code, err, 2, pattern)
+    assert snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("change", [{"attr:volume_rate_hz": 20.0}, {"indices_0": [0, 3]},
+                                    {"time_s": np.array([0, 1, 1, np.nan, 2])}],
+                         ids=["rate", "two_references", "equal_and_unknown_times"])
+def test_sound_recordings_still_import(change, tmp_path, capsys):
+    from hybridforce.data import load_dataset
+
+    _recording4d(tmp_path / "r.h5", change)
+    code, _, err = run_main(capsys, "import", "recording4d", tmp_path / "r.h5", "-o",
+                            tmp_path / "d.h5")
+    assert code == 0, err
+    assert len(load_dataset(tmp_path / "d.h5")) == 5
+
+
+# -- needle-pose folders: names that are no time stamps, poses that are no real numbers -----
+def _needle_folder(folder, names, pos=None, data=None):
+    """``folder`` with one needle-pose archive per name (16³ uint8 ``data``, random ``pos``
+    unless given)."""
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for name in names:
+        np.savez(folder / name, pos=rng.random(6) if pos is None else pos,
+                 data=rng.integers(0, 256, (16, 16, 16), np.uint8) if data is None else data)
+    return folder
+
+
+NOT_A_STAMP = (r"is not a time stamp; needle-pose files are named by their acquisition time, "
+               r"a finite number of seconds")
+NEEDLES = [
+    ("pos_infinite", dict(names=["100.0.npz"], pos=np.full(6, np.inf)),
+     r"n/100\.0\.npz: 'pos'\[0\] = inf is not a finite number$"),
+    ("pos_complex", dict(names=["100.0.npz"], pos=np.ones(6) + 1j),
+     r"n/100\.0\.npz: 'pos' holds complex128 values, expected 6 real numbers"),
+    ("name_inf", dict(names=["100.0.npz", "inf.npz"]), r"n/inf\.npz: file name 'inf' "
+     + NOT_A_STAMP),
+    ("name_beyond_float", dict(names=["100.0.npz", "1e400.npz"]),
+     r"n/1e400\.npz: file name '1e400' " + NOT_A_STAMP),
+    ("name_not_a_number", dict(names=["100.0.npz", "scan.npz"]),
+     r"n/scan\.npz: file name 'scan' " + NOT_A_STAMP),
+    ("grid_too_small", dict(names=["100.0.npz"], data=np.zeros((1, 1, 1), np.uint8)),
+     r"n/100\.0\.npz: volume shape \(1, 1, 1\) is too small: need at least 4 voxels"),
+]
+
+
+@pytest.mark.parametrize("files, pattern", [c[1:] for c in NEEDLES], ids=[c[0] for c in NEEDLES])
+def test_a_bad_needle_pose_folder_is_one_line(files, pattern, tmp_path, capsys):
+    _needle_folder(tmp_path / "n", **files)
+    before = snapshot(tmp_path)
+    code, _, err = run_main(capsys, "import", "needle_poses", tmp_path / "n", "-o",
+                            tmp_path / "d.h5")
+    assert_one_line_error(code, err, 2, pattern)
+    assert snapshot(tmp_path) == before
+
+
+def test_needle_pose_files_are_taken_in_time_order_and_hidden_ones_skipped(tmp_path, capsys):
+    from hybridforce.data import load_dataset
+
+    _needle_folder(tmp_path / "n", ["10.npz", "9.npz", ".8.npz"])
+    code, _, err = run_main(capsys, "import", "needle_poses", tmp_path / "n", "-o",
+                            tmp_path / "d.h5")
+    assert code == 0, err
+    ds = load_dataset(tmp_path / "d.h5")
+    assert ds.names == ["9.npz", "10.npz"] and ds.reference_names == ["9.npz"]
+    np.testing.assert_array_equal(ds.times_s, [0.0, 1.0])
+
+
+# -- grids below the working minimum are refused at import, as a study would ---------------
+def test_a_folder_of_volumes_below_four_voxels_is_one_line(tmp_path, capsys):
+    vols = tmp_path / "vols"
+    vols.mkdir()
+    for k in range(3):
+        np.save(vols / f"v{k}.npy", np.zeros((2, 2, 2), np.uint8))
+    _csv(tmp_path / "f.csv", "file,fx,fy,fz\nv1.npy,0,0,0.1\nv2.npy,0,0,0.2\n")
+    before = snapshot(tmp_path)
+    code, _, err = _import(capsys, "folder", vols, tmp_path / "d.h5", "--forces",
+                           tmp_path / "f.csv")
+    assert_one_line_error(code, err, 2, r"vols/v0\.npy: volume shape \(2, 2, 2\) is too "
+                          r"small: need at least 4 voxels along every axis \(Z, Y, X\)")
+    assert snapshot(tmp_path) == before
+
+
+def test_a_thorlabs_archive_of_size_one_is_one_line(tmp_path, capsys):
+    octs = tmp_path / "octs"
+    octs.mkdir()
+    for k in range(2):
+        _oct(octs / f"s{k}.oct", data=np.full(1, 50, "<f4").tobytes(), z=1, x=1, y=1)
+    _csv(tmp_path / "f.csv", "file,fx,fy,fz\ns1.oct,0,0,0.1\n")
+    before = snapshot(tmp_path)
+    code, _, err = _import(capsys, "thorlabs", octs, tmp_path / "d.h5", "--forces",
+                           tmp_path / "f.csv")
+    assert_one_line_error(code, err, 2, r"octs/s0\.oct: volume shape \(1, 1, 1\) is too "
+                          r"small: need at least 4 voxels")
+    assert snapshot(tmp_path) == before
+
+
+def test_the_writer_removes_a_file_its_reader_would_reject(tmp_path):
+    from hybridforce.data import DatasetWriter
+    from hybridforce.data.container import DamagedDatasetError
+
+    writer = DatasetWriter(tmp_path / "d.h5", shape=SHAPE, spacing_mm=(0.01, 0.1, 0.1),
+                           n_references=1, n_samples=1)
+    with pytest.raises(DamagedDatasetError, match=r"d\.h5: not written, its reader would "
+                       r"reject it: damaged hybridforce dataset \(/samples/force is inf"):
+        with writer:
+            writer.write_reference(0, np.zeros(SHAPE, np.float32))
+            writer.write_sample(0, reference_index=0, deformed=np.zeros(SHAPE, np.float32),
+                                force=[np.inf, 0, 0])
+    assert list(tmp_path.iterdir()) == []

@@ -365,6 +365,16 @@ MARKER_DAMAGE = [
     ("predictions_truncated", lambda w: _out(w, "predictions/flow_ridge.npz").write_bytes(
         _out(w, "predictions/flow_ridge.npz").read_bytes()[:200]),
      r"predictions/flow_ridge.npz is damaged \(BadZipFile\)"),
+    ("estimator_tensors_truncated", lambda w: _out(
+        w, "models/flow_ridge/estimator/model.safetensors").write_bytes(_out(
+            w, "models/flow_ridge/estimator/model.safetensors").read_bytes()[:100]),
+     r"models/flow_ridge is damaged"),
+    ("estimator_manifest_truncated", lambda w: _out(
+        w, "models/flow_ridge/estimator/model.json").write_text('{"class": '),
+     r"models/flow_ridge is damaged"),
+    ("estimator_tensors_deleted", lambda w: _out(
+        w, "models/flow_ridge/estimator/model.safetensors").unlink(),
+     r"models/flow_ridge is damaged"),
     ("marker_truncated", lambda w: _out(w, "cells/flow_ridge.json").write_text('{"key": "a'),
      r"cells/flow_ridge.json is not valid JSON: Unterminated string"),
     ("marker_a_list", lambda w: _out(w, "cells/flow_ridge.json").write_text("[]"),

@@ -79,6 +79,10 @@ CASES = [
     ("scheduler_without_dask", _study(extra="executor: {kind: local, scheduler: "
                                              "'tcp://10.0.0.5:8786'}\n"),
      r"a scheduler needs kind: dask"),
+    ("ridge_alpha_true", _study("{name: p, features: [flow], estimator: {ridge: {alpha: "
+                                "true}}}"),
+     r"parameter 'alpha' is a number \(default 1.0\), got true"),
+    ("cnn_learning_rate_false", _cnn("learning_rate: false"), r"'learning_rate' is a number"),
     ("cnn_concat_after_beyond_blocks", _cnn("concat_after: 50"), r"'concat_after'"),
     ("cnn_device_unknown", _cnn("device: nope"), r"device 'nope'"),
     ("cnn_huge_width", _cnn("width: 100000"), r"weights \(at most 1e\+08"),

@@ -53,11 +53,13 @@ from typing import Any
 
 import numpy as np
 
+from hybridforce.atomic import check_replaceable
 from hybridforce.errors import InputError
 from hybridforce.grid import check_spacing
 
 __all__ = ["Pair", "Dataset", "PairArray", "DatasetWriter", "load_dataset",
-           "check_output_path", "FORMAT", "FORMAT_VERSION", "COMPRESSIONS",
+           "check_output_path", "DamagedDatasetError", "FORMAT", "FORMAT_VERSION",
+           "COMPRESSIONS",
            "FORCE_TARGET_NAMES", "FORCE_TARGET_UNITS"]
 
 logger = logging.getLogger(__name__)
@@ -522,6 +524,35 @@ class PairArray:
         return f"PairArray(n={len(self)}, shape={self.shape}, dataset={self.dataset.path.name!r})"
 
 
+class DamagedDatasetError(InputError):
+    """The values given to a :class:`DatasetWriter` make a file its reader rejects.
+
+    Attributes
+    ----------
+    path : Path
+        The dataset file that was not written.
+    problem : str
+        What :func:`load_dataset` would refuse, as it says it (without the file name).
+    """
+
+    def __init__(self, path: Path, problem: str):
+        self.path = Path(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: not written, its reader would reject it: {problem}")
+
+
+def _reader_problem(path: Path) -> str | None:
+    """What :func:`load_dataset` refuses in the complete file ``path``, or None.
+
+    Cheap: the reader's open-time checks read attributes and per-sample arrays only.
+    """
+    try:
+        Dataset(path).close()
+    except InputError as exc:
+        return str(exc).removeprefix(f"{path}: ")
+    return None
+
+
 def _dtype_name(dtype: np.dtype) -> str:
     """``string`` for the text types HDF5 stores (fixed or variable length), else the name."""
     if dtype.kind in "SUO":
@@ -795,7 +826,9 @@ def check_output_path(path: str | os.PathLike, *, overwrite: bool = False) -> Pa
     if parent is not None and not parent.is_dir():
         raise InputError(f"{path}: cannot write the dataset here ({parent} is a file)")
     _check_suffix(path)
-    if path.exists() and not overwrite:
+    check_replaceable(path)                    # a pipe, a device: never, even with --force
+    check_replaceable(partial)
+    if (path.exists() or path.is_symlink()) and not overwrite:
         raise InputError(f"{path}: exists; choose another output name or replace it with "
                          "--force (overwrite=True)")
     return path
@@ -1029,7 +1062,20 @@ class DatasetWriter:
     def close(self, finalize: bool = True) -> Path | None:
         """Flush; if every sample and reference is written, mark complete and rename.
 
-        Returns the final path when the dataset is complete, else None.
+        Before the rename the finished ``.partial`` file is opened as
+        :func:`load_dataset` opens it (the same checks, without reading a volume).
+
+        Returns
+        -------
+        Path or None
+            The final path when the dataset is complete, else None.
+
+        Raises
+        ------
+        DamagedDatasetError
+            The written values make a file that :func:`load_dataset` rejects (an infinite
+            target, a spacing outside the physical range ...); the ``.partial`` file is
+            removed and ``path`` is left as it was.
         """
         if self._file is None:
             return None
@@ -1041,6 +1087,10 @@ class DatasetWriter:
             del f["references_written"]
             f.close()
             self._file = None
+            problem = _reader_problem(self.partial)
+            if problem is not None:         # never leave a file that its reader rejects
+                self.partial.unlink()
+                raise DamagedDatasetError(self.path, problem)
             os.replace(self.partial, self.path)
             return self.path
         f.close()

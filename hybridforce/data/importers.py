@@ -28,6 +28,7 @@ import inspect
 import io
 import logging
 import os
+import re
 import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -35,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridforce.data.container import DatasetWriter, check_output_path
+from hybridforce.data.container import DamagedDatasetError, DatasetWriter, check_output_path
 from hybridforce.data.preprocess import resample_volume
 from hybridforce.data.readers import npz_member, read_volume, to_unit_intensity, volume_suffixes
 from hybridforce.errors import InputError, look_up_option
@@ -276,6 +277,8 @@ def _write_dataset(output, *, kind: str, references: list, reference_names: list
     ``load(source)`` returns the volume, or ``(volume, target values)`` when ``targets`` is
     given as ``(names, units)`` (one read per file).
     """
+    if target_shape is None:                # a resampled grid is checked with the option
+        check_grid_shape(shape, what=f"{_source_label(references[0])}: volume shape")
     grid, spacing = _target_grid(shape, spacing_mm, target_shape)
     resample = target_shape is not None and tuple(grid) != tuple(shape)
     if resample:
@@ -318,6 +321,9 @@ def _write_dataset(output, *, kind: str, references: list, reference_names: list
                                     force=s.force, subject=s.subject, sequence=s.sequence,
                                     time_s=s.time_s, extra=s.extra, name=s.name,
                                     targets=values)
+    except DamagedDatasetError as exc:            # the writer has removed its .partial file
+        raise InputError(f"{_culprit(exc.problem, samples, config)}: the imported values "
+                         f"would make a {exc.problem}; {output} was not written") from None
     except BaseException:
         if writer.partial.is_file():               # an import is not resumable: leave nothing
             writer.partial.unlink()
@@ -325,6 +331,24 @@ def _write_dataset(output, *, kind: str, references: list, reference_names: list
     logger.info("imported %d samples (%d references) into %s", len(samples), len(references),
                 output)
     return Path(output)
+
+
+def _source_label(source) -> str:
+    """How a message names a volume of the import plan: its file, or ``FILE frame T``."""
+    if isinstance(source, tuple):
+        path, t = source
+        return f"{path} frame {t}"
+    return str(source)
+
+
+def _culprit(problem: str, samples: list[_Sample], config: dict) -> str:
+    """The source a reader's ``problem`` comes from: the volume of the sample it names
+    (``... at sample 3 ...``), else the import's sources."""
+    match = re.search(r"\bsample (\d+)", problem)
+    if match and int(match.group(1)) < len(samples):
+        return _source_label(samples[int(match.group(1))].source)
+    sources = [str(s) for s in config.get("sources", [])]
+    return ", ".join(sources[:3]) + (", ..." if len(sources) > 3 else "") or "import"
 
 
 def _spacing_or_error(spacing_mm, found, what: str):
@@ -344,8 +368,9 @@ def _list_volumes(sources, suffixes: Sequence[str], what: str) -> dict[str, Path
     files: list[Path] = []
     for src in sources:
         if src.is_dir():
-            files.extend(sorted(p for p in src.iterdir()
-                                if p.is_file() and p.suffix.lower() in suffixes))
+            files.extend(sorted(p for p in src.iterdir()      # .name: hidden, skipped
+                                if p.is_file() and not p.name.startswith(".")
+                                and p.suffix.lower() in suffixes))
         elif src.is_file():
             files.append(src)
         else:
@@ -554,11 +579,12 @@ def import_recording4d(sources, output, *, forces_csv=None, spacing_mm=None, ref
       volume ``t``'s acquisition window; the label of sample ``t``.
     - ``indices_0``: which frames are references (unloaded volumes). With T entries it is
       read as the reference frame of each sample; otherwise as the list of reference frames,
-      and each frame pairs with the latest reference at or before it (the first reference
-      for frames before it). Reference frames are samples too (paired with themselves).
+      and each frame pairs with the latest reference at or before it (so the list must
+      include frame 0). Reference frames are samples too (paired with themselves).
     - Times from ``time_s``/``t``/``times``/``timestamps`` (s) when present, else from a
-      ``volume_rate_hz`` attribute, else NaN. Spacing from a ``spacing_mm`` attribute of the
-      file or of ``vols``, else ``spacing_mm``.
+      ``volume_rate_hz`` attribute (one number in :data:`VOLUME_RATE_RANGE_HZ`), else NaN;
+      times must not decrease (NaN marks an unknown one). Spacing from a ``spacing_mm``
+      attribute of the file or of ``vols``, else ``spacing_mm``.
 
     Every file becomes one sequence (id = its position in ``sources``); subject 0.
     """
@@ -586,22 +612,14 @@ def import_recording4d(sources, output, *, forces_csv=None, spacing_mm=None, ref
             if missing:
                 raise InputError(f"{path}: recording lacks key(s) {', '.join(missing)} "
                                  f"(has {', '.join(f.keys())})")
-            vols, forces = f["vols"], np.asarray(f["forces_t_mean"], dtype=np.float64)
+            vols, forces = f["vols"], _recording_numbers(f, "forces_t_mean", path)
             n_frames = vols.shape[0]
             if forces.shape != (n_frames, 3):
                 raise InputError(f"{path}: 'forces_t_mean' has shape {forces.shape}, expected "
                                  f"({n_frames}, 3) for {n_frames} volumes")
             frame_refs = _reference_frames(np.asarray(f["indices_0"]).reshape(-1), n_frames,
                                            path)
-            times = next((np.asarray(f[key], dtype=np.float64).reshape(-1)
-                          for key in _TIME_KEYS if key in f), None)
-            if times is None and "volume_rate_hz" in f.attrs:
-                times = np.arange(n_frames) / float(f.attrs["volume_rate_hz"])
-            if times is None:
-                times = np.full(n_frames, np.nan)
-            if times.shape != (n_frames,):
-                raise InputError(f"{path}: times have shape {times.shape}, expected "
-                                 f"({n_frames},)")
+            times = _recording_times(f, n_frames, path)
             spacing = f.attrs.get("spacing_mm", vols.attrs.get("spacing_mm"))
             if found_spacing is None and spacing is not None:
                 try:
@@ -636,6 +654,86 @@ def import_recording4d(sources, output, *, forces_csv=None, spacing_mm=None, ref
         config={"sources": [str(p) for p in files]})
 
 
+#: Volume rates a ``volume_rate_hz`` attribute may give: one volume per 1000 s to 1 MHz.
+VOLUME_RATE_RANGE_HZ = (1e-3, 1e6)
+
+
+def _recording_numbers(f, key: str, path: Path) -> np.ndarray:
+    """The numeric dataset ``key`` of a recording as float64.
+
+    Raises
+    ------
+    InputError
+        ``key`` is a group, or holds text, booleans or other values that are not numbers.
+    """
+    import h5py
+
+    node = f[key]
+    if not isinstance(node, h5py.Dataset):
+        raise InputError(f"{path}: '{key}' is an HDF5 group, expected an array of numbers")
+    if node.dtype.kind not in "iuf":
+        kind = "string" if node.dtype.kind in "SUO" else node.dtype.name
+        raise InputError(f"{path}: '{key}' holds {kind} values, not numbers")
+    return np.asarray(node[()], dtype=np.float64)
+
+
+def _volume_rate(value, path: Path) -> float:
+    """The ``volume_rate_hz`` attribute as a float in :data:`VOLUME_RATE_RANGE_HZ`.
+
+    Raises
+    ------
+    InputError
+        Not one real number (text, a list, a boolean), not finite, or outside the range
+        (0 or a negative rate would give NaN or backward times).
+    """
+    low, high = VOLUME_RATE_RANGE_HZ
+    array = np.asarray(value)
+    ok = array.size == 1 and array.dtype.kind in "iuf"
+    rate = float(array.reshape(-1)[0]) if ok else float("nan")
+    if not (ok and np.isfinite(rate) and low <= rate <= high):
+        shown = value.tolist() if isinstance(value, (np.ndarray, np.generic)) else value
+        if isinstance(shown, bytes):
+            shown = shown.decode(errors="replace")
+        raise InputError(f"{path}: attribute volume_rate_hz must be one finite number of "
+                         f"volumes per second in {low:g} .. {high:g} Hz, got {shown!r}")
+    return rate
+
+
+def _recording_times(f, n_frames: int, path: Path) -> np.ndarray:
+    """Acquisition time of every frame (s): from the first of :data:`_TIME_KEYS`, else
+    ``volume_rate_hz``, else NaN.
+
+    Raises
+    ------
+    InputError
+        Times that are not numbers, of the wrong length, infinite, or going backwards
+        (equal times may: a coarse clock); NaN marks an unknown time.
+    """
+    key = next((k for k in _TIME_KEYS if k in f), None)
+    if key is not None:
+        times = _recording_numbers(f, key, path).reshape(-1)
+    elif "volume_rate_hz" in f.attrs:
+        key = "volume_rate_hz"
+        times = np.arange(n_frames) / _volume_rate(f.attrs["volume_rate_hz"], path)
+    else:
+        return np.full(n_frames, np.nan)
+    if times.shape != (n_frames,):
+        raise InputError(f"{path}: times '{key}' have shape {times.shape}, expected "
+                         f"({n_frames},) for {n_frames} volumes")
+    infinite = np.flatnonzero(np.isinf(times))
+    if infinite.size:
+        t = int(infinite[0])
+        raise InputError(f"{path}: {key}[{t}] = {times[t]:g} s is not a finite number; an "
+                         "unknown time is NaN")
+    known = np.flatnonzero(np.isfinite(times))
+    back = np.flatnonzero(np.diff(times[known]) < 0)
+    if back.size:
+        before, t = int(known[back[0]]), int(known[back[0] + 1])
+        raise InputError(f"{path}: {key}[{t}] = {times[t]:g} s goes back from {key}[{before}] "
+                         f"= {times[before]:g} s; the times of a recording must not decrease")
+    return times
+
+
 def _reference_frames(indices: np.ndarray, n_frames: int, path: Path) -> np.ndarray:
     """The reference frame of every frame, from ``indices_0`` (see import_recording4d)."""
     if indices.size == 0:
@@ -649,8 +747,14 @@ def _reference_frames(indices: np.ndarray, n_frames: int, path: Path) -> np.ndar
     if indices.size == n_frames:
         return indices
     refs = np.unique(indices)
+    if refs[0] > 0:                # no reference at or before frames 0 .. refs[0] - 1
+        raise InputError(f"{path}: 'indices_0' = {refs.tolist()[:5]}: frame(s) 0..{refs[0] - 1} "
+                         f"come before the first reference frame {refs[0]}, and a frame pairs "
+                         "with the latest reference at or before it; list frame 0 as a "
+                         f"reference, or give one reference frame per volume ({n_frames} "
+                         "entries)")
     latest = np.searchsorted(refs, np.arange(n_frames), side="right") - 1
-    return refs[np.maximum(latest, 0)]
+    return refs[latest]
 
 
 def import_needle_poses(sources, output, *, forces_csv=None, spacing_mm=None, reference=None,
@@ -659,15 +763,16 @@ def import_needle_poses(sources, output, *, forces_csv=None, spacing_mm=None, re
 
     Each file holds ``data`` (uint8, (512, 64, 64), depth first: taken as (Z, Y, X)) and
     ``pos`` (6,), the hexapod pose (three translations in mm, three rotations in degrees).
-    Files are taken in name order (their names are acquisition time stamps in seconds, so
-    this is acquisition order); the reference is ``reference`` or the first file (the zero
-    pose). Every file is a sample paired with the reference, with
+    Files are taken in the order of their names read as numbers (the names are acquisition
+    time stamps in seconds, so this is acquisition order; a name that is not a finite
+    number is refused, hidden files are skipped); the reference is ``reference`` or the
+    first file (the zero pose). Every file is a sample paired with the reference, with
 
     - targets :data:`NEEDLE_POSES_TARGET_NAMES` (``pos`` in its order) in
       :data:`NEEDLE_POSES_TARGET_UNITS`; forces NaN (unknown); ``/samples/pose`` (the
       simulator's tool pose) NaN;
-    - ``time_s``: seconds since the first file's time stamp (NaN when a name is not a
-      number); the first file's time stamp is ``config["time_origin_unix_s"]``;
+    - ``time_s``: seconds since the first file's time stamp, which is
+      ``config["time_origin_unix_s"]``;
     - the volume as uint8, bit for bit, except where ``artefact_rows="zero"``.
 
     Parameters
@@ -703,15 +808,15 @@ def import_needle_poses(sources, output, *, forces_csv=None, spacing_mm=None, re
         raise InputError("the needle-pose data carry no forces; use the 'folder' importer "
                          "to label .npz volumes with a forces CSV")
     artefact_rows = look_up_option(artefact_rows, ("keep", "zero"), what="artefact_rows")
-    volumes = _list_volumes(sources, [".npz"], "needle-pose .npz files")
+    volumes = _in_time_order(_list_volumes(sources, [".npz"], "needle-pose .npz files"))
     ref_path = volumes[Path(reference).name] if reference is not None and \
         Path(reference).name in volumes else None
     if reference is not None and ref_path is None:
         raise InputError(f"--reference {reference!r}: not among the {len(volumes)} .npz files")
     ref_path = ref_path or next(iter(volumes.values()))
     native_shape = _needle_native_shape(next(iter(volumes.values())))
-    stamps = np.array([_time_stamp(name) for name in volumes])
-    origin = float(stamps[0]) if np.isfinite(stamps[0]) else float("nan")
+    stamps = np.array([_time_stamp(path) for path in volumes.values()])
+    origin = float(stamps[0])
     bands = _artefact_bands(native_shape[0])
 
     def load(path):
@@ -743,11 +848,28 @@ def _artefact_bands(n_rows: int) -> list[tuple[int, int]]:
             for a, b in NEEDLE_POSES_ARTEFACT_BANDS]
 
 
-def _time_stamp(name: str) -> float:
+def _time_stamp(path: Path) -> float:
+    """The acquisition time stamp (s) a needle-pose file is named by (``1565077565.98.npz``).
+
+    Raises
+    ------
+    InputError
+        The name is not a finite number (``inf.npz``, ``1e400.npz``, ``scan.npz``).
+    """
     try:
-        return float(Path(name).stem)
+        stamp = float(path.stem)
     except ValueError:
-        return float("nan")
+        stamp = float("nan")
+    if not np.isfinite(stamp):
+        raise InputError(f"{path}: file name {path.stem!r} is not a time stamp; needle-pose "
+                         "files are named by their acquisition time, a finite number of "
+                         "seconds (1565077565.9816186.npz)")
+    return stamp
+
+
+def _in_time_order(volumes: dict[str, Path]) -> dict[str, Path]:
+    """The files by their numeric time stamp (``9.npz`` before ``10.npz``), ties by name."""
+    return dict(sorted(volumes.items(), key=lambda item: (_time_stamp(item[1]), item[0])))
 
 
 def _read_needle_npz(path: Path, shape=None) -> tuple[np.ndarray, np.ndarray]:
@@ -758,7 +880,7 @@ def _read_needle_npz(path: Path, shape=None) -> tuple[np.ndarray, np.ndarray]:
                 raise InputError(f"{path}: expected arrays 'data' and 'pos', found "
                                  f"{archive.files}")
             data = npz_member(archive, "data", path)
-            pos = np.asarray(npz_member(archive, "pos", path), np.float64).reshape(-1)
+            pos = _real_pos(npz_member(archive, "pos", path), path)
     except (OSError, ValueError, EOFError, AttributeError, zipfile.BadZipFile) as exc:
         if isinstance(exc, InputError):
             raise
@@ -772,6 +894,28 @@ def _read_needle_npz(path: Path, shape=None) -> tuple[np.ndarray, np.ndarray]:
     if data.dtype != np.uint8:
         data = np.round(to_unit_intensity(data, what=str(path)) * 255).astype(np.uint8)
     return data, pos
+
+
+def _real_pos(pos: np.ndarray, path: Path) -> np.ndarray:
+    """``pos`` of a needle-pose archive as float64 values, flattened.
+
+    Raises
+    ------
+    InputError
+        Values that are not real numbers (complex, text, booleans) or are infinite (NaN
+        stays: an unknown pose value).
+    """
+    pos = np.asarray(pos)
+    if pos.dtype.kind not in "iuf":
+        kind = "string" if pos.dtype.kind in "SUO" else pos.dtype.name
+        raise InputError(f"{path}: 'pos' holds {kind} values, expected 6 real numbers (x, y, "
+                         "z mm; three rotations, degrees)")
+    pos = pos.astype(np.float64).reshape(-1)
+    infinite = np.flatnonzero(np.isinf(pos))
+    if infinite.size:
+        k = int(infinite[0])
+        raise InputError(f"{path}: 'pos'[{k}] = {pos[k]:g} is not a finite number")
+    return pos
 
 
 def _needle_native_shape(path: Path) -> tuple[int, int, int]:

@@ -192,6 +192,13 @@ def check_params(kind: str, name: str, params: Mapping[str, Any], what: str) -> 
             did = f"; did you mean {hint!r}?" if hint else ""
             problems.append(f"unknown parameter {key!r} of {what}{did} "
                             f"(valid: {', '.join(sorted(valid - reserved))})")
+    signature = inspect.signature(cls.__init__).parameters
+    for key, value in params.items():
+        default = signature[key].default if key in signature else None
+        if isinstance(value, bool) and isinstance(default, (int, float)) \
+                and not isinstance(default, bool):
+            problems.append(f"{what}: parameter {key!r} is a number (default {default!r}), "
+                            f"got {str(value).lower()}")
     if not problems and params:
         try:
             component = cls(**_restore_tuples(cls, {**item.fixed, **params}))

@@ -17,7 +17,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from scipy.ndimage import gaussian_filter
 
-from hybridforce.atomic import atomic_path
+from hybridforce.atomic import atomic_path, check_replaceable
 from hybridforce.data.container import Pair, load_dataset
 from hybridforce.errors import InputError
 from hybridforce.features.surfaces import max_intensity_projection, surface_depth_map
@@ -202,7 +202,8 @@ def _check_image_output(output: Path, overwrite: bool) -> None:
 
     if output.is_dir():
         raise InputError(f"{output}: is a folder; give the image file to write")
-    if output.exists() and not overwrite:
+    check_replaceable(output)
+    if (output.exists() or output.is_symlink()) and not overwrite:
         raise InputError(f"{output}: exists; choose another name or replace it with --force")
     formats = FigureCanvasAgg(Figure()).get_supported_filetypes()
     if output.suffix.lower().lstrip(".") not in formats:

@@ -10,6 +10,7 @@ study folder as its predictions and model.
 
 from __future__ import annotations
 
+import math
 from numbers import Real
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -80,6 +81,34 @@ def _metrics_problem(metrics: Any) -> str | None:
     return None
 
 
+def _dataset_problem(dataset: dict) -> str | None:
+    """What is wrong with the ``dataset`` section (the values the report prints), or None."""
+    shape = dataset.get("shape")
+    if shape is not None and not (isinstance(shape, list) and len(shape) == 3 and all(
+            isinstance(v, int) and not isinstance(v, bool) and 0 < v < 2 ** 31
+            for v in shape)):
+        return f"'shape' {shape!r} is not three positive whole numbers (Z, Y, X)"
+    spacing = dataset.get("spacing_mm")
+    if spacing is not None and not (isinstance(spacing, list) and len(spacing) == 3 and all(
+            _is_number(v) and v is not None and math.isfinite(v) and v > 0 for v in spacing)):
+        return f"'spacing_mm' {spacing!r} is not three positive numbers (dz, dy, dx)"
+    for key in ("n_samples", "n_references", "n_subjects"):
+        value = dataset.get(key)
+        if value is not None and not (isinstance(value, int) and not isinstance(value, bool)
+                                      and value >= 0):
+            return f"{key!r} {value!r} is not a count"
+    for key, value in dataset.items():
+        vector = key.endswith("_mN") or key in ("target_mean", "target_std")
+        if vector and value is not None and not (
+                _is_number(value) or (isinstance(value, list)
+                                      and all(_is_number(v) for v in value))):
+            return f"{key!r} {value!r} is not a number or a list of numbers"
+    for key in ("path", "source", "name", "fingerprint"):
+        if dataset.get(key) is not None and not isinstance(dataset[key], str):
+            return f"{key!r} {dataset[key]!r} is not text"
+    return None
+
+
 def check_results_document(path: Path, results: dict) -> None:
     """Raise a one-line :class:`InputError` when ``results`` cannot be read as a study's
     results (see the module docstring); ``path`` names the file in the message."""
@@ -94,6 +123,9 @@ def check_results_document(path: Path, results: dict) -> None:
         if target.get(key) is not None and not (
                 isinstance(target[key], list) and all(isinstance(v, str) for v in target[key])):
             raise InputError(f"{path}: target {key!r} must be a list of names")
+    problem = _dataset_problem(results.get("dataset") or {})
+    if problem:
+        raise InputError(f"{path}: dataset {problem}")
     for i, entry in enumerate(results["pipelines"]):
         problem = _entry_problem(entry)
         if problem:

@@ -167,11 +167,21 @@ class PipelineRun:
         """Whether the run has metrics for ``split`` (``test``, ``test_smoothed``, ...)."""
         return bool((self.get("metrics") or {}).get(split))
 
+    def _inside(self, relative: str) -> Path:
+        """``study_dir / relative``, refused when links lead it out of the study folder (the
+        entry's text was checked to be relative and without ``..``)."""
+        path = self.study_dir / relative
+        root = self.study_dir.resolve()
+        if root != path.resolve() and root not in path.resolve().parents:
+            raise InputError(f"{path}: leads out of the study folder (to {path.resolve()}); "
+                             "a study folder's models and predictions live inside it")
+        return path
+
     @property
     def model_dir(self) -> Path | None:
         """Folder of the saved pipeline, or None when the run saved none."""
         relative = self.get("model")
-        return self.study_dir / relative if relative and self.done else None
+        return self._inside(relative) if relative and self.done else None
 
     @cached_property
     def predictions(self) -> dict[str, np.ndarray] | None:
@@ -179,7 +189,7 @@ class PipelineRun:
         relative = self.get("predictions")
         if not relative or not self.done:
             return None
-        path = self.study_dir / relative
+        path = self._inside(relative)
         if not path.is_file():
             logger.warning("predictions of pipeline %r not found: %s", self.name, path)
             return None

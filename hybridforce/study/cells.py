@@ -146,7 +146,8 @@ def load_features(files: list[str], n_samples: int) -> tuple[np.ndarray, list[st
 def saved_outputs_problem(out: Path, entry: dict) -> str | None:
     """What is missing or damaged among a finished run's saved outputs, or None.
 
-    The predictions file must open with its arrays; the model folder must hold its manifest.
+    The predictions file must open with its arrays; the model folder must load (its
+    manifest, the estimator's files and their checksums).
     """
     from hybridforce.pipeline.force_pipeline import PIPELINE_FILE
     from hybridforce.results.format import PREDICTION_KEYS
@@ -167,6 +168,13 @@ def saved_outputs_problem(out: Path, entry: dict) -> str | None:
     if model and not (Path(out) / model / PIPELINE_FILE).is_file():
         return f"{model} is missing" if not (Path(out) / model).exists() else \
             f"{model}/{PIPELINE_FILE} is missing"
+    if model:
+        from hybridforce.pipeline import ForcePipeline
+
+        try:                    # every file of the model, its sizes and checksums
+            ForcePipeline.load(Path(out) / model)
+        except Exception as exc:  # noqa: BLE001 - any damage of the model
+            return f"{model} is damaged ({exc})"
     return None
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from hybridforce.atomic import atomic_write_text
+from hybridforce.atomic import atomic_write_text, check_replaceable
 from hybridforce.errors import InputError
 
 __all__ = ["TEMPLATE", "write_template"]
@@ -76,7 +76,8 @@ def write_template(path: str | os.PathLike = "study.yaml", *, overwrite: bool = 
     path = Path(path)
     if path.is_dir():
         raise InputError(f"{path}: is a folder; give the study file to write (study.yaml)")
-    if path.exists() and not overwrite:
+    check_replaceable(path)
+    if (path.exists() or path.is_symlink()) and not overwrite:
         raise InputError(f"{path}: file exists; pass --force to overwrite it")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
