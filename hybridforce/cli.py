@@ -500,8 +500,13 @@ def _resource_error(exc: BaseException) -> str | None:
 
 def _run_command(args) -> int:
     """Run the parsed command; map user errors, resource errors and a closed pipe to codes."""
+    from hybridforce.interrupts import interrupted, recording_interrupts
+
     try:
-        code = args.func(args) or 0
+        with recording_interrupts():
+            code = args.func(args) or 0
+            if interrupted() and code == 0:     # a Ctrl-C a finaliser swallowed
+                raise KeyboardInterrupt
         sys.stdout.flush()
     except HybridforceError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -26,7 +26,8 @@ import time
 from collections.abc import Callable, Iterator
 
 __all__ = ["ignore_interrupts", "starting_workers", "worker_pool", "stop_pool",
-           "stop_executor", "stop_processes"]
+           "stop_executor", "stop_processes", "recording_interrupts", "interrupted",
+           "raise_if_interrupted"]
 
 logger = logging.getLogger(__name__)
 
@@ -34,6 +35,45 @@ logger = logging.getLogger(__name__)
 STOP_TIMEOUT_S = 5.0
 
 _SIGMASK = hasattr(signal, "pthread_sigmask")
+
+
+_INTERRUPTED = threading.Event()
+
+
+def _record_and_raise(signum, frame):
+    _INTERRUPTED.set()
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def recording_interrupts() -> Iterator[None]:
+    """Ctrl-C raises KeyboardInterrupt as usual inside the block, and is also recorded.
+
+    A KeyboardInterrupt that lands in a finaliser (``__del__``, a weakref callback) is
+    printed and swallowed by Python, so the command would go on as if nothing happened;
+    the record lets long loops stop at their next step (:func:`raise_if_interrupted`) and
+    the command line report the interrupt instead of success (:func:`interrupted`).
+    """
+    _INTERRUPTED.clear()
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, _record_and_raise)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def interrupted() -> bool:
+    """Whether Ctrl-C came since :func:`recording_interrupts` began."""
+    return _INTERRUPTED.is_set()
+
+
+def raise_if_interrupted() -> None:
+    """A safe point of a long loop: raise KeyboardInterrupt if Ctrl-C came (and was lost)."""
+    if _INTERRUPTED.is_set():
+        raise KeyboardInterrupt
 
 
 def ignore_interrupts(initializer: Callable | None = None, *args) -> None:

@@ -20,7 +20,7 @@ import numpy as np
 from hybridforce.data.container import COMPRESSIONS, DatasetWriter, check_output_path
 from hybridforce.errors import InputError, look_up_option
 from hybridforce.grid import check_grid_shape
-from hybridforce.interrupts import worker_pool
+from hybridforce.interrupts import raise_if_interrupted, worker_pool
 from hybridforce.limits import GRID_VOXELS, format_bytes
 from hybridforce.progress import progress
 from hybridforce.sim.geometry import Grid
@@ -139,6 +139,7 @@ def simulate_dataset(path, *, preset="phantom", n_pairs=None, shape=None, seed: 
                            volume_dtype=volume_dtype, compression=compression)
     with writer:
         _render_into(writer, plan, preset, grid, raw, store_displacement, workers)
+        raise_if_interrupted()       # never finish the file after a Ctrl-C
     if not Path(path).exists():
         raise InputError(f"{path}: simulation did not complete")
     logger.info("wrote %s", path)
@@ -191,8 +192,9 @@ def _render_into(writer, plan, preset, grid, raw: bool, store_displacement: bool
 def render_workers(workers, n_tasks: int) -> int:
     """Rendering processes used for ``n_tasks`` references: ``workers``, or up to 2 by
     default, never more than there are tasks or CPUs available."""
-    available = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-        os.cpu_count() or 1)
+    from hybridforce.environment import available_cpus
+
+    available = available_cpus()
     if workers is None:
         workers = min(2, available)
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) \
@@ -207,6 +209,7 @@ def render_workers(workers, n_tasks: int) -> int:
 
 def _write_all(writer, plan, results, total):
     for j, ref_volume, rendered in progress(results, total=total, desc="simulate"):
+        raise_if_interrupted()        # a Ctrl-C that a finaliser swallowed stops here
         writer.write_reference(j, ref_volume)
         ref = plan.references[j]
         for r in rendered:

@@ -272,8 +272,9 @@ def local_workers(workers: int) -> int:
     Every worker imports torch and holds its cell's data; more of them than CPUs only adds
     memory (a YAML asking for 1,000 workers would otherwise start 1,000 processes).
     """
-    available = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-        os.cpu_count() or 1)
+    from hybridforce.environment import available_cpus
+
+    available = available_cpus()
     if workers > available:
         logger.warning("executor.workers: %d asked for, %d CPUs available: starting %d",
                        workers, available, available)
