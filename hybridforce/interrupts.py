@@ -55,7 +55,8 @@ def recording_interrupts() -> Iterator[None]:
     the command line report the interrupt instead of success (:func:`interrupted`).
     """
     _INTERRUPTED.clear()
-    if threading.current_thread() is not threading.main_thread():
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGINT) is signal.SIG_IGN:   # e.g. a background job
         yield
         return
     previous = signal.signal(signal.SIGINT, _record_and_raise)

@@ -621,3 +621,58 @@ def test_a_fixed_rate_sink_that_never_takes_a_record_is_an_error():
     publisher.stop()
     assert publisher.sent == 0 and publisher.failed > 5
     assert "cannot pack this" in publisher.last_error
+
+
+# -- review mends: links, empty leftovers, the display's wrapper, background jobs -------------
+def test_a_linked_volume_in_a_watched_folder_is_read_once(tmp_path):
+    store = tmp_path / "store"
+    store.mkdir()
+    watched = tmp_path / "watched"
+    watched.mkdir()
+    np.savez(store / "a0.npz", volume=np.zeros(SHAPE, np.float32), t=0.0, reference=True)
+    np.savez(store / "b1.npz", volume=np.full(SHAPE, 0.01, np.float32), t=1.0)
+    for name in ("a0.npz", "b1.npz"):
+        (watched / name).symlink_to(store / name)
+    summary = StreamEngine(_Model(), KalmanForceSmoother()).run(
+        FolderSource(watched, poll_s=0.01, idle_timeout_s=0.5))
+    assert (summary["references"], summary["valid"], summary["frames"]) == (1, 1, 2)
+
+
+def test_an_empty_leftover_file_does_not_keep_a_folder_stream_from_idling(tmp_path):
+    np.savez(tmp_path / "a0.npz", volume=np.zeros(SHAPE, np.float32), t=0.0, reference=True)
+    (tmp_path / "crashed.npy").write_bytes(b"")
+    started = time.monotonic()
+    summary = StreamEngine(_Model(), KalmanForceSmoother()).run(
+        FolderSource(tmp_path, poll_s=0.01, idle_timeout_s=0.3))
+    assert summary["references"] == 1 and time.monotonic() - started < 5
+
+
+def test_the_display_wrapper_passes_the_source_error_on(tmp_path):
+    from hybridforce.stream.display.tap import DisplayedSource
+
+    class Display:
+        def offer_frame(self, index, volume, spacing_mm):
+            pass
+
+    folder = tmp_path / "incoming"
+    folder.mkdir()
+    source = FolderSource(folder, poll_s=0.01, idle_timeout_s=30)
+    folder.rmdir()
+    wrapped = DisplayedSource(source, Display())
+    assert list(wrapped) == [] and "can no longer be read" in wrapped.error
+
+
+def test_a_background_job_that_ignores_ctrl_c_keeps_ignoring_it():
+    import signal
+
+    from hybridforce.interrupts import interrupted, recording_interrupts
+
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with recording_interrupts():
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+        assert not interrupted()
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -520,6 +520,8 @@ class StreamEngine:
                     elif sink is not None:
                         try:
                             sink.write(estimate)
+                        except BrokenPipeError:   # the reader went away: the CLI's quiet exit
+                            raise
                         except OSError as exc:    # a full disk, a file too large, ...
                             self.summary.sink_error = (f"the estimates could not be written "
                                                        f"({exc.strerror or exc})")
@@ -545,9 +547,10 @@ class StreamEngine:
         if publisher is not None:
             summary["fixed_rate"] = {"rate_hz": publisher.rate_hz, "sent": publisher.sent,
                                      "skipped": publisher.skipped, "failed": publisher.failed}
-            if publisher.failed and not publisher.sent and not summary["sink_error"]:
-                summary["sink_error"] = (f"no fixed-rate record could be written "
-                                         f"({publisher.failed} failed: {publisher.last_error})")
+            if publisher.failed and not summary["sink_error"]:
+                total = publisher.failed + publisher.sent
+                summary["sink_error"] = (f"{publisher.failed} of {total} fixed-rate records "
+                                         f"could not be written (last: {publisher.last_error})")
         return summary
 
     @staticmethod

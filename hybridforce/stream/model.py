@@ -80,12 +80,14 @@ class PipelineModel:
         if shape is None:
             return
         volume = np.random.default_rng(0).random(shape, dtype=np.float32)
+        check_first, self.check_first = self.check_first, False   # noise decides nothing
         try:
             self.estimate(volume, volume)
         except (InputError, ValueError, TypeError, RuntimeError) as exc:
             raise InputError(f"the pipeline {self.pipeline.name!r} cannot estimate a volume "
                              f"of its grid {tuple(shape)}: {exc}") from None
         finally:
+            self.check_first = check_first
             self._reference = None              # the stream's reference is prepared anew
 
     def prepare_reference(self, reference: np.ndarray) -> None:

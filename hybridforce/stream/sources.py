@@ -307,6 +307,7 @@ class FolderSource:
         self.error: str | None = None
         self._seen: dict[str, int] = {}                  # name -> inode of the file read
         self._pending: dict[str, tuple[int, int]] = {}
+        self._arriving = False                           # a file appeared or grew this poll
         self._failed: dict[str, tuple[int, int]] = {}
         self._closed = threading.Event()
 
@@ -324,7 +325,11 @@ class FolderSource:
                 if name.startswith(".") or not name.endswith(self.suffixes):
                     continue
                 try:
-                    if self._seen.get(name) == entry.inode() or not entry.is_file():
+                    if not entry.is_file():
+                        continue
+                    # the inode of the file itself (a link's target, as stat gives it)
+                    inode = entry.stat().st_ino if entry.is_symlink() else entry.inode()
+                    if self._seen.get(name) == inode:
                         continue
                 except OSError:   # a link loop, a file gone since the listing: not a volume
                     continue
@@ -334,6 +339,7 @@ class FolderSource:
     def _ready_files(self) -> list[tuple[Path, tuple[int, int], int]]:
         """(path, (size, mtime_ns), inode) of the files that stood still for one poll."""
         ready = []
+        self._arriving = False
         candidates = self._candidates()
         listed = {entry.name for entry in candidates}
         for name in [n for n in self._pending if n not in listed]:
@@ -350,6 +356,8 @@ class FolderSource:
             if st.st_size > 0 and self._pending.get(entry.name) == sig:
                 ready.append((st.st_mtime_ns, entry.name, sig, st.st_ino))
             else:
+                if self._pending.get(entry.name) != sig:
+                    self._arriving = True      # new or still growing (not an empty leftover)
                 self._pending[entry.name] = sig
         ready.sort()
         return [(self.directory / name, sig, inode) for _, name, sig, inode in ready]
@@ -385,7 +393,7 @@ class FolderSource:
                             meta={"file": path.name}, spacing_mm=extras.get("spacing_mm"))
                 n += 1
                 last_arrival = time.monotonic()
-            if self._pending:
+            if self._arriving:
                 last_arrival = time.monotonic()     # a file is arriving: not idle
             elif (self.idle_timeout_s is not None
                     and time.monotonic() - last_arrival > self.idle_timeout_s):

@@ -255,7 +255,7 @@ def _stage_key(stage_spec, study: _Study) -> str:
     from hybridforce.features.cache import FEATURES_VERSION
 
     stage = {"name": stage_spec.name, "params": stage_spec.params}
-    key = config_hash([stage, study.ds.fingerprint, study.identity["sha256"],
+    key = config_hash([stage, study.ds.fingerprint, study.identity.get("sha256"),
                        list(study.ds.spacing_mm), FEATURES_VERSION])
     return f"{stage_spec.name}-{key}"
 
@@ -320,7 +320,7 @@ def _cell_spec(study: _Study, p, repeat: int, seed: int, files, subset=None) -> 
                                                     "latency_pairs", "coverage_sigma",
                                                     "dataset")}
                               | {"fingerprint": ds.fingerprint,
-                                 "content_sha256": study.identity["sha256"]})
+                                 "content_sha256": study.identity.get("sha256")})
     return spec
 
 

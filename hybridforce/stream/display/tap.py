@@ -13,7 +13,7 @@ class DisplayedSource:
     """Wrap a :class:`~hybridforce.stream.types.FrameSource`: every frame is handed to the
     display (a reference to its volume, O(1)) and passed on unchanged.
 
-    ``live``, ``spacing_mm``, ``shape`` and ``rejected`` are the wrapped source's, so the
+    ``live``, ``spacing_mm``, ``shape``, ``rejected`` and ``error`` are the wrapped source's, so the
     engine treats the wrapper exactly as it treats the source.
 
     Parameters
@@ -42,6 +42,11 @@ class DisplayedSource:
     @property
     def rejected(self) -> int:
         return self.source.rejected
+
+    @property
+    def error(self) -> str | None:
+        """Why the wrapped source ended early (None if it did not, or cannot say)."""
+        return getattr(self.source, "error", None)
 
     def __str__(self) -> str:
         return str(self.source)
