@@ -124,6 +124,11 @@ def check_predictions_output(output, *, dataset, model_dir, overwrite: bool = Fa
         raise InputError(f"{output}: is the data set being predicted; write elsewhere")
     if Path(model_dir).resolve() in target.parents:
         raise InputError(f"{output}: lies in the study folder {model_dir}; write elsewhere")
+    return _check_csv_output(output, overwrite)
+
+
+def _check_csv_output(output: Path, overwrite: bool) -> Path:
+    """Refuse a folder, a special file, or an existing file without ``overwrite``."""
     if output.is_dir():
         raise InputError(f"{output}: is a folder; give a CSV file name")
     check_replaceable(output)
@@ -134,12 +139,7 @@ def check_predictions_output(output, *, dataset, model_dir, overwrite: bool = Fa
 
 def write_predictions_csv(result: dict, output, *, overwrite: bool = False) -> Path:
     """Write :func:`predict_dataset`'s result as CSV (see the module docstring)."""
-    output = Path(output)
-    if output.is_dir():
-        raise InputError(f"{output}: is a folder; give a CSV file name")
-    check_replaceable(output)
-    if (output.exists() or output.is_symlink()) and not overwrite:
-        raise InputError(f"{output}: exists; use --force to replace it")
+    output = _check_csv_output(Path(output), overwrite)
     columns = result["target"].columns
     buffer = io.StringIO()
     writer = csv.writer(buffer)

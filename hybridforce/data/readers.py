@@ -51,7 +51,8 @@ from hybridforce.grid import check_spacing
 from hybridforce.limits import IMPORT_VOLUME_BYTES, format_bytes
 
 __all__ = ["READERS", "MissingBackendError", "register_reader", "reader_for", "read_volume",
-           "to_unit_intensity", "volume_suffixes", "check_declared_npy", "npz_member"]
+           "to_unit_intensity", "volume_suffixes", "npy_header", "check_declared_npy",
+           "npz_member"]
 
 logger = logging.getLogger(__name__)
 
@@ -144,7 +145,7 @@ def _spacing(values, path: Path, what: str):
     return check_spacing(spacing, what=f"{path}: {what}")
 
 
-def _npy_header(fp) -> tuple[tuple[int, ...], np.dtype]:
+def npy_header(fp) -> tuple[tuple[int, ...], np.dtype]:
     """``(shape, dtype)`` from the ``.npy`` header at the position of ``fp``, which is
     left at the first data byte; ValueError when it is not one."""
     version = np.lib.format.read_magic(fp)
@@ -176,7 +177,7 @@ def check_declared_npy(fp, available: int, subject: str) -> None:
         From numpy, on a header it cannot parse (the callers turn them into InputError).
     """
     start = fp.tell()
-    shape, dtype = _npy_header(fp)
+    shape, dtype = npy_header(fp)
     declared = math.prod(shape) * dtype.itemsize
     sizes = " x ".join(str(n) for n in (*shape, dtype.itemsize))
     IMPORT_VOLUME_BYTES.check(declared, f"{subject}: header {sizes} B")

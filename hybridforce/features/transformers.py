@@ -126,6 +126,10 @@ class _PairFeatures(TransformerMixin, BaseEstimator):
         for name, low, high, closed_low in _NUMERIC_PARAMS:
             if hasattr(self, name):
                 check_number(name, getattr(self, name), low, high, closed_low)
+
+    def _check_machine(self):
+        """What this machine must offer: the torch device, a cache folder it can create
+        (checked once, when a study is validated, not on every transform)."""
         check_torch_device(self._param("device"))
         check_cache_dir(getattr(self, "cache_dir", None))
 

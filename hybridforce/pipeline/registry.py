@@ -206,8 +206,9 @@ def check_params(kind: str, name: str, params: Mapping[str, Any], what: str) -> 
             check = getattr(component, "_check_params", None)
             if check is None and hasattr(cls, "_parameter_constraints"):
                 check = component._validate_params
-            if check is not None:
-                check()
+            for run in (check, getattr(component, "_check_machine", None)):
+                if run is not None:
+                    run()
         except (TypeError, ValueError) as exc:
             problems.append(f"{what}: {exc}")
     return problems

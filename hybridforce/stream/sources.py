@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import queue
 import socket
@@ -34,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hybridforce.data.readers import npy_header
 from hybridforce.errors import InputError, look_up_option
 from hybridforce.grid import check_spacing
 from hybridforce.limits import (
@@ -178,13 +180,8 @@ class DatasetSource:
 
 def _npy_nbytes(handle) -> int:
     """Bytes of the array a ``.npy`` stream holds, from its header alone."""
-    version = np.lib.format.read_magic(handle)
-    read = {(1, 0): np.lib.format.read_array_header_1_0,
-            (2, 0): np.lib.format.read_array_header_2_0}.get(version)
-    if read is None:
-        raise InputError(f".npy format version {version} is not supported")
-    shape, _, dtype = read(handle)
-    return int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    shape, dtype = npy_header(handle)
+    return math.prod(shape) * dtype.itemsize
 
 
 def check_volume_file(path: Path) -> None:
