@@ -421,6 +421,9 @@ def _add_bench(sub):
     p.add_argument("--suite", choices=["simulator", "generalisation"], default=None,
                    help="flow: the simulator's pairs (default) or the generalisation suite "
                    "(analytic fields on speckle and real needle textures, every peer)")
+    p.add_argument("--memory-format", choices=["auto", "contiguous", "channels_last"],
+                   default=None, help="cnn: the networks' memory layout (default auto: the "
+                   "measured one, channels-last only where this CPU's self-check passes)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_bench)
 
@@ -436,6 +439,10 @@ def _cmd_bench(args):
         if args.name != "flow":
             raise InputError("--suite is an option of the flow benchmark only")
         options["suite"] = args.suite
+    if args.memory_format is not None:
+        if args.name != "cnn":
+            raise InputError("--memory-format is an option of the cnn benchmark only")
+        options["memory_format"] = args.memory_format
     result = run_benchmark(args.name, sizes=args.sizes, repeats=args.repeats,
                            device=args.device, **options)
     if args.json:

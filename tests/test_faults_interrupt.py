@@ -68,12 +68,15 @@ def _interrupt(argv, cwd: Path, started, delay: float):
 
 
 def test_ctrl_c_stops_a_simulation_with_workers_at_any_moment(tmp_path):
+    # 4,000 pairs take about a minute on 2 cores: far longer than the last interrupt's
+    # 1.5 s on any machine, so that the interrupt always finds the simulation running
+    # (400 pairs finished before it on a fast machine)
     for attempt, delay in enumerate((0.0, 0.7, 1.5)):   # pool starting, then rendering
         out = tmp_path / f"run{attempt}" / "b.h5"
         out.parent.mkdir()
         partial = out.with_name(out.name + ".partial")
         code, err, elapsed = _interrupt(
-            ["simulate", "--shape", 32, 32, 32, "--pairs", 400, "--workers", 2, "-o", out],
+            ["simulate", "--shape", 32, 32, 32, "--pairs", 4000, "--workers", 2, "-o", out],
             out.parent, partial.exists, delay)
         assert "Traceback" not in err, err
         assert "Process ForkPoolWorker" not in err, err

@@ -45,7 +45,8 @@ STUDY = {
                   {"name": "flow_ridge10", "features": [FLOW],
                    "estimator": {"ridge": {"alpha": 10.0}}}],
     "metrics": {"latency_pairs": 2},
-    "executor": {"kind": "local", "workers": 1, "feature_chunk": 8},
+    # cells in this process: the tests wrap the runner's cell functions
+    "executor": {"kind": "local", "workers": 1, "feature_chunk": 8, "isolate": False},
     "report": {"enabled": False},
 }
 CHUNKS = 3  # 24 pairs in chunks of 8

@@ -59,9 +59,13 @@ CASES = [
      r"s\.yaml: 60\.0 MiB exceeds the limit of 1\.0 MiB \(size of a study YAML file\); "
      r"raise it with HYBRIDFORCE_MAX_STUDY_FILE_BYTES=N"),
     ("deep_flow_nesting", "name: " + "[" * 5000 + "]" * 5000 + "\n", {},
-     r"s\.yaml: 5,001 levels exceeds the limit of 64 levels \(nesting depth of a study YAML\)"),
+     r"s\.yaml \(line 1\): 65 levels exceeds the limit of 64 levels \(nesting depth of a "
+     r"study YAML\)"),
+    # deeper than libyaml's own limit (1,000 levels): still our message, not the parser's
+    ("deeper_than_the_parser_allows", "name: " + "{a: " * 1500 + "}" * 1500 + "\n", {},
+     r"s\.yaml \(line 1\): 65 levels exceeds the limit of 64 levels"),
     ("deep_block_nesting", "".join("  " * k + f"k{k}:\n" for k in range(80)) + "  " * 80 + "v\n",
-     {}, r"80 levels exceeds the limit of 64 levels"),
+     {}, r"s\.yaml \(line 65\): 65 levels exceeds the limit of 64 levels"),
     ("many_nodes_as_written", "name: [" + ", ".join(["x"] * 120_000) + "]\n", {},
      r"120,00\d nodes exceeds the limit of 100,000 nodes"),
     ("recursive_alias", "name: &a [*a]\n", {},
@@ -93,7 +97,7 @@ CASES = [
     ("node_limit_lowered", VALID, {"HYBRIDFORCE_MAX_YAML_NODES": "10"},
      r"s\.yaml: 1\d nodes exceeds the limit of 10 nodes"),
     ("depth_limit_lowered", VALID, {"HYBRIDFORCE_MAX_YAML_DEPTH": "2"},
-     r"s\.yaml: 4 levels exceeds the limit of 2 levels"),
+     r"s\.yaml \(line 3\): 3 levels exceeds the limit of 2 levels"),
 ]
 
 

@@ -159,15 +159,16 @@ def test_what_stopped_training_is_recorded_and_saved(tmp_path):
 
 
 def test_precision_auto_follows_the_cpu_and_the_measured_plan():
-    from hybridforce.estimators.nets import runtime
+    from hybridforce.estimators.nets import layout_check, runtime
 
     X, y = _pairs(6)
     for name, plan in runtime.CPU_TRAINING_PLAN.items():
         est = _tiny(architecture=name, max_epochs=1).fit(X, y)
         fast = plan.bf16_faster and runtime.cpu_bf16_support() is not None
         assert est.precision_ == ("bfloat16" if fast else "float32"), name
+        checked = layout_check.channels_last_works(ARCHITECTURES[name].spatial_dims)
         assert est.memory_format_ == ("channels_last" if est.precision_ in plan.channels_last
-                                      else "contiguous"), name
+                                      and checked else "contiguous"), name
     assert _tiny(precision="bfloat16", mixed_precision=False).fit(X, y).precision_ == \
         "float32"
     with pytest.raises(InputError, match="did you mean 'bfloat16'"):
@@ -291,3 +292,83 @@ def test_input_shape_may_not_upsample(grid):
         _tiny(input_shape=grid).fit(X, y)
     # a list, as a study YAML gives it, is a grid as well
     assert _tiny(input_shape=[8, 16, 4], max_epochs=1).fit(X, y).input_shape_ == (2, 8, 16, 4)
+
+
+# -- the memory layout: measured, checked on this CPU, overridable ------------------------------
+def test_a_layout_that_fails_the_self_check_is_never_chosen(monkeypatch):
+    from hybridforce.estimators.nets import layout_check
+
+    monkeypatch.setattr(layout_check, "channels_last_works", lambda dims: False)
+    X, y = _pairs(6)
+    for name in ("siamcnn", "surfcnn_mip"):      # both in channels-last by the plan
+        est = _tiny(architecture=name, max_epochs=1).fit(X, y)
+        assert est.memory_format_ == "contiguous", name
+        with pytest.raises(InputError, match="^memory_format 'channels_last': the [23]D "
+                           "channels-last kernels failed this CPU's self-check .*use 'auto' "
+                           "or 'contiguous'$"):
+            _tiny(architecture=name, max_epochs=1, memory_format="channels_last").fit(X, y)
+
+
+def test_the_layout_can_be_fixed_by_the_caller(monkeypatch):
+    from hybridforce.estimators.nets import layout_check
+
+    monkeypatch.setattr(layout_check, "channels_last_works", lambda dims: True)
+    X, y = _pairs(6)
+    fixed = _tiny(architecture="diffcnn_minus", max_epochs=1,   # contiguous by the plan
+                  memory_format="channels_last").fit(X, y)
+    assert fixed.memory_format_ == "channels_last"
+    plain = _tiny(architecture="siamcnn", max_epochs=1, memory_format="contiguous").fit(X, y)
+    assert plain.memory_format_ == "contiguous"
+    with pytest.raises(InputError, match="did you mean 'channels_last'"):
+        _tiny(memory_format="channel_last").fit(X, y)
+
+
+def test_the_self_check_reads_a_crash_or_a_mismatch_as_no():
+    import signal
+    import sys
+
+    from hybridforce.estimators.nets.layout_check import run_probe
+
+    abort = [sys.executable, "-c", "import os; print('free(): invalid next size'); "
+             "os.abort()"]
+    verdict = run_probe(abort)
+    assert verdict["works"] is False
+    assert verdict["reason"] == (f"the check died with {signal.SIGABRT.name} "
+                                 "(free(): invalid next size)")
+    assert run_probe([sys.executable, "-c", "raise SystemExit(3)"])["works"] is False
+    assert run_probe([sys.executable, "-c", "import time; time.sleep(5)"],
+                     timeout=0.5)["reason"] == "the check did not finish within 0.5 s"
+    assert run_probe([sys.executable, "-c", "pass"])["works"] is True
+
+
+def test_the_self_check_runs_once_per_machine(tmp_path, monkeypatch):
+    from hybridforce.estimators.nets import layout_check
+
+    monkeypatch.setenv("HYBRIDFORCE_CACHE_DIR", str(tmp_path))
+    runs = []
+    monkeypatch.setattr(layout_check, "run_probe", lambda command: runs.append(command) or {
+        "works": False, "reason": "the check died with SIGSEGV"})
+    layout_check.channels_last_works.cache_clear()
+    try:
+        assert layout_check.channels_last_works(2) is False
+        layout_check.channels_last_works.cache_clear()       # a new process
+        assert layout_check.channels_last_works(2) is False
+        assert len(runs) == 1 and "_probe(2)" in runs[0][-1]
+        saved = json.loads((tmp_path / "layout-checks.json").read_text())
+        assert [v["works"] for v in saved.values()] == [False]
+    finally:
+        layout_check.channels_last_works.cache_clear()
+
+
+def test_the_probe_itself_agrees_on_the_default_layout():
+    """The child's comparison is sound: two runs in the default layout agree exactly."""
+    import torch
+
+    from hybridforce.estimators.nets.layout_check import _agree, _gradients
+    from hybridforce.estimators.nets.network import ForceResNet
+
+    net = ForceResNet(spatial_dims=2, siamese=True, width=4).eval()
+    x = torch.rand(2, 2, 16, 16)
+    a = _gradients(net, x, torch.contiguous_format)
+    assert _agree(a, _gradients(net, x, torch.contiguous_format))
+    assert not _agree(a, [g * 1.01 for g in a])

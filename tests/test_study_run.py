@@ -152,6 +152,16 @@ def test_loaded_pipelines_reproduce_their_predictions(finished):
         assert (std is not None) == (name == "flow_gp")
 
 
+def _in_process(path):
+    """The same study with its cells in this process (``isolate: false``), so that the
+    test's monkeypatched cell functions are the ones that run."""
+    doc = yaml.safe_load(path.read_text())
+    doc["executor"] = {**doc["executor"], "isolate": False}
+    here = path.with_name(path.stem + "-in-process.yaml")
+    here.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return here
+
+
 def _count_calls(monkeypatch):
     calls = {"feature": 0, "pipeline": 0}
     feature_cell, pipeline_body = runner.feature_cell, cells._run_pipeline
@@ -179,7 +189,7 @@ def test_resume_recomputes_nothing_that_finished(finished, monkeypatch):
     before = json.loads((out / "results.json").read_text())
     stamps = _mtimes(out)
     calls = _count_calls(monkeypatch)
-    run_study(path, out=out, resume=True)
+    run_study(_in_process(path), out=out, resume=True)
     assert calls == {"feature": 0, "pipeline": 0}
     assert _mtimes(out) == stamps
     after = json.loads((out / "results.json").read_text())
@@ -238,7 +248,7 @@ def test_unlabelled_samples_are_an_input_error(tmp_path, cache_dir, capsys):
 def test_interrupted_study_resumes_where_it_stopped(tmp_path, cache_dir, monkeypatch):
     pipelines = [PIPELINES[0], PIPELINES[3], {"name": "ridge_b", "features": ["surface"],
                                               "estimator": "ridge"}]
-    path = _study(tmp_path, cache_dir, pipelines=pipelines, name="killed")
+    path = _in_process(_study(tmp_path, cache_dir, pipelines=pipelines, name="killed"))
     out = tmp_path / "out"
     body = cells._run_pipeline
     seen = []
@@ -279,7 +289,7 @@ def test_dask_cluster_gives_the_same_metrics_as_a_local_pool(tmp_path, cache_dir
     a = json.loads((local / "results.json").read_text())
     b = json.loads((dask / "results.json").read_text())
     assert a["environment"]["executor"] == {"kind": "local", "workers": 2,
-                                            "threads_per_worker": 1}
+                                            "threads_per_worker": 1, "isolate": True}
     assert b["environment"]["executor"]["kind"] == "dask"
     assert b["environment"]["executor"]["workers"] == 2
     for pa, pb in zip(a["pipelines"], b["pipelines"]):

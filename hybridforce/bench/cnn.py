@@ -57,13 +57,14 @@ def _latency_ms(est: CNNForceEstimator, pair: np.ndarray, repeats: int) -> np.nd
     return time_calls(lambda: est.predict(pair, batch_size=1), repeats, warmup=3)
 
 
-def _training_variants(name: str, device: torch.device, mixed_precision: bool
-                       ) -> list[tuple[str, torch.memory_format]]:
+def _training_variants(name: str, device: torch.device, mixed_precision: bool,
+                       memory_format: str = "auto") -> list[tuple[str, torch.memory_format]]:
     """(precision, memory format) pairs to time: the float32 reference, then ``fit``'s path."""
     arch = ARCHITECTURES[name]
     variants = [("float32", torch.contiguous_format)]
     precision = runtime.resolve_precision("auto", device, name, mixed_precision)
-    fmt = runtime.training_memory_format(name, arch.spatial_dims, device, precision)
+    fmt = runtime.training_memory_format(name, arch.spatial_dims, device, precision,
+                                         memory_format)
     if (precision, fmt) not in variants:
         variants.append((precision, fmt))
     return variants
@@ -95,7 +96,7 @@ def _train_pairs_per_s(est: CNNForceEstimator, name: str, size: int, steps: int,
     return [batch_size / float(np.median(t)) for t in times]
 
 
-def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
+def run(sizes=(32, 64), repeats=None, device=None, memory_format="auto") -> list[dict]:
     """Benchmark records for every architecture and grid edge in ``sizes``.
 
     Parameters
@@ -109,6 +110,9 @@ def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
     device : str, optional
         ``"cpu"`` or ``"cuda"``; None or ``"auto"`` runs on the CPU and, when present, on
         CUDA too.
+    memory_format : {"auto", "contiguous", "channels_last"}
+        The layout of ``fit``'s path and of the latency runs (``CNNForceEstimator``'s
+        parameter): ``"auto"`` is what a study uses.
 
     Returns
     -------
@@ -122,11 +126,12 @@ def run(sizes=(32, 64), repeats=None, device=None) -> list[dict]:
         devices = [runtime.resolve_device(device)]
     records = []
     for dev in devices:
-        records += _run_on(dev, [int(s) for s in sizes], repeats)
+        records += _run_on(dev, [int(s) for s in sizes], repeats, memory_format)
     return records
 
 
-def _run_on(device: torch.device, sizes: list[int], repeats: int | None) -> list[dict]:
+def _run_on(device: torch.device, sizes: list[int], repeats: int | None,
+            memory_format: str = "auto") -> list[dict]:
     n_latency, n_steps, batch_size = _DEFAULTS[device.type]
     if repeats is not None:
         n_latency, n_steps = int(repeats), max(2, int(repeats) // 5)
@@ -135,16 +140,19 @@ def _run_on(device: torch.device, sizes: list[int], repeats: int | None) -> list
     extra = {"device": device.type, "device_name": _device_name(device)}
     records = []
     cases = [(name, size) for size in sizes for name in ARCHITECTURES]
+    for name in ARCHITECTURES:  # a forced layout this CPU fails: refused before any timing
+        CNNForceEstimator(name, device=str(device), memory_format=memory_format
+                          )._check_machine()
     with runtime.deterministic(device):
         for name, size in progress(cases, total=len(cases), desc=f"bench cnn ({device.type})"):
             torch.manual_seed(0)
-            est = CNNForceEstimator(name, device=str(device))
+            est = CNNForceEstimator(name, device=str(device), memory_format=memory_format)
             est.build((size, size, size), device)
             est.network_.eval()
             pair = np.random.default_rng(1).random((1, 2, size, size, size),
                                                    dtype=np.float32)
             latency = _latency_ms(est, pair, n_latency)
-            variants = _training_variants(name, device, est.mixed_precision)
+            variants = _training_variants(name, device, est.mixed_precision, memory_format)
             throughput = _train_pairs_per_s(est, name, size, n_steps, batch_size, device,
                                             variants)
             records += [

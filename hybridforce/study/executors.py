@@ -6,8 +6,11 @@ a plain-dict spec that writes its outputs atomically and returns a small JSON-re
 so any executor can run it and the same spec gives the same numbers anywhere: every cell
 limits torch and BLAS to ``threads_per_worker`` threads, whichever process it lands in.
 
-``local`` with one worker runs cells in this process, in order; with more it uses a
-``ProcessPoolExecutor`` (spawned workers). ``dask`` submits cells to a
+``local`` runs cells in spawned worker processes (:class:`~.supervised_pool.SupervisedPool`),
+so that a cell that dies in native code (a segmentation fault, an abort) fails alone: the
+executor hands its spec to ``on_death`` and goes on with a fresh worker. ``isolate: false``
+with one worker runs cells in this process, in order (for debugging; a crash then ends the
+study). ``dask`` submits cells to a
 ``dask.distributed.Client`` at the scheduler address from the YAML or ``--scheduler``, or to a
 ``LocalCluster`` of worker processes started for the study. Cluster workers must see the
 study's files (data set, output folder) at the same paths: a shared file system.
@@ -16,18 +19,17 @@ study's files (data set, output folder) at the same paths: a shared file system.
 from __future__ import annotations
 
 import logging
-import multiprocessing
 import os
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
 
-from hybridforce.interrupts import ignore_interrupts, starting_workers, stop_executor
+from hybridforce.interrupts import starting_workers
 from hybridforce.progress import progress
+from hybridforce.study.supervised_pool import SupervisedPool, WorkerDied
 
 __all__ = ["Executor", "LocalExecutor", "DaskExecutor", "make_executor", "limit_threads",
-           "local_workers", "EXECUTORS"]
+           "local_workers", "EXECUTORS", "CellDiedError"]
 
 logger = logging.getLogger(__name__)
 
@@ -104,6 +106,18 @@ def _run_cell(fn: Callable[[dict], dict], spec: dict, threads: int,
     return {**result, "_log": collector.lines}
 
 
+class CellDiedError(RuntimeError):
+    """A cell's worker process died and the caller gave no ``on_death`` to record it."""
+
+
+def _died(on_death: Callable[[dict, str], dict] | None, spec: dict, reason: str) -> dict:
+    """The result standing for a cell whose worker died (``on_death(spec, reason)``)."""
+    logger.error("a cell's worker died: %s", reason)
+    if on_death is None:
+        raise CellDiedError(reason)
+    return on_death(spec, reason)
+
+
 def _replay(result: dict) -> dict:
     """Re-emit a worker's log lines here (into study.log) and drop them from the result."""
     for level, line in result.pop("_log", []):
@@ -112,15 +126,22 @@ def _replay(result: dict) -> dict:
 
 
 class Executor:
-    """Runs cells; :meth:`run` yields ``(spec index, result)`` as cells finish."""
+    """Runs cells; :meth:`run` yields ``(spec index, result)`` as cells finish.
+
+    A cell whose worker process dies (native code crashed, the process was killed) yields
+    ``on_death(spec, reason)`` as its result, ``reason`` a line such as "the worker
+    process died with SIGSEGV (segmentation fault)"; without ``on_death`` it raises
+    :class:`CellDiedError`.
+    """
 
     kind = "base"
 
     def __init__(self, threads_per_worker: int = 1):
         self.threads_per_worker = int(threads_per_worker)
 
-    def run(self, fn: Callable[[dict], dict], specs: list[dict], *,
-            desc: str = "") -> Iterator[tuple[int, dict]]:
+    def run(self, fn: Callable[[dict], dict], specs: list[dict], *, desc: str = "",
+            on_death: Callable[[dict, str], dict] | None = None
+            ) -> Iterator[tuple[int, dict]]:
         raise NotImplementedError
 
     def close(self) -> None:
@@ -137,63 +158,47 @@ class Executor:
 
 
 class LocalExecutor(Executor):
-    """This process (``workers=1``) or a pool of spawned worker processes."""
+    """Spawned worker processes that may die alone, or this process (``isolate=False`` with
+    one worker)."""
 
     kind = "local"
 
-    def __init__(self, workers: int = 1, threads_per_worker: int = 1):
+    def __init__(self, workers: int = 1, threads_per_worker: int = 1, isolate: bool = True):
         super().__init__(threads_per_worker)
         self.workers = int(workers)
+        self.isolate = bool(isolate) or self.workers > 1
         self._pool = None
 
-    def _get_pool(self) -> ProcessPoolExecutor:
+    def _get_pool(self) -> SupervisedPool:
         if self._pool is None:
-            # workers ignore Ctrl-C: the interrupt stops them from here (hybridforce.interrupts)
-            self._pool = ProcessPoolExecutor(self.workers,
-                                             mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=ignore_interrupts)
+            # workers start with the thread counts in their environment: OpenMP libraries
+            # read them once, when the worker first loads them
+            self._pool = SupervisedPool(self.workers, {var: str(self.threads_per_worker)
+                                                       for var in _THREAD_VARIABLES})
         return self._pool
 
-    def run(self, fn, specs, *, desc=""):
-        if self.workers == 1 or len(specs) <= 1:
+    def run(self, fn, specs, *, desc="", on_death=None):
+        if not self.isolate:
             for i, spec in progress(enumerate(specs), total=len(specs), desc=desc):
                 yield i, _run_cell(fn, spec, self.threads_per_worker)
             return
-        # workers start on submit and inherit the environment: OpenMP libraries read their
-        # thread count from it once, when the worker first loads them
-        with _environment({var: str(self.threads_per_worker) for var in _THREAD_VARIABLES}), \
-                starting_workers("spawn"):
-            pool = self._get_pool()
-            futures = {pool.submit(_run_cell, fn, spec, self.threads_per_worker, True): i
-                       for i, spec in enumerate(specs)}
-        try:
-            for fut in progress(as_completed(futures), total=len(futures), desc=desc):
-                yield futures[fut], _replay(fut.result())
-        except BaseException as exc:
-            for fut in futures:
-                fut.cancel()
-            if isinstance(exc, KeyboardInterrupt):
-                self._stop()
-            raise
-
-    def _stop(self):
-        """Stop the workers now, without waiting for the cells they run (Ctrl-C)."""
-        if self._pool is not None:
-            pool, self._pool = self._pool, None
-            stop_executor(pool)
+        if not specs:
+            return
+        tasks = [(fn, spec, self.threads_per_worker, True) for spec in specs]
+        for i, result in progress(self._get_pool().run(_run_cell, tasks), total=len(specs),
+                                  desc=desc):
+            if isinstance(result, WorkerDied):
+                yield i, _died(on_death, specs[i], result.reason)
+            else:
+                yield i, _replay(result)
 
     def close(self):
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool.close()
             self._pool = None
 
-    def __exit__(self, exc_type, exc, tb):
-        if isinstance(exc, KeyboardInterrupt):
-            self._stop()
-        self.close()
-
     def describe(self):
-        return {**super().describe(), "workers": self.workers}
+        return {**super().describe(), "workers": self.workers, "isolate": self.isolate}
 
 
 class DaskExecutor(Executor):
@@ -211,6 +216,7 @@ class DaskExecutor(Executor):
 
     def _get_client(self):
         if self._client is None:
+            import dask
             from dask.distributed import Client, LocalCluster
 
             if self.scheduler:
@@ -226,17 +232,22 @@ class DaskExecutor(Executor):
                 logger.info("starting a local dask cluster of %d worker processes",
                             self.workers)
                 # its worker processes ignore Ctrl-C (the interrupt closes the cluster)
+                # its scheduler, workers and dashboard listen on loopback only; a cell whose
+                # worker dies is retried once on another worker, then reported (KilledWorker)
                 with _environment({var: str(self.threads_per_worker)
-                                   for var in _THREAD_VARIABLES}), starting_workers("spawn"):
+                                   for var in _THREAD_VARIABLES}), starting_workers("spawn"), \
+                        dask.config.set({"distributed.scheduler.allowed-failures": 1}):
                     self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
-                                                 processes=True, dashboard_address=":0")
+                                                 processes=True, host="127.0.0.1",
+                                                 dashboard_address="127.0.0.1:0")
                 self._client = Client(self._cluster)
         return self._client
 
-    def run(self, fn, specs, *, desc=""):
+    def run(self, fn, specs, *, desc="", on_death=None):
         if not specs:
             return
         from dask.distributed import as_completed as dask_completed
+        from distributed.scheduler import KilledWorker
 
         client = self._get_client()
         stamp = time.time_ns()
@@ -246,7 +257,14 @@ class DaskExecutor(Executor):
         index = {f.key: i for i, f in enumerate(futures)}
         try:
             for fut in progress(dask_completed(futures), total=len(futures), desc=desc):
-                yield index[fut.key], _replay(fut.result())
+                i = index[fut.key]
+                try:
+                    result = fut.result()
+                except KilledWorker as exc:   # its workers died running it, every retry
+                    yield i, _died(on_death, specs[i], f"the dask workers died running it "
+                                   f"({exc})")
+                    continue
+                yield i, _replay(result)
         except BaseException:
             client.cancel(futures)
             raise
@@ -295,4 +313,5 @@ def make_executor(spec, *, kind: str | None = None, scheduler: str | None = None
         address = scheduler or spec.scheduler
         workers = spec.workers if address else local_workers(spec.workers)
         return DaskExecutor(address, workers, spec.threads_per_worker)
-    return LocalExecutor(local_workers(spec.workers), spec.threads_per_worker)
+    return LocalExecutor(local_workers(spec.workers), spec.threads_per_worker,
+                         getattr(spec, "isolate", True))

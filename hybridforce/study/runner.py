@@ -55,7 +55,7 @@ from hybridforce.study.cells import (
     target_values,
 )
 from hybridforce.study.data import prepare_dataset, split_indices
-from hybridforce.study.executors import make_executor
+from hybridforce.study.executors import CellDiedError, make_executor
 from hybridforce.study.inputs import (
     check_dataset_unchanged,
     dataset_identity,
@@ -93,6 +93,8 @@ class _Study:
     specs: list = field(default_factory=list)
     entries: dict = field(default_factory=dict)
     identity: dict = field(default_factory=dict)
+    #: feature chunk file -> why its cell's worker died (pipelines using it fail)
+    lost_features: dict = field(default_factory=dict)
 
 
 def _attach_log(out: Path):
@@ -285,10 +287,19 @@ def _feature_jobs(study: _Study) -> tuple[list[dict], dict[str, list[str]]]:
     return jobs, files
 
 
+def _feature_died(spec: dict, reason: str) -> dict:
+    """The result of a feature cell whose worker died: its chunk is missing."""
+    return {"file": spec["file"], "died": reason}
+
+
 def _compute_features(study: _Study, pool) -> dict[str, list[str]]:
     jobs, files = _feature_jobs(study)
     logger.info("features: %d chunk cells to compute", len(jobs))
-    for _, result in pool.run(feature_cell, jobs, desc="features"):
+    for _, result in pool.run(feature_cell, jobs, desc="features", on_death=_feature_died):
+        if "died" in result:
+            logger.error("feature chunk %s lost: %s", result["file"], result["died"])
+            study.lost_features[result["file"]] = result["died"]
+            continue
         logger.debug("feature chunk %s: %d pairs in %.2f s", result["file"], result["n"],
                      result["time_s"])
     return files
@@ -376,12 +387,32 @@ def _pipeline_jobs(study: _Study, files, resume: bool) -> list[dict]:
     return todo
 
 
+def _failed_cell(spec: dict, reason: str) -> dict:
+    """Record a pipeline cell that could not finish (its worker died, or a feature chunk it
+    reads was lost) as failed, with its marker, so that ``--resume`` runs it again."""
+    entry = entries.failed_entry(spec["entry"], CellDiedError(reason))
+    atomic_write_json(Path(spec["marker"]), {"key": spec["key"], "entry": entry})
+    return entry
+
+
 def _fit_pipelines(study: _Study, pool, files, resume: bool) -> None:
     todo = _pipeline_jobs(study, files, resume)
     logger.info("pipelines: %d cells to run, %d already finished", len(todo),
                 len(study.entries))
+    runnable = []
+    for spec in todo:
+        lost = [study.lost_features[f] for group in spec["feature_files"] for f in group
+                if f in study.lost_features]
+        if lost:
+            entry = _failed_cell(spec, f"a feature cell it needs was lost: {lost[0]}")
+            study.entries[spec["run"]] = entry
+            _log_entry(entry)
+        else:
+            runnable.append(spec)
+    todo = runnable
     try:
-        for i, entry in pool.run(pipeline_cell, todo, desc="pipelines"):
+        for i, entry in pool.run(pipeline_cell, todo, desc="pipelines",
+                                 on_death=_failed_cell):
             study.entries[todo[i]["run"]] = entry
             _log_entry(entry)
     except KeyboardInterrupt:

@@ -267,6 +267,9 @@ class ExecutorSpec(_Model):
     scheduler: str | None = Field(None, description="Address of a running dask scheduler, e.g. "
                                   "tcp://10.0.0.5:8786 (workers must see the same files).")
     feature_chunk: Int = Field(16, ge=1, description="Samples per feature cell.")
+    isolate: bool = Field(True, description="local: run every cell in a worker process, so "
+                          "that a crash in native code fails that cell only (false with "
+                          "workers: 1 runs the cells in this process, for debugging).")
 
     @model_validator(mode="after")
     def _scheduler_only_for_dask(self):

@@ -6,7 +6,8 @@ duplicate keys.
 1. the file's size against :data:`~hybridforce.limits.STUDY_FILE_BYTES` (from ``stat``,
    before a byte is read);
 2. the YAML event stream (an iterative parser): nesting depth against
-   :data:`~hybridforce.limits.YAML_DEPTH` and the number of nodes as written against
+   :data:`~hybridforce.limits.YAML_DEPTH` (refused at the first level beyond it, before
+   the parser's own limits can answer) and the number of nodes as written against
    :data:`~hybridforce.limits.YAML_NODES`;
 3. the node graph: the number of nodes with every alias expanded (what the schema's
    validation would walk) against :data:`~hybridforce.limits.YAML_NODES`, so that a
@@ -52,8 +53,14 @@ def _syntax_error(path: Path, exc: yaml.YAMLError) -> InputError:
 
 
 def _check_events(text: str, path: Path) -> None:
-    """Depth and written node count from the event stream (no recursion, no graph)."""
-    depth = deepest = nodes = 0
+    """Depth and written node count from the event stream (no recursion, no graph).
+
+    The depth is refused at the first level beyond the bound, so that the message is ours
+    whatever parser reads the file (libyaml stops by itself at 1,000 levels, the Python
+    parser does not) and a hostile file is read no further than needed.
+    """
+    depth = nodes = 0
+    max_depth = YAML_DEPTH.value()
     node_events = (yaml.ScalarEvent, yaml.AliasEvent, yaml.MappingStartEvent,
                    yaml.SequenceStartEvent)
     for event in yaml.parse(text, Loader=_Loader):
@@ -61,10 +68,10 @@ def _check_events(text: str, path: Path) -> None:
             nodes += 1
         if isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
             depth += 1
-            deepest = max(deepest, depth)
+            if depth > max_depth:
+                YAML_DEPTH.check(depth, f"{path} (line {event.start_mark.line + 1})")
         elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
             depth -= 1
-    YAML_DEPTH.check(deepest, str(path))
     YAML_NODES.check(nodes, str(path))
 
 

@@ -153,6 +153,12 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         (emulated, hence slow, on CPUs without it). Prediction on a CPU is float32.
     mixed_precision : bool
         False forces float32 training (as ``precision="float32"``).
+    memory_format : {"auto", "contiguous", "channels_last"}
+        Memory layout of training and CPU inference. ``"auto"``: the layout measured
+        fastest for the architecture, channels-last only where it passes this CPU's
+        self-check (:mod:`~hybridforce.estimators.nets.layout_check`; on an AMD EPYC with
+        AVX2 the 2D networks stay in the default layout). ``"channels_last"`` is refused
+        where the self-check fails.
     num_workers : int or None
         DataLoader worker processes reading training pairs (None: none on CPU, where the
         network is the bottleneck and a thread of this process reads the next batch during
@@ -215,7 +221,8 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                  lr_factor: float = 0.5, tol: float = 1e-4, weight_decay: float = 0.0,
                  max_train_time_s: float | None = None, device: str = "auto",
                  precision: str = "auto", mixed_precision: bool = True,
-                 num_workers: int | None = None, n_threads: int | None = None,
+                 memory_format: str = "auto", num_workers: int | None = None,
+                 n_threads: int | None = None,
                  input_shape: tuple[int, int, int] | None = None, random_state: int = 0):
         self.architecture = architecture
         self.width = width
@@ -233,6 +240,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         self.device = device
         self.precision = precision
         self.mixed_precision = mixed_precision
+        self.memory_format = memory_format
         self.num_workers = num_workers
         self.n_threads = n_threads
         self.input_shape = input_shape
@@ -255,6 +263,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         "device": [str],
         "precision": [StrOptions(set(runtime.PRECISIONS))],
         "mixed_precision": ["boolean"],
+        "memory_format": [StrOptions(set(runtime.MEMORY_FORMATS))],
         "num_workers": [Interval(Integral, 0, None, closed="left"), None],
         "n_threads": [Interval(Integral, 1, None, closed="left"), None],
         "input_shape": [tuple, list, None],
@@ -280,6 +289,9 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
             look_up_option(self.architecture, ARCHITECTURES, what="CNN architecture")
         if isinstance(self.precision, str):
             look_up_option(self.precision, runtime.PRECISIONS, what="CNN precision")
+        if isinstance(self.memory_format, str):
+            look_up_option(self.memory_format, runtime.MEMORY_FORMATS,
+                           what="CNN memory_format")
         try:
             self._validate_params()
         except InvalidParameterError as exc:
@@ -301,6 +313,13 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                               f"CNN input_shape {tuple(self.input_shape)}")
         if self.device != "auto":
             runtime.resolve_device(self.device)       # InputError for a device not here
+
+    def _check_machine(self) -> None:
+        """What this machine must offer: the device, and a forced channels-last layout that
+        passes its self-check (checked when a study is validated and before training)."""
+        device = runtime.resolve_device(self.device)
+        runtime.check_memory_format(self.memory_format,
+                                    ARCHITECTURES[self.architecture].spatial_dims, device)
 
     def _grid(self, volume_shape) -> tuple[int, int, int]:
         """The grid the network reads for pairs on ``volume_shape``: ``input_shape`` when
@@ -360,6 +379,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         self
         """
         self._check_params()
+        self._check_machine()
         X = as_pairs(X)
         shape = check_pairs(X)
         y = check_targets(y, shape[0])
@@ -399,7 +419,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                                               self.mixed_precision)
         fmt = runtime.training_memory_format(
             self.architecture, ARCHITECTURES[self.architecture].spatial_dims, device,
-            precision)
+            precision, self.memory_format)
         network.to(memory_format=fmt)
         self._memory_format = fmt
         self.precision_ = precision
@@ -492,7 +512,8 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         fmt = getattr(self, "_memory_format", torch.contiguous_format)
         if fast_layout:
             arch = ARCHITECTURES[self.architecture]
-            fmt = runtime.inference_memory_format(arch.spatial_dims, device, arch.siamese)
+            fmt = runtime.inference_memory_format(arch.spatial_dims, device, arch.siamese,
+                                                  getattr(self, "memory_format", "auto"))
         if getattr(self, "_memory_format", torch.contiguous_format) != fmt:
             network.to(memory_format=fmt)  # weights re-laid out once, not on every call
             self._memory_format = fmt
@@ -579,6 +600,12 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                 device = torch.device("cpu")
                 est.device = "cpu"
             est._check_params()
+            if est.memory_format == "channels_last":
+                try:
+                    est._check_machine()
+                except InputError as exc:
+                    logger.warning("%s: the model runs in the default layout here", exc)
+                    est.memory_format = "auto"
             est.build(config["volume_shape"], device, n_outputs=len(arrays["y_min"]))
             state = {key[len(_STATE_PREFIX):]: torch.from_numpy(np.asarray(value))
                      for key, value in arrays.items() if key.startswith(_STATE_PREFIX)}

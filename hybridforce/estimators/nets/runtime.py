@@ -10,7 +10,11 @@ CPU lessons applied here (measured on a 2-core Xeon with AVX-512 and AMX):
   speeds CPU inference 1.6× with two threads but slows it 1.35× with one, and it slows the
   single-path DIFFCNN; so inference uses it on CPU only for Siamese networks with more than
   one thread (:func:`inference_memory_format`). Training uses the layout measured fastest
-  per architecture and precision (:data:`CPU_TRAINING_PLAN`).
+  per architecture and precision (:data:`CPU_TRAINING_PLAN`). Either only where the layout
+  has been seen to compute correctly on the CPU that runs
+  (:func:`~.layout_check.channels_last_works`): on an AMD EPYC with AVX2 the 2D
+  channels-last gradients corrupt the heap, so the SURFCNNs train in the default layout
+  there. ``memory_format="contiguous"`` or ``"channels_last"`` overrides the choice.
 - bfloat16 autocast on CPUs with AMX-BF16 or AVX512-BF16 (:func:`cpu_bf16_support`)
   trains the 3D networks 1.4–2.1× faster; the 2D networks do not gain
   (:func:`resolve_precision`). Inference stays float32, so that predictions do not depend
@@ -38,10 +42,12 @@ __all__ = ["resolve_device", "deterministic", "autocast", "make_grad_scaler",
            "tune_cpu_allocator", "inference_memory_format", "num_threads", "seed_everything",
            "synchronize", "cpu_bf16_support", "resolve_precision", "CPUTrainingPlan",
            "CPU_TRAINING_PLAN", "training_memory_format", "channels_last_format",
-           "memory_format_name", "PRECISIONS"]
+           "memory_format_name", "PRECISIONS", "MEMORY_FORMATS", "check_memory_format"]
 
 #: Values of the ``precision`` parameter of :class:`~.estimator.CNNForceEstimator`.
 PRECISIONS = ("auto", "float32", "bfloat16")
+#: Values of its ``memory_format`` parameter: the measured, checked choice or a fixed layout.
+MEMORY_FORMATS = ("auto", "contiguous", "channels_last")
 
 logger = logging.getLogger(__name__)
 
@@ -174,14 +180,50 @@ def channels_last_format(spatial_dims: int) -> torch.memory_format:
     return torch.channels_last_3d if spatial_dims == 3 else torch.channels_last
 
 
-def training_memory_format(architecture: str, spatial_dims: int, device: torch.device,
-                           precision: str) -> torch.memory_format:
-    """The memory layout that trains ``architecture`` fastest (:data:`CPU_TRAINING_PLAN`).
+def _channels_last_safe(spatial_dims: int, device: torch.device) -> bool:
+    """CUDA kernels are taken as they are; on a CPU, the machine's own self-check decides."""
+    if device.type != "cpu":
+        return True
+    from hybridforce.estimators.nets.layout_check import channels_last_works
 
-    On CUDA the default layout is kept (not measured here).
+    return channels_last_works(int(spatial_dims))
+
+
+def check_memory_format(memory_format: str, spatial_dims: int, device: torch.device) -> None:
+    """Refuse ``memory_format="channels_last"`` where the layout fails this CPU's self-check.
+
+    Raises
+    ------
+    InputError
+        The layout is forced and does not compute correctly here (it would crash the
+        process or give wrong gradients).
     """
+    if memory_format == "channels_last" and not _channels_last_safe(spatial_dims, device):
+        from hybridforce.estimators.nets.layout_check import cpu_signature
+
+        raise InputError(f"memory_format 'channels_last': the {spatial_dims}D channels-last "
+                         "kernels failed this CPU's self-check "
+                         f"({cpu_signature().split(' | ')[1] or 'this CPU'}); use 'auto' or "
+                         "'contiguous'")
+
+
+def training_memory_format(architecture: str, spatial_dims: int, device: torch.device,
+                           precision: str, memory_format: str = "auto") -> torch.memory_format:
+    """The memory layout that trains ``architecture``.
+
+    ``memory_format="auto"``: the layout measured fastest (:data:`CPU_TRAINING_PLAN`),
+    channels-last only where it passes this CPU's self-check; on CUDA the default layout
+    (not measured here). ``"contiguous"`` / ``"channels_last"``: that layout (the latter
+    refused by :func:`check_memory_format` where the self-check fails).
+    """
+    if memory_format == "contiguous":
+        return torch.contiguous_format
+    if memory_format == "channels_last":
+        check_memory_format(memory_format, spatial_dims, device)
+        return channels_last_format(spatial_dims)
     plan = CPU_TRAINING_PLAN.get(architecture)
-    if device.type == "cpu" and plan is not None and precision in plan.channels_last:
+    if device.type == "cpu" and plan is not None and precision in plan.channels_last \
+            and _channels_last_safe(spatial_dims, device):
         return channels_last_format(spatial_dims)
     return torch.contiguous_format
 
@@ -272,16 +314,24 @@ def make_grad_scaler(device: torch.device, precision: str):
 
 
 def inference_memory_format(spatial_dims: int, device: torch.device,
-                            siamese: bool = True) -> torch.memory_format:
+                            siamese: bool = True, memory_format: str = "auto"
+                            ) -> torch.memory_format:
     """The faster layout for inference: channels-last for Siamese networks on a
-    multi-threaded CPU, else the default.
+    multi-threaded CPU (where it passes this CPU's self-check), else the default.
 
     Measured at batch 1 with two threads (network only): SIAMCNN 23.5 → 18.4 ms at 64³ and
     4.0 → 3.4 ms at 32³ with channels-last, but DIFFCNN− 27.2 → 32.5 ms and 4.0 → 4.4 ms —
     the Siamese paths run as a batch of two, which the channels-last kernels split across
-    threads; a single path of batch one does not gain.
+    threads; a single path of batch one does not gain. ``memory_format`` other than
+    ``"auto"`` fixes the layout, as for training.
     """
-    if device.type == "cpu" and siamese and torch.get_num_threads() > 1:
+    if memory_format == "contiguous":
+        return torch.contiguous_format
+    if memory_format == "channels_last":
+        check_memory_format(memory_format, spatial_dims, device)
+        return channels_last_format(spatial_dims)
+    if device.type == "cpu" and siamese and torch.get_num_threads() > 1 \
+            and _channels_last_safe(spatial_dims, device):
         return channels_last_format(spatial_dims)
     return torch.contiguous_format
 
