@@ -235,6 +235,10 @@ def _add_study(sub):
     r.add_argument("--executor", choices=["local", "dask"], default=None,
                    help="where cells run (default: the YAML's, else local)")
     r.add_argument("--scheduler", default=None, help="dask scheduler address")
+    r.add_argument("--cnn-memory-format", choices=["auto", "contiguous", "channels_last"],
+                   default=None, help="memory layout of every CNN pipeline, overriding the "
+                   "YAML (auto: the measured one, channels-last only where this CPU's "
+                   "self-check passes)")
     r.set_defaults(func=_cmd_study_run)
     v = ssub.add_parser("validate", help="check a study YAML without running it")
     v.add_argument("file", help="study YAML")
@@ -249,8 +253,10 @@ def _cmd_study_run(args):
     from hybridforce.results import failed_runs, format_results, load_study_results
     from hybridforce.study import run_study
 
+    cnn_params = {} if args.cnn_memory_format is None else {
+        "memory_format": args.cnn_memory_format}
     out = run_study(args.file, out=args.out, resume=args.resume, executor=args.executor,
-                    scheduler=args.scheduler)
+                    scheduler=args.scheduler, cnn_params=cnn_params)
     study = load_study_results(out)
     print(format_results(study))
     failed = failed_runs(study)

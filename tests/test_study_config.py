@@ -256,3 +256,28 @@ def test_cli_reports_the_block_with_exit_2_and_no_traceback(tmp_path):
         assert "did you mean 'gaussian_process'?" in proc.stderr
         assert "Traceback" not in proc.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_the_command_line_fixes_every_cnn_memory_format(monkeypatch, tmp_path, capsys):
+    from hybridforce.estimators.nets import layout_check
+    from hybridforce.study.validation import with_cnn_params
+
+    paper = validate_study_file(PIPELINES / "paper_phantom.yaml")
+    fixed = with_cnn_params(paper, {"memory_format": "contiguous"})
+    cnns = [p for p in fixed.pipelines if p.cnn]
+    assert len(cnns) == 5 and all(p.cnn.params["memory_format"] == "contiguous" for p in cnns)
+    assert [p.model_dump() for p in fixed.pipelines if not p.cnn] == \
+        [p.model_dump() for p in paper.pipelines if not p.cnn]
+
+    monkeypatch.setattr(layout_check, "channels_last_works", lambda dims: dims == 3)
+    with pytest.raises(InputError, match=r"pipelines\[7\]\.cnn: the CNN: memory_format "
+                       r"'channels_last': the 2D channels-last kernels failed this CPU's "
+                       r"self-check"):
+        with_cnn_params(paper, {"memory_format": "channels_last"})
+    monkeypatch.chdir(tmp_path)
+    code = main(["study", "run", str(PIPELINES / "paper_phantom.yaml"), "--out", "o",
+                 "--cnn-memory-format", "channels_last"])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    assert "error: the command line's CNN parameters: 2 problems" in err
+    assert not (tmp_path / "o").exists()

@@ -63,7 +63,7 @@ from hybridforce.study.inputs import (
 )
 from hybridforce.study.lock import study_lock
 from hybridforce.study.schema import StudyConfig
-from hybridforce.study.validation import validate_study_file
+from hybridforce.study.validation import validate_study_file, with_cnn_params
 
 __all__ = ["run_study", "label_noise_mae_mN"]
 
@@ -465,7 +465,8 @@ def _finish(study: _Study) -> Path:
 
 
 def run_study(file: str | os.PathLike, out: str | os.PathLike | None = None, resume: bool = False,
-              executor: str | None = None, scheduler: str | None = None) -> Path:
+              executor: str | None = None, scheduler: str | None = None,
+              cnn_params: dict | None = None) -> Path:
     """Run the study described by a YAML file; returns the output folder.
 
     Parameters
@@ -480,6 +481,9 @@ def run_study(file: str | os.PathLike, out: str | os.PathLike | None = None, res
         Override the YAML's ``executor.kind``.
     scheduler : str, optional
         Dask scheduler address (implies ``executor="dask"``).
+    cnn_params : dict, optional
+        Parameters set in every CNN pipeline over the YAML's (``{"memory_format":
+        "contiguous"}``: ``--cnn-memory-format``).
 
     Raises
     ------
@@ -487,7 +491,7 @@ def run_study(file: str | os.PathLike, out: str | os.PathLike | None = None, res
         Bad study file, missing data, or an existing output folder without ``resume``.
     """
     file = Path(file)
-    cfg = validate_study_file(file)
+    cfg = with_cnn_params(validate_study_file(file), cnn_params or {})
     out = Path(out) if out is not None else Path("reports") / cfg.name
     _create_out(out)
     with study_lock(out):

@@ -255,3 +255,22 @@ def config_from_dict(data: dict[str, Any], *, source: str = "<dict>") -> StudyCo
     if problems:
         raise _problem_block(source, problems)
     return cfg
+
+
+def with_cnn_params(cfg: StudyConfig, params: dict[str, Any], *,
+                    source: str = "the command line's CNN parameters") -> StudyConfig:
+    """``cfg`` with ``params`` set in every CNN pipeline (a command-line override such as
+    ``--cnn-memory-format``), checked like the YAML's own parameters.
+
+    Raises
+    ------
+    InputError
+        A value that the CNN estimator refuses on this machine.
+    """
+    if not params or not any(p.cnn is not None for p in cfg.pipelines):
+        return cfg
+    doc = cfg.model_dump(mode="json")
+    for pipeline in doc["pipelines"]:
+        if pipeline.get("cnn") is not None:
+            pipeline["cnn"].update(params)
+    return config_from_dict(doc, source=source)
