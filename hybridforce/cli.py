@@ -17,6 +17,7 @@ import logging
 import os
 import signal
 import sys
+import textwrap
 import threading
 
 from hybridforce import __version__
@@ -457,6 +458,37 @@ def _cmd_bench(args):
         print(format_benchmark(result))
 
 
+# --- components -----------------------------------------------------------------------------
+def _add_components(sub):
+    p = sub.add_parser("components", help="every component a study may name: built-in and "
+                       "from installed plugin packages")
+    p.add_argument("--kind", choices=["feature", "estimator", "smoother", "architecture"],
+                   default=None, help="only this kind")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_components)
+
+
+def _cmd_components(args):
+    from hybridforce.pipeline.registry import describe_components
+
+    rows = [r for r in describe_components() if args.kind in (None, r["kind"])]
+    if args.json:
+        _print_json({"components": rows})
+        return 0
+    for kind in dict.fromkeys(r["kind"] for r in rows):
+        print(f"{kind}s:")
+        for r in (r for r in rows if r["kind"] == kind):
+            source = f"{r['package']} {r['version']}".strip()
+            print(f"  {r['name']:<18} {source:<28} {r['class']}")
+            if r.get("error"):
+                print(f"      error: {r['error']}")
+            elif r["parameters"]:
+                params = ", ".join(f"{k}={v!r}" for k, v in r["parameters"].items())
+                print(textwrap.fill(params, 96, initial_indent="      ",
+                                    subsequent_indent="      "))
+    return 0
+
+
 # --- main -----------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="hybridforce", description=__doc__.splitlines()[0])
@@ -467,7 +499,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     for add in (_add_simulate, _add_info, _add_import, _add_view, _add_study, _add_predict,
-                _add_report, _add_stream, _add_bench):
+                _add_report, _add_stream, _add_bench, _add_components):
         add(sub)
     return parser
 

@@ -17,7 +17,9 @@ rebuilds itself from the JSON config and the arrays. Sizes are checked before re
 :data:`~hybridforce.limits.TENSOR_HEADER_BYTES`), so a damaged or forged file is one
 :class:`~hybridforce.errors.InputError` line, never a traceback or a huge allocation. A class is
 persistable when it implements ``_get_state() -> (json_safe_dict, dict_of_ndarrays)`` and the
-classmethod ``_from_state(config, arrays)``.
+classmethod ``_from_state(config, arrays)``. A plugin's estimator or smoother
+(:mod:`hybridforce.plugins`) is saved through :mod:`~hybridforce.estimators.plugin_state`
+as class ``PluginModel``: its parameters and fitted attributes, arrays in the tensor file.
 """
 
 from __future__ import annotations
@@ -76,6 +78,10 @@ def register_lazy_model_class(name: str, load: Callable[[], object]) -> None:
 
 
 def _model_class(name, path: Path) -> type:
+    if name == "PluginModel":
+        from hybridforce.estimators.plugin_state import PluginModel
+
+        return PluginModel
     if name not in _MODEL_CLASSES and name in _LAZY_CLASSES:
         _LAZY_CLASSES[name]()
     if name not in _MODEL_CLASSES:
@@ -102,12 +108,19 @@ def save_estimator(estimator, directory) -> Path:
         The directory, holding ``model.json`` and ``model.safetensors``.
     """
     from hybridforce import __version__
+    from hybridforce.estimators import plugin_state
 
     name = type(estimator).__name__
-    if _MODEL_CLASSES.get(name) is not type(estimator):
-        raise InputError(f"cannot save a {name}: not a registered model class "
-                         f"(registered: {', '.join(sorted(_MODEL_CLASSES))})")
-    config, arrays = estimator._get_state()
+    if _MODEL_CLASSES.get(name) is type(estimator):
+        config, arrays = estimator._get_state()
+    else:
+        plugin = plugin_state.plugin_for(estimator)
+        if plugin is None:
+            raise InputError(f"cannot save a {name}: neither a registered model class "
+                             f"(registered: {', '.join(sorted(_MODEL_CLASSES))}) nor a "
+                             "plugin's estimator or smoother")
+        config, arrays = plugin_state.plugin_state(estimator, plugin)
+        name = "PluginModel"
     arrays = {key: np.ascontiguousarray(value) for key, value in arrays.items()}
     payload = safetensors.numpy.save(arrays)
     directory = Path(directory)
@@ -187,6 +200,8 @@ def load_estimator(directory):
     _check_recorded_arrays(arrays, tensors.get("arrays"), tensor_file, model_file)
     try:
         return cls._from_state(document["config"], arrays)
+    except InputError as exc:
+        raise InputError(f"{model_file}: {exc}") from None
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
         raise InputError(f"{model_file}: inconsistent {document['class']} state "
                          f"({type(exc).__name__}: {exc})") from None

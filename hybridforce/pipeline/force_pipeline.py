@@ -335,8 +335,12 @@ class ForcePipeline:
     def _stage_document(self, transformer) -> dict:
         params = transformer.get_params(deep=False)
         params.pop("spacing_mm", None)          # the contract carries the spacing
-        return {"name": registry.registered_name("feature", transformer),
-                "params": json_safe(params)}
+        plugin = registry.plugin_of("feature", transformer)
+        document = {"name": registry.registered_name("feature", transformer),
+                    "params": json_safe(params)}
+        if plugin is not None:
+            document["plugin"] = plugin.record()
+        return document
 
     def save(self, directory: str | os.PathLike) -> Path:
         """Write ``pipeline.json``, ``estimator/`` (and ``smoother/``) into ``directory``."""
@@ -414,6 +418,10 @@ def _load_feature(stage: dict, contract: InputContract, directory: Path):
     from hybridforce.estimators.nets.runtime import resolve_device
 
     where = f"{directory / PIPELINE_FILE}: feature {stage.get('name')!r}"
+    if isinstance(stage.get("plugin"), dict):
+        from hybridforce.plugins import check_recorded
+
+        check_recorded(stage["plugin"], str(directory / PIPELINE_FILE))
     params = dict(stage.get("params") or {})
     if "cache_dir" in params:
         params["cache_dir"] = None

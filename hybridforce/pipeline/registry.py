@@ -19,20 +19,31 @@ is injected because a constructor happens to accept it: feature stages receive t
 set's voxel spacing (``spacing_mm``, which a YAML may not set: features are in mm and must
 match the data), seeded components receive the study seed as ``random_state`` unless the
 YAML sets one. The CNN estimator is loaded on first use (it imports torch).
+
+Beside the built-ins, the components of installed packages (:mod:`hybridforce.plugins`:
+entry points of the groups ``hybridforce.features``, ``.estimators``, ``.smoothers``,
+``.architectures``) are entries of the same table, looked up, checked and built the same
+way; a plugin feature gets ``spacing_mm`` and a plugin with a ``random_state`` parameter the
+seed, and a plugin architecture is trained by the CNN estimator with ``architecture=<name>``.
+A plugin may not take a built-in's name (it is ignored, with a warning).
 """
 
 from __future__ import annotations
 
 import inspect
 from collections.abc import Callable, Mapping
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
+from hybridforce import plugins as _plugins
 from hybridforce.errors import InputError, look_up_option, nearest_name
 from hybridforce.estimators.persistence import register_lazy_model_class
 
 __all__ = ["ComponentEntry", "KINDS", "entry", "names", "component_class", "build_component",
-           "check_params", "registered_name"]
+           "check_params", "registered_name", "describe_components", "plugin_of"]
+
+logger = logging.getLogger(__name__)
 
 #: The kinds of component, in the order a pipeline uses them.
 KINDS = ("feature", "estimator", "smoother", "architecture")
@@ -54,6 +65,8 @@ class ComponentEntry:
         The builder passes the data set's ``spacing_mm``.
     seeded : bool
         The builder passes the study seed as ``random_state`` (unless the YAML sets it).
+    plugin : Plugin or None
+        The package component this entry stands for (None for a built-in).
     """
 
     kind: str
@@ -62,6 +75,19 @@ class ComponentEntry:
     fixed: Mapping[str, Any] = field(default_factory=dict)
     spacing: bool = False
     seeded: bool = False
+    plugin: _plugins.Plugin | None = None
+
+    @property
+    def package(self) -> str:
+        return "hybridforce" if self.plugin is None else self.plugin.package
+
+    @property
+    def version(self) -> str:
+        if self.plugin is not None:
+            return self.plugin.version
+        from hybridforce import __version__
+
+        return __version__
 
 
 def _features():
@@ -114,21 +140,68 @@ for _entry in _ENTRIES:
 register_lazy_model_class("CNNForceEstimator", _cnn_estimator)
 
 
+_IGNORED_WARNED: set[tuple[str, str]] = set()
+
+
+def _plugin_table(kind: str) -> dict[str, _plugins.Plugin]:
+    """The plugins of ``kind`` that do not shadow a built-in (those are warned about once)."""
+    table = {}
+    for name, plugin in _plugins.plugins(kind).items():
+        if name in _TABLE[kind]:
+            if (kind, name) not in _IGNORED_WARNED:
+                _IGNORED_WARNED.add((kind, name))
+                logger.warning("%s %r of package %s is ignored: a built-in %s has that name",
+                               kind, name, plugin.package, kind)
+            continue
+        table[name] = plugin
+    return table
+
+
+def _plugin_entry(kind: str, plugin: _plugins.Plugin) -> ComponentEntry:
+    """The registry entry of a plugin (its class is imported here)."""
+    if kind == "architecture":
+        return ComponentEntry(kind, plugin.name, _cnn_estimator,
+                              fixed={"architecture": plugin.name}, seeded=True, plugin=plugin)
+    cls = plugin.load()
+    accepted = _parameter_names(cls)
+    return ComponentEntry(kind, plugin.name, plugin.load,
+                          spacing=kind == "feature",
+                          seeded=accepted is None or "random_state" in accepted, plugin=plugin)
+
+
 def names(kind: str) -> list[str]:
-    """The registered names of ``kind``, sorted."""
-    return sorted(_TABLE[look_up_option(kind, KINDS, what="component kind")])
+    """The registered names of ``kind``, built-in and plugin, sorted."""
+    kind = look_up_option(kind, KINDS, what="component kind")
+    return sorted(set(_TABLE[kind]) | set(_plugin_table(kind)))
 
 
 def entry(kind: str, name: str) -> ComponentEntry:
-    """The entry of ``name``; InputError with the nearest valid name if there is none."""
+    """The entry of ``name``; InputError with the nearest valid name (built-in or plugin)
+    if there is none."""
     table = _TABLE[look_up_option(kind, KINDS, what="component kind")]
-    look_up_option(str(name), table, what=kind)
-    return table[name]
+    if name in table:
+        return table[name]
+    extra = _plugin_table(kind)
+    if name in extra:
+        return _plugin_entry(kind, extra[name])
+    look_up_option(str(name), sorted(set(table) | set(extra)), what=kind)
+    raise AssertionError("unreachable")
 
 
 def component_class(kind: str, name: str) -> type:
     """The class registered as ``name`` of ``kind``."""
     return entry(kind, name).load()
+
+
+def plugin_of(kind: str, component) -> _plugins.Plugin | None:
+    """The plugin whose class ``component`` is an instance of (None for a built-in)."""
+    for plugin in _plugin_table(kind).values():
+        try:
+            if type(component) is plugin.load():
+                return plugin
+        except InputError:
+            continue
+    return None
 
 
 def registered_name(kind: str, component) -> str:
@@ -142,8 +215,50 @@ def registered_name(kind: str, component) -> str:
     for item in _TABLE[kind].values():
         if not item.fixed and type(component) is item.load():
             return item.name
+    plugin = plugin_of(kind, component)
+    if plugin is not None:
+        return plugin.name
     raise InputError(f"{type(component).__name__} is not a registered {kind}; only registered "
                      "components can be saved")
+
+
+def _describe_parameters(cls, reserved: set[str]) -> dict[str, Any]:
+    from hybridforce.serialization import json_safe
+
+    out = {}
+    for p in list(inspect.signature(cls.__init__).parameters.values())[1:]:
+        if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) or p.name in reserved:
+            continue
+        out[p.name] = None if p.default is inspect.Parameter.empty else json_safe(p.default)
+    return out
+
+
+def describe_components() -> list[dict[str, Any]]:
+    """Every component: kind, name, class, parameters (with defaults), package and version.
+
+    A plugin that cannot be imported is listed with its ``error`` instead of parameters.
+    """
+    rows = []
+    for kind in KINDS:
+        for name in names(kind):
+            item = entry(kind, name)
+            row = {"kind": kind, "name": name, "package": item.package,
+                   "version": item.version,
+                   "class": item.plugin.value if item.plugin else None}
+            try:
+                if kind == "architecture" and item.plugin is not None:
+                    cls = item.plugin.load()
+                    params = _describe_parameters(cls, {"pair_shape", "n_outputs"})
+                else:
+                    cls = item.load()
+                    params = _describe_parameters(
+                        cls, set(item.fixed) | ({"spacing_mm"} if item.spacing else set()))
+                row["class"] = row["class"] or f"{cls.__module__}:{cls.__qualname__}"
+                row["parameters"] = params
+            except InputError as exc:
+                row["parameters"], row["error"] = None, str(exc)
+            rows.append(row)
+    return rows
 
 
 def _parameter_names(cls) -> set[str] | None:

@@ -19,7 +19,7 @@ from hybridforce.errors import InputError
 
 __all__ = ["check_results_document"]
 
-_SECTIONS = ("study", "dataset", "target", "split", "environment")
+_SECTIONS = ("study", "dataset", "target", "split", "environment", "verdicts")
 _STATUSES = ("done", "failed")
 _TEXT_KEYS = ("name", "run", "kind", "description", "estimator", "smoother", "error")
 _PATH_KEYS = ("predictions", "model")

@@ -156,11 +156,12 @@ def write_predictions(out: Path, run: str, arrays: dict) -> Path:
 
 
 def results_document(*, study: dict, dataset: dict, target: dict, split: dict,
-                     environment: dict, pipelines: list[dict]) -> dict:
+                     environment: dict, pipelines: list[dict],
+                     verdicts: dict | None = None) -> dict:
     """The ``results.json`` document of the current schema version."""
     return {"schema": RESULTS_SCHEMA, "schema_version": RESULTS_SCHEMA_VERSION,
             "study": study, "dataset": dataset, "target": target, "split": split,
-            "environment": environment, "pipelines": pipelines}
+            "environment": environment, "pipelines": pipelines, "verdicts": verdicts}
 
 
 def write_results(out: Path, document: dict) -> Path:

@@ -23,8 +23,10 @@ the sections ``study``, ``dataset``, ``target``, ``split``, ``environment`` and
 :data:`INTERPRETABILITY_KEYS`).
 
 Version history: 1 — the first format; 2 — adds the ``target`` section (names and units of
-the estimated columns) and ``interpretability["linear_coef_standardized"]``. Readers accept
-both; a missing ``target`` means force.
+the estimated columns) and ``interpretability["linear_coef_standardized"]``; 3 — adds the
+``verdicts`` section (:mod:`~hybridforce.results.comparison`: intervals of every test MAE,
+paired differences with the best, Holm-corrected). Readers accept all three; a missing
+``target`` means force, missing ``verdicts`` mean none were computed.
 """
 
 from __future__ import annotations
@@ -40,8 +42,8 @@ __all__ = [
 
 RESULTS_FILE = "results.json"
 RESULTS_SCHEMA = "hybridforce.results"
-RESULTS_SCHEMA_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+RESULTS_SCHEMA_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 
 PREDICTIONS_DIR = "predictions"
 MODELS_DIR = "models"
@@ -88,6 +90,7 @@ ENTRY_KEYS = {
     "precision": "CNNs: arithmetic of training ('float32', 'bfloat16', ...)",
     "memory_format": "CNNs: memory layout of training ('contiguous', 'channels_last')",
     "train_size": "training pairs the run was fitted on",
+    "components": "the package and version of every component (plugins included)",
 }
 
 #: Keys of an entry's ``interpretability`` block.
@@ -127,9 +130,12 @@ DATASET_KEYS = {
 
 #: Keys of the ``split`` section.
 SPLIT_KEYS = {
-    "kind": "random, subject, sequence or reference", "ratios": "[train, val, test]",
+    "kind": "random, time, subject, sequence, reference or file",
+    "ratios": "[train, val, test] (None for kind file)",
     "seed": "seed of the shuffle", "n_train": "training samples", "n_val": "validation samples",
     "n_test": "test samples", "test_subjects": "subject ids in the test set",
+    "file": "kind file: the split file (None for the other kinds)",
+    "file_sha256": "kind file: SHA-256 of the split file",
 }
 
 

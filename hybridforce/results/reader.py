@@ -309,6 +309,13 @@ class StudyResults:
         return dict(self.results.get("environment") or {})
 
     @property
+    def verdicts(self) -> dict | None:
+        """How sure the comparison is (:func:`~hybridforce.results.comparison.compare`'s
+        document), or None for folders written before it was recorded."""
+        verdicts = self.results.get("verdicts")
+        return verdicts if isinstance(verdicts, dict) else None
+
+    @property
     def target(self) -> Target:
         """The estimated target (force for version-1 folders)."""
         return _target_of(self.results)

@@ -67,10 +67,18 @@ def split_indices(ds, spec: SplitSpec) -> tuple[np.ndarray, np.ndarray, np.ndarr
 
     ``random`` draws samples; ``time`` trains on the earliest acquisitions and tests on the
     latest (``ds.times_s``); ``subject``, ``sequence`` and ``reference`` deal out whole
-    groups (``ds.subjects``, ``ds.sequences``, ``ds.reference_index``).
+    groups (``ds.subjects``, ``ds.sequences``, ``ds.reference_index``); ``file`` reads the
+    lists of ``spec.path`` (:func:`~hybridforce.data.splits.read_split_file`: indices or
+    ``ds.names``, in the file's order; a sample in no list is not used).
     """
-    from hybridforce.data.splits import group_split, random_split, time_split
+    from hybridforce.data.splits import group_split, random_split, read_split_file, time_split
 
+    if spec.kind == "file":
+        path = Path(spec.path)
+        if not path.exists():
+            raise InputError(f"split.path: no such split file {spec.path!r} (relative to "
+                             f"{Path.cwd()})")
+        return read_split_file(path, len(ds), ds.names)
     if spec.kind == "random":
         return random_split(len(ds), spec.ratios, seed=spec.seed)
     if spec.kind == "time":

@@ -193,7 +193,13 @@ def _load_data(study: _Study) -> None:
         "kind": cfg.split.kind, "ratios": list(cfg.split.ratios), "seed": cfg.split.seed,
         "n_train": int(train.size), "n_val": int(val.size), "n_test": int(test.size),
         "test_subjects": sorted(int(s) for s in np.unique(ds.subjects[test])),
+        "file": None, "file_sha256": None,
     }
+    if cfg.split.kind == "file":  # a published split: which file, byte for byte
+        from hybridforce.study.inputs import file_sha256
+
+        study.sections["split"].update(ratios=None, file=cfg.split.path,
+                                       file_sha256=file_sha256(cfg.split.path))
     study.sections["dataset"] = _dataset_section(study, y)
     study.sections["target"] = study.contract.target.describe()
 
@@ -324,7 +330,8 @@ def _cell_spec(study: _Study, p, repeat: int, seed: int, files, subset=None) -> 
         "latency_pairs": cfg.metrics.latency_pairs,
         "coverage_sigma": cfg.metrics.coverage_sigma,
         "streaming": bool(np.any(ds.sequences >= 0)),
-        "entry": entries.entry_head(description, repeat, seed, subset),
+        "entry": {**entries.entry_head(description, repeat, seed, subset),
+                  "components": _component_sources(description)},
         "marker": str(study.out / CELLS_DIR / f"{run}.json"),
     }
     spec["key"] = config_hash({k: spec[k] for k in ("pipeline", "seed", "split", "contract",
@@ -333,6 +340,23 @@ def _cell_spec(study: _Study, p, repeat: int, seed: int, files, subset=None) -> 
                               | {"fingerprint": ds.fingerprint,
                                  "content_sha256": study.identity.get("sha256")})
     return spec
+
+
+def _component_sources(description: dict) -> list[dict]:
+    """Kind, name, package and version of every component of a pipeline description."""
+    from hybridforce.pipeline import registry
+
+    named = [("feature", s["name"]) for s in description.get("features") or []]
+    named += [(kind, description[kind]["name"]) for kind in ("estimator", "smoother")
+              if description.get(kind)]
+    if description.get("cnn"):
+        named.append(("architecture", description["cnn"]["architecture"]))
+    out = []
+    for kind, name in named:
+        item = registry.entry(kind, name)
+        out.append({"kind": kind, "name": name, "package": item.package,
+                    "version": item.version})
+    return out
 
 
 def _subset_sizes(study: _Study) -> list[int]:
@@ -423,7 +447,34 @@ def _fit_pipelines(study: _Study, pool, files, resume: bool) -> None:
 
 
 # -- step 4: results and report --------------------------------------------------------------
-def _write_results(study: _Study, finished: str | None, status: str) -> Path:
+def _verdict_groups(study: _Study) -> tuple[np.ndarray | None, str]:
+    """Group label of every sample for the grouped bootstrap: the unit the split dealt out
+    whole (subjects, sequences, references), else None (samples resampled alone)."""
+    kind = study.cfg.split.kind
+    labels = {"subject": "subjects", "sequence": "sequences",
+              "reference": "reference_index"}.get(kind)
+    if labels is None or study.ds is None:
+        return None, "samples"
+    return np.asarray(getattr(study.ds, labels)), kind
+
+
+def _verdicts(study: _Study) -> dict | None:
+    """The study's verdicts (:mod:`hybridforce.results.comparison`), or None if they
+    cannot be computed (logged; the results are kept either way)."""
+    from hybridforce.results import load_study_results
+    from hybridforce.results.comparison import study_verdicts
+
+    groups, resampling = _verdict_groups(study)
+    try:
+        return study_verdicts(load_study_results(study.out), groups=groups,
+                              resampling=resampling, seed=int(study.cfg.split.seed))
+    except (InputError, ValueError) as exc:
+        logger.warning("no verdicts: %s", exc)
+        return None
+
+
+def _write_results(study: _Study, finished: str | None, status: str,
+                   verdicts: dict | None = None) -> Path:
     cfg = study.cfg
     study_section = {"name": cfg.name, "description": cfg.description,
                      "config_file": str(study.file), "started": study.started,
@@ -433,7 +484,7 @@ def _write_results(study: _Study, finished: str | None, status: str) -> Path:
     document = entries.results_document(
         study=study_section, dataset=study.sections["dataset"],
         target=study.sections["target"], split=study.sections["split"],
-        environment=study.sections["environment"], pipelines=pipelines)
+        environment=study.sections["environment"], pipelines=pipelines, verdicts=verdicts)
     return entries.write_results(study.out, document)
 
 
@@ -452,7 +503,8 @@ def _resolved_config(cfg: StudyConfig, file: Path, ds_path: Path, executor) -> s
 def _finish(study: _Study) -> Path:
     from hybridforce.results import format_results, load_study_results
 
-    path = _write_results(study, _now(), "complete")
+    _write_results(study, _now(), "complete")
+    path = _write_results(study, _now(), "complete", _verdicts(study))
     logger.info("wrote %s", path)
     logger.info("\n%s", format_results(load_study_results(study.out)))
     if study.cfg.report.enabled:

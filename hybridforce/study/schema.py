@@ -157,16 +157,25 @@ class DatasetSpec(_Model):
 class SplitSpec(_Model):
     """How samples are divided into train, validation and test sets."""
 
-    kind: Literal["random", "time", "subject", "sequence", "reference"] = Field(
+    kind: Literal["random", "time", "subject", "sequence", "reference", "file"] = Field(
         "random", description="random: samples independently (the paper's phantom protocol); "
         "time: by acquisition time, the earliest to train and the latest to test (a model "
         "meeting later acquisitions of the same set-up); "
         "subject: whole subjects (unseen subjects in test); sequence: whole time series; "
-        "reference: all pairs of one reference volume together.")
+        "reference: all pairs of one reference volume together; "
+        "file: exactly the lists of a published split file (see 'path').")
     ratios: tuple[Float, Float, Float] = Field(
         (0.8, 0.1, 0.1), description="Fractions [train, val, test], summing to 1 (of samples "
-        "or of groups).")
-    seed: Int = Field(0, ge=0, description="Seed of the shuffle.")
+        "or of groups); ignored by kind 'file'.")
+    seed: Int = Field(0, ge=0, description="Seed of the shuffle (kind 'file': only of the "
+                      "nested training subsets of 'train_sizes').")
+    path: str | None = Field(
+        None, description="kind 'file' (required there, refused otherwise): the split file, "
+        "relative to the working directory: JSON or YAML (.json, .yaml, .yml) mapping "
+        "'train', 'val' (optional) and 'test' to lists of samples, or CSV (.csv) with the "
+        "columns 'sample' (or 'index', or 'name') and 'split' (train, val or test). A "
+        "sample is a 0-based row index of the data set or its name (/samples/name); a "
+        "sample in no list is not used.")
     test_subjects: list[Int] | None = Field(
         None, description="kind 'subject': these subject ids form the test set (the ratios "
         "then divide the others into train and val).")
@@ -187,6 +196,15 @@ class SplitSpec(_Model):
     def _subjects_only_for_subject_split(self):
         if self.test_subjects is not None and self.kind != "subject":
             raise ValueError("test_subjects needs kind: subject")
+        return self
+
+    @model_validator(mode="after")
+    def _path_only_for_file_split(self):
+        if self.kind == "file" and self.path is None:
+            raise ValueError("kind: file needs 'path', the split file")
+        if self.kind != "file" and self.path is not None:
+            raise ValueError(f"a split 'path' needs kind: file (kind {self.kind!r} computes "
+                             "its own lists)")
         return self
 
 

@@ -29,10 +29,12 @@ dataset:
   # path: data/phantom.h5
 
 split:
-  kind: random                      # random | subject | sequence | reference
+  kind: random                      # random | time | subject | sequence | reference | file
   ratios: [0.8, 0.1, 0.1]           # train, val, test; sums to 1
   seed: 0
   # test_subjects: [16]             # kind: subject only
+  # A published split instead: kind: file, path: splits/paper.json (lists train, val, test
+  # of sample indices or names: JSON, YAML or a CSV of sample,split; ratios are ignored).
 
 pipelines:
   # A hybrid pipeline: feature stages (names or {name: {param: value}}) + an estimator.

@@ -209,7 +209,23 @@ def _key_lines(root, cfg: StudyConfig) -> dict[str, int]:
         lines[format_key(("pipelines", i, "cnn", "architecture"))] = _line_of(
             root, ("pipelines", i, "cnn", "architecture"))
     lines["dataset.path"] = _line_of(root, ("dataset", "path"))
+    lines["split.path"] = _line_of(root, ("split", "path"))
     return lines
+
+
+def _split_file_problems(split_path: str, line: int | None) -> list:
+    """``split.path`` missing, or not a readable split file (its form only: the indices and
+    names are checked against the data set when the study runs)."""
+    from hybridforce.data.splits import load_split_file
+
+    if not Path(split_path).exists():
+        return [(line, "split.path", f"no such split file {split_path!r} (relative to "
+                 f"{Path.cwd()})")]
+    try:
+        load_split_file(split_path)
+    except InputError as exc:
+        return [(line, "split.path", str(exc))]
+    return []
 
 
 def validate_study_file(path: str | os.PathLike, *, check_data: bool = True) -> StudyConfig:
@@ -220,7 +236,8 @@ def validate_study_file(path: str | os.PathLike, *, check_data: bool = True) -> 
     path : str or Path
         The study YAML.
     check_data : bool
-        Also require that ``dataset.path`` (when given) exists.
+        Also require that ``dataset.path`` (when given) exists, and that ``split.path``
+        (kind ``file``) is a readable split file.
 
     Returns
     -------
@@ -239,6 +256,8 @@ def validate_study_file(path: str | os.PathLike, *, check_data: bool = True) -> 
         problems.append((lines.get("dataset.path"), "dataset.path",
                          f"no such dataset file {cfg.dataset.path!r} (relative to "
                          f"{Path.cwd()})"))
+    if check_data and cfg.split.path is not None:
+        problems.extend(_split_file_problems(cfg.split.path, lines.get("split.path")))
     if problems:
         raise _problem_block(path, problems)
     return cfg

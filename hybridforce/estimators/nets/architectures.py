@@ -13,6 +13,10 @@ surfcnn_mip    2D      2, shared ``(2, Y, X)``: maximum-intensity projections al
 surfcnn_depth  2D      2, shared ``(2, Y, X)``: argmax-depth maps divided by Z
 ============== ======= ========= ============================================================
 
+A plugin architecture (:mod:`hybridforce.plugins`, group ``hybridforce.architectures``)
+reads the pair itself: ``(2, Z, Y, X)``, reference and deformed volume, on the network's
+grid; what it makes of them is its own business.
+
 This module is free of torch so that names and inputs can be checked without loading it.
 """
 
@@ -24,7 +28,8 @@ import numpy as np
 
 from hybridforce.features.surfaces import max_intensity_projection, surface_depth_map
 
-__all__ = ["Architecture", "ARCHITECTURES", "prepare_input", "network_input_shape"]
+__all__ = ["Architecture", "ARCHITECTURES", "architecture", "architecture_names",
+           "prepare_input", "network_input_shape"]
 
 
 @dataclass(frozen=True)
@@ -42,17 +47,21 @@ class Architecture:
         otherwise one path on a single combined channel.
     description : str
         One line for reports.
+    plugin : Plugin or None
+        The package that provides the network class (None for the built-in ones).
     """
 
     name: str
     spatial_dims: int
     siamese: bool
     description: str
+    plugin: object = None
 
     @property
     def in_channels(self) -> int:
-        """Channels of the network input: 2 for Siamese variants, 1 otherwise."""
-        return 2 if self.siamese else 1
+        """Channels of the network input: 2 for Siamese variants and plugins (the pair),
+        1 otherwise."""
+        return 2 if self.siamese or self.plugin is not None else 1
 
 
 #: Variant name -> :class:`Architecture`.
@@ -72,9 +81,37 @@ ARCHITECTURES: dict[str, Architecture] = {
 }
 
 
-def network_input_shape(architecture: str, volume_shape) -> tuple[int, ...]:
+def architecture_names() -> list[str]:
+    """Built-in and plugin architecture names (built-ins first)."""
+    from hybridforce.plugins import plugins
+
+    return list(ARCHITECTURES) + sorted(n for n in plugins("architecture")
+                                        if n not in ARCHITECTURES)
+
+
+def architecture(name: str) -> Architecture:
+    """The built-in variant ``name``, or a plugin's (3D, reading the pair as it is).
+
+    Raises
+    ------
+    InputError
+        Neither (with the nearest valid name).
+    """
+    from hybridforce.errors import look_up_option
+    from hybridforce.plugins import find_plugin
+
+    if name in ARCHITECTURES:
+        return ARCHITECTURES[name]
+    plugin = find_plugin("architecture", name)
+    if plugin is None:
+        look_up_option(str(name), architecture_names(), what="CNN architecture")
+    return Architecture(name, 3, False, f"{plugin.value} (package {plugin.package} "
+                        f"{plugin.version})".strip(), plugin)
+
+
+def network_input_shape(architecture_name: str, volume_shape) -> tuple[int, ...]:
     """Shape ``(C, *spatial)`` of one network input for pairs of volumes ``(Z, Y, X)``."""
-    arch = ARCHITECTURES[architecture]
+    arch = architecture(architecture_name)
     z, y, x = (int(s) for s in volume_shape)
     spatial = (z, y, x) if arch.spatial_dims == 3 else (y, x)
     return (arch.in_channels, *spatial)
@@ -86,7 +123,7 @@ def prepare_input(architecture: str, pairs: np.ndarray) -> np.ndarray:
     Parameters
     ----------
     architecture : str
-        A key of :data:`ARCHITECTURES`.
+        A key of :data:`ARCHITECTURES`; any other name (a plugin's) gets the pairs.
     pairs : ndarray of shape (k, 2, Z, Y, X)
         Channel 0 the reference, channel 1 the deformed volume, intensities in [0, 1].
 
@@ -110,8 +147,8 @@ def prepare_input(architecture: str, pairs: np.ndarray) -> np.ndarray:
     elif architecture == "surfcnn_depth":
         project = surface_depth_map
         scale = 1.0 / pairs.shape[2]
-    else:
-        raise KeyError(architecture)
+    else:       # a plugin architecture reads the pair itself
+        return np.ascontiguousarray(pairs)
     maps = np.stack([np.stack([project(ref), project(dfm)])
                      for ref, dfm in zip(reference, deformed)])
     return (maps * np.float32(scale)).astype(np.float32, copy=False)

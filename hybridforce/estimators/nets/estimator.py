@@ -43,7 +43,7 @@ from sklearn.utils.validation import check_is_fitted
 
 from hybridforce.errors import InputError, look_up_option
 from hybridforce.estimators.nets import runtime
-from hybridforce.estimators.nets.architectures import ARCHITECTURES, network_input_shape
+from hybridforce.estimators.nets.architectures import architecture, network_input_shape
 from hybridforce.estimators.nets.data import (
     as_pairs,
     check_pairs,
@@ -61,6 +61,30 @@ __all__ = ["CNNForceEstimator"]
 logger = logging.getLogger(__name__)
 
 _STATE_PREFIX = "network."
+
+
+def _plugin_network(arch, grid, n_outputs: int, params: dict) -> torch.nn.Module:
+    """A plugin architecture's module for pairs on ``grid``, its output shape checked on a
+    batch of one (so that a wrong module is one line before training, not a loss error)."""
+    cls = arch.plugin.load()
+    where = f"CNN architecture {arch.name!r} of package {arch.plugin.package}"
+    pair_shape = (2, *(int(s) for s in grid))
+    try:
+        network = cls(pair_shape=pair_shape, n_outputs=n_outputs, **params)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{where}: {type(exc).__name__}: {exc}") from None
+    if not isinstance(network, torch.nn.Module):
+        raise InputError(f"{where}: built a {type(network).__name__}, not a torch.nn.Module")
+    with torch.no_grad():
+        was = network.training
+        network.eval()
+        out = network(torch.zeros((1, *pair_shape)))
+        network.train(was)
+    if tuple(getattr(out, "shape", ())) != (1, n_outputs):
+        raise InputError(f"{where}: a batch of shape {(1, *pair_shape)} gave an output of "
+                         f"shape {tuple(getattr(out, 'shape', ()))}, expected "
+                         f"{(1, n_outputs)}")
+    return network
 
 #: Values of ``stopped_by_``.
 STOP_REASONS = ("early_stopping", "budget", "max_epochs")
@@ -115,11 +139,19 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
     Parameters
     ----------
     architecture : {"siamcnn", "diffcnn_minus", "diffcnn_plus", "surfcnn_mip", \
-"surfcnn_depth"}
-        Network variant; see :data:`hybridforce.estimators.nets.ARCHITECTURES`.
+"surfcnn_depth"} or str
+        Network variant; see :data:`hybridforce.estimators.nets.ARCHITECTURES`, or the name
+        of a plugin architecture (entry-point group ``hybridforce.architectures``, see
+        :mod:`hybridforce.plugins`): a ``torch.nn.Module`` class built as
+        ``cls(pair_shape=(2, Z, Y, X), n_outputs=m, **network_params)`` on the network's
+        grid, whose forward maps float32 pairs ``(B, 2, Z, Y, X)`` to ``(B, m)``.
+    network_params : dict or None
+        Constructor parameters of a plugin architecture's module (None for the built-in
+        ones, which ``width``, ``n_blocks`` and ``concat_after`` describe).
     width : int
         Channels of the initial convolution (16: the paper's layout, 1.67 M parameters
-        for SIAMCNN).
+        for SIAMCNN); built-in architectures only, like ``n_blocks`` and
+        ``concat_after``.
     n_blocks : int
         Bottleneck residual blocks in all.
     concat_after : int
@@ -215,7 +247,8 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         Device the network lives on.
     """
 
-    def __init__(self, architecture: str = "siamcnn", *, width: int = 16, n_blocks: int = 9,
+    def __init__(self, architecture: str = "siamcnn", *, network_params: dict | None = None,
+                 width: int = 16, n_blocks: int = 9,
                  concat_after: int = 5, learning_rate: float = 1e-4, batch_size: int = 16,
                  max_epochs: int = 30, patience: int = 10, lr_patience: int = 4,
                  lr_factor: float = 0.5, tol: float = 1e-4, weight_decay: float = 0.0,
@@ -225,6 +258,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                  n_threads: int | None = None,
                  input_shape: tuple[int, int, int] | None = None, random_state: int = 0):
         self.architecture = architecture
+        self.network_params = network_params
         self.width = width
         self.n_blocks = n_blocks
         self.concat_after = concat_after
@@ -247,7 +281,8 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         self.random_state = random_state
 
     _parameter_constraints: dict = {
-        "architecture": [StrOptions(set(ARCHITECTURES))],
+        "architecture": [str],
+        "network_params": [dict, None],
         "width": [Interval(Integral, 1, None, closed="left")],
         "n_blocks": [Interval(Integral, 1, None, closed="left")],
         "concat_after": [Interval(Integral, 0, None, closed="left")],
@@ -286,7 +321,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
     def _check_params(self) -> None:
         """Validate the constructor parameters; raise :class:`InputError` naming the bad one."""
         if isinstance(self.architecture, str):
-            look_up_option(self.architecture, ARCHITECTURES, what="CNN architecture")
+            self._check_network_params(architecture(self.architecture))
         if isinstance(self.precision, str):
             look_up_option(self.precision, runtime.PRECISIONS, what="CNN precision")
         if isinstance(self.memory_format, str):
@@ -314,12 +349,49 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         if self.device != "auto":
             runtime.resolve_device(self.device)       # InputError for a device not here
 
+    def _check_network_params(self, arch) -> None:
+        """``network_params`` only for a plugin architecture, and then keywords of its
+        module's constructor (the nearest one suggested)."""
+        params = self.network_params or {}
+        if not isinstance(params, dict):
+            raise InputError(f"The 'network_params' parameter of CNNForceEstimator must be a "
+                             f"mapping or None. Got {params!r} instead.")
+        if arch.plugin is None:
+            if params:
+                raise InputError(f"network_params: the built-in architecture {arch.name!r} "
+                                 "takes width, n_blocks and concat_after instead (network_params "
+                                 "is for plugin architectures)")
+            return
+        import inspect
+
+        from hybridforce.errors import nearest_name
+
+        module = arch.plugin.load()
+        if not (isinstance(module, type) and issubclass(module, torch.nn.Module)):
+            raise InputError(f"CNN architecture {arch.name!r} of package {arch.plugin.package}: "
+                             f"{arch.plugin.value} is not a torch.nn.Module class")
+        signature = inspect.signature(module.__init__).parameters
+        if any(p.kind is p.VAR_KEYWORD for p in signature.values()):
+            return
+        valid = set(signature) - {"self", "pair_shape", "n_outputs"}
+        for key in ("pair_shape", "n_outputs"):
+            if key not in signature:
+                raise InputError(f"CNN architecture {arch.name!r} of package "
+                                 f"{arch.plugin.package}: its constructor must take {key!r}")
+        for key in params:
+            if key not in valid:
+                hint = nearest_name(key, valid)
+                raise InputError(f"network_params: unknown parameter {key!r} of "
+                                 f"{arch.plugin.value}"
+                                 f"{f'; did you mean {hint!r}?' if hint else ''} (valid: "
+                                 f"{', '.join(sorted(valid)) or 'none'})")
+
     def _check_machine(self) -> None:
         """What this machine must offer: the device, and a forced channels-last layout that
         passes its self-check (checked when a study is validated and before training)."""
         device = runtime.resolve_device(self.device)
         runtime.check_memory_format(self.memory_format,
-                                    ARCHITECTURES[self.architecture].spatial_dims, device)
+                                    architecture(self.architecture).spatial_dims, device)
 
     def _grid(self, volume_shape) -> tuple[int, int, int]:
         """The grid the network reads for pairs on ``volume_shape``: ``input_shape`` when
@@ -341,12 +413,16 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         read on the grid ``input_shape`` when given, with ``n_outputs`` outputs (3 for
         forces) and an identity target scaler; ``fit`` calls it, and a benchmark can time a
         network without training it."""
-        arch = ARCHITECTURES[self.architecture]
+        arch = architecture(self.architecture)
         grid = self._grid(volume_shape)
         device = runtime.resolve_device(self.device) if device is None else device
-        network = ForceResNet(spatial_dims=arch.spatial_dims, siamese=arch.siamese,
-                              width=int(self.width), n_blocks=int(self.n_blocks),
-                              concat_after=int(self.concat_after), n_outputs=int(n_outputs))
+        if arch.plugin is None:
+            network = ForceResNet(spatial_dims=arch.spatial_dims, siamese=arch.siamese,
+                                  width=int(self.width), n_blocks=int(self.n_blocks),
+                                  concat_after=int(self.concat_after),
+                                  n_outputs=int(n_outputs))
+        else:
+            network = _plugin_network(arch, grid, int(n_outputs), self.network_params or {})
         self.network_ = network.to(device)
         self._memory_format = torch.contiguous_format
         self.device_ = str(device)
@@ -418,7 +494,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
         precision = runtime.resolve_precision(self.precision, device, self.architecture,
                                               self.mixed_precision)
         fmt = runtime.training_memory_format(
-            self.architecture, ARCHITECTURES[self.architecture].spatial_dims, device,
+            self.architecture, architecture(self.architecture).spatial_dims, device,
             precision, self.memory_format)
         network.to(memory_format=fmt)
         self._memory_format = fmt
@@ -511,7 +587,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
             network.eval()
         fmt = getattr(self, "_memory_format", torch.contiguous_format)
         if fast_layout:
-            arch = ARCHITECTURES[self.architecture]
+            arch = architecture(self.architecture)
             fmt = runtime.inference_memory_format(arch.spatial_dims, device, arch.siamese,
                                                   getattr(self, "memory_format", "auto"))
         if getattr(self, "_memory_format", torch.contiguous_format) != fmt:
@@ -568,6 +644,8 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
             "stopped_by": self.stopped_by_,
             "precision": self.precision_,
             "memory_format": self.memory_format_,
+            "plugin": None if architecture(self.architecture).plugin is None else
+            architecture(self.architecture).plugin.record(),
             "train_time_s": self.train_time_s_,
             "n_epochs": self.n_epochs_,
             "best_epoch": self.best_epoch_,
@@ -591,6 +669,10 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
             params = dict(config["params"])
             if isinstance(params.get("input_shape"), list):  # JSON has no tuples
                 params["input_shape"] = tuple(params["input_shape"])
+            if config.get("plugin") is not None:
+                from hybridforce.plugins import check_recorded
+
+                check_recorded(config["plugin"], "CNN model")
             est = cls(**params)  # saved before input_shape: None, the data's grid
             try:
                 device = runtime.resolve_device(est.device)
