@@ -227,7 +227,7 @@ def _cmd_view(args):
 # --- study ----------------------------------------------------------------------------------
 def _add_study(sub):
     p = sub.add_parser("study", help="comparative studies from pipeline YAMLs")
-    ssub = p.add_subparsers(dest="study_command", metavar="{run,validate,init}")
+    ssub = p.add_subparsers(dest="study_command", metavar="{run,validate,init,compare}")
     ssub.required = True
     r = ssub.add_parser("run", help="run a study and write results.json and report.pdf")
     r.add_argument("file", help="study YAML")
@@ -241,6 +241,12 @@ def _add_study(sub):
                    "YAML (auto: the measured one, channels-last only where this CPU's "
                    "self-check passes)")
     r.set_defaults(func=_cmd_study_run)
+    c = ssub.add_parser("compare", help="compare the pipelines of two finished studies on "
+                        "the test samples they share (intervals, paired tests)")
+    c.add_argument("a", help="first study folder")
+    c.add_argument("b", help="second study folder")
+    c.add_argument("--json", action="store_true", help="print one JSON object")
+    c.set_defaults(func=_cmd_study_compare)
     v = ssub.add_parser("validate", help="check a study YAML without running it")
     v.add_argument("file", help="study YAML")
     v.set_defaults(func=_cmd_study_validate)
@@ -248,6 +254,22 @@ def _add_study(sub):
     i.add_argument("file", nargs="?", default="study.yaml", help="where to write it")
     i.add_argument("--force", action="store_true", help="overwrite an existing file")
     i.set_defaults(func=_cmd_study_init)
+
+
+def _cmd_study_compare(args):
+    from hybridforce.results.comparison import compare_study_folders
+    from hybridforce.results.table import describe_verdicts, format_table, verdicts_table
+
+    verdicts = compare_study_folders(args.a, args.b)
+    if args.json:
+        _print_json(verdicts)
+        return 0
+    print(format_table(verdicts_table(verdicts)))
+    print(describe_verdicts(verdicts))
+    n_a, n_b = verdicts["n_test"]
+    print(f"test samples: {n_a} in {args.a}, {n_b} in {args.b}, {verdicts['n_samples']} "
+          "shared (compared)")
+    return 0
 
 
 def _cmd_study_run(args):
@@ -296,6 +318,7 @@ def _add_predict(sub):
 def _cmd_predict(args):
     from hybridforce.prediction import (
         check_predictions_output,
+        format_metrics,
         predict_dataset,
         write_predictions_csv,
     )
@@ -305,10 +328,8 @@ def _cmd_predict(args):
     result = predict_dataset(args.model, args.dataset, pipeline=args.pipeline)
     path = write_predictions_csv(result, args.output, overwrite=args.force)
     print(f"wrote {path} ({len(result['index'])} estimates by {result['pipeline']})")
-    if result["metrics"] is not None:
-        shown = {k: v for k, v in result["metrics"].items()
-                 if isinstance(v, (int, float)) and not isinstance(v, bool)}
-        print("metrics: " + ", ".join(f"{k} {v:.4g}" for k, v in shown.items()))
+    for line in format_metrics(result):
+        print(line)
 
 
 # --- report ---------------------------------------------------------------------------------

@@ -97,7 +97,7 @@ class Plugin:
                 "package": self.package, "version": self.version}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _load(kind: str, name: str, value: str, package: str, version: str) -> type:
     module, _, attribute = value.partition(":")
     try:

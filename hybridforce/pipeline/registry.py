@@ -31,8 +31,8 @@ A plugin may not take a built-in's name (it is ignored, with a warning).
 from __future__ import annotations
 
 import inspect
-from collections.abc import Callable, Mapping
 import logging
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 

@@ -39,7 +39,11 @@ from hybridforce.targets import Target
 from hybridforce.verdicts import bootstrap_mean_interval, holm, paired_difference, run_spread
 
 __all__ = ["CONFIDENCE", "ALPHA", "N_RESAMPLES", "Candidate", "candidates", "compare",
-           "study_verdicts", "compare_studies", "tied_with_best"]
+           "study_verdicts", "compare_studies", "compare_study_folders", "tied_with_best",
+           "GROUP_LABELS"]
+
+#: Split kind -> the data set's array of the units it deals out whole.
+GROUP_LABELS = {"subject": "subjects", "sequence": "sequences", "reference": "reference_index"}
 
 #: Confidence of every interval.
 CONFIDENCE = 0.95
@@ -214,7 +218,11 @@ def compare_studies(a: StudyResults, b: StudyResults, *, groups=None,
         raise InputError(f"{a.study_dir} and {b.study_dir} ran on different data sets "
                          f"(fingerprints {fa!r} and {fb!r}); a comparison needs the same "
                          "samples")
-    names = [a.name, b.name] if a.name != b.name else [f"{a.name}(A)", f"{b.name}(B)"]
+    names = [a.name, b.name]
+    if names[0] == names[1]:                  # one study run twice: name them by folder
+        names = [a.study_dir.name, b.study_dir.name]
+        if names[0] == names[1]:
+            names = [f"{a.name}(A)", f"{b.name}(B)"]
     cands = candidates(a, prefix=f"{names[0]}:") + candidates(b, prefix=f"{names[1]}:")
     if not cands:
         raise InputError("neither study has test predictions to compare")
@@ -232,3 +240,33 @@ def compare_studies(a: StudyResults, b: StudyResults, *, groups=None,
     out["studies"] = [str(a.study_dir), str(b.study_dir)]
     out["n_test"] = [int(a.split.get("n_test") or 0), int(b.split.get("n_test") or 0)]
     return out
+
+
+def _shared_groups(a: StudyResults, b: StudyResults):
+    """Group labels for two studies split the same grouped way, read from their data set
+    file when it is still where the results say (else samples are resampled alone)."""
+    kind = a.split.get("kind")
+    if kind != b.split.get("kind") or kind not in GROUP_LABELS:
+        return None, "samples"
+    path = a.dataset.get("path")
+    if not path or not __import__("os").path.isfile(path):
+        return None, "samples"
+    from hybridforce.data import load_dataset
+
+    ds = load_dataset(path)
+    try:
+        if ds.fingerprint != a.dataset.get("fingerprint"):
+            return None, "samples"
+        return np.asarray(getattr(ds, GROUP_LABELS[kind])), kind
+    finally:
+        ds.close()
+
+
+def compare_study_folders(a_dir, b_dir, **options) -> dict:
+    """:func:`compare_studies` of two study folders, resampling whole groups when both
+    split their (shared) data set by the same kind of group."""
+    from hybridforce.results.reader import load_study_results
+
+    a, b = load_study_results(a_dir), load_study_results(b_dir)
+    groups, resampling = _shared_groups(a, b)
+    return compare_studies(a, b, groups=groups, resampling=resampling, **options)

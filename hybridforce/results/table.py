@@ -6,6 +6,13 @@ Rows are pipelines, best first by the target's headline test metric (the lowest 
 force); repeats of a pipeline are aggregated as mean ± std over the repeats, and a pipeline
 smoothed on sequences gets a second row ``<name> (smoothed)``. Printed precision: errors
 with 2 decimals (mN for force), aCC / rMAE / R² with 3, times in s and ms with 2.
+
+Where the study recorded its verdicts (:mod:`~hybridforce.results.comparison`), every test
+MAE is followed by its 95 % bootstrap interval and by the difference from the best pipeline
+on the same test samples, with that difference's interval and the Holm-corrected paired
+p-value. The best cells of the test-error columns are then those of every pipeline that
+the paired test cannot tell from the best: one bold row means a resolved winner, several
+mean a tie, and a single number never claims more than the test supports.
 """
 
 from __future__ import annotations
@@ -22,7 +29,7 @@ from hybridforce.targets import Target
 
 __all__ = ["Table", "format_number", "mean_std", "plus_minus", "ranked_pipelines",
            "results_table", "format_table", "format_results", "failed_runs", "mark_best",
-           "error_columns", "kind_label"]
+           "error_columns", "kind_label", "verdicts_table", "describe_verdicts", "format_p"]
 
 _MISSING = "–"
 
@@ -96,10 +103,17 @@ def _unit_label(unit: str) -> str:
     return {"um": "µm", "deg": "°"}.get(unit, unit)
 
 
-def _columns(target: Target):
-    """(header, split, key, decimals, lower is better or None) of the numeric columns."""
-    columns = [(f"Test {header}", "test", key, digits, True)
-               for header, key, digits in error_columns(target)]
+def _columns(target: Target, verdicts: bool = False):
+    """(header, split, key, decimals, lower is better or None) of the numeric columns;
+    with ``verdicts``, each test MAE is followed by its interval and its difference from
+    the best (keys ``ci:<g>`` and ``vs:<g>`` of error group g, not ranked)."""
+    columns = []
+    for g, (header, key, digits) in enumerate(error_columns(target)):
+        columns.append((f"Test {header}", "test", key, digits, True))
+        if verdicts:
+            columns += [("95 % CI", "verdict", f"ci:{g}", digits, None),
+                        ("vs best: Δ [95 % CI], p (Holm)", "verdict", f"vs:{g}", digits,
+                         None)]
     columns += [("aCC", "test", "acc", 3, False), ("rMAE", "test", "rmae", 3, True),
                 ("R²", "test", "r2", 3, False)]
     header, key, digits = error_columns(target)[0]
@@ -111,6 +125,41 @@ def _columns(target: Target):
 
 def _run_value(run: PipelineRun, split, key):
     return run.metric(split, key) if split else run.get(key)
+
+
+def _verdict_rows(verdicts: dict | None) -> list[dict[str, dict]]:
+    """Per error group, the verdict row of every compared pipeline by its table label."""
+    if not verdicts:
+        return []
+    return [{row["name"]: row for row in block["pipelines"]}
+            for block in verdicts.get("groups") or []]
+
+
+def format_p(p, *, named: bool = True) -> str:
+    """A p-value as printed: ``p=0.23``, ``p=0.004``, ``p<0.001`` (without ``p`` when not
+    ``named``: ``0.23``, ``<0.001``)."""
+    if p is None:
+        text = "=–"
+    elif p < 0.001:
+        text = "<0.001"
+    else:
+        text = f"={p:.3f}" if p < 0.01 else f"={p:.2f}"
+    return "p" + text if named else text.lstrip("=")
+
+
+def _verdict_cell(rows: list[dict[str, dict]], label: str, key: str, digits: int) -> str:
+    kind, _, g = key.partition(":")
+    row = rows[int(g)].get(label) if int(g) < len(rows) else None
+    if row is None:
+        return _MISSING
+    if kind == "ci":
+        mae = row["mae"]
+        return f"[{format_number(mae['low'], digits)}, {format_number(mae['high'], digits)}]"
+    vs = row.get("vs_best")
+    if vs is None:
+        return "best"
+    return (f"{float(vs['mean_difference']):+.{digits}f} [{format_number(vs['low'], digits)}, "
+            f"{format_number(vs['high'], digits)}], {format_p(vs.get('p_holm'))}")
 
 
 def _cell(runs: list[PipelineRun], split, key, digits) -> tuple[str, float | None]:
@@ -156,7 +205,8 @@ def results_table(study: StudyResults) -> Table:
     """One row per pipeline, best first, and one per smoothed pipeline (see the module
     docstring). ``Runs`` counts the finished runs; pipelines with no finished run follow,
     marked ``failed``."""
-    columns = _columns(study.target)
+    verdict_rows = _verdict_rows(study.verdicts)
+    columns = _columns(study.target, bool(verdict_rows))
     table = Table(header=["Pipeline", "Kind", "Runs"] + [c[0] for c in columns], rows=[])
     ranking: dict[int, list[float | None]] = {}
     lower = {3 + i: c[4] for i, c in enumerate(columns) if c[4] is not None}
@@ -167,6 +217,9 @@ def results_table(study: StudyResults) -> Table:
         for label, split_of in variants:
             row = [label, kind_label(runs), str(len(runs))]
             for i, (_, split, key, digits, lower_is_better) in enumerate(columns):
+                if split == "verdict":
+                    row.append(_verdict_cell(verdict_rows, label, key, digits))
+                    continue
                 split = split_of(split) if split == "test" else split
                 text, value = _cell(runs, split, key, digits)
                 row.append(text)
@@ -174,12 +227,72 @@ def results_table(study: StudyResults) -> Table:
                     ranking.setdefault(3 + i, []).append(value)
             table.rows.append(row)
     mark_best(table, ranking, lower)
+    if verdict_rows:
+        _mark_ties(table, columns, verdict_rows)
     done = {name for name, _ in ranked_pipelines(study)}
     for name, runs in study.groups().items():
         if name not in done:
             table.rows.append([name, runs[0].kind, str(len(runs)), "failed"]
                               + [""] * (len(columns) - 1))
     return table
+
+
+def _mark_ties(table: Table, columns, verdict_rows: list[dict[str, dict]]) -> None:
+    """Best cells of the test-error columns: every pipeline tied with the best by the paired
+    test (module docstring), in place of the bare minimum; aCC, rMAE and R² follow the
+    first error group."""
+    if len(table.rows) < 2:
+        return
+    mae = [3 + i for i, c in enumerate(columns) if c[1] == "test" and c[2].startswith("mae_")]
+    others = [3 + i for i, c in enumerate(columns)
+              if c[1] == "test" and not c[2].startswith("mae_")]
+    for g, column in enumerate(mae):
+        rows = verdict_rows[min(g, len(verdict_rows) - 1)]
+        tied = {r for r, row in enumerate(table.rows)
+                if rows.get(row[0], {}).get("tied_with_best")}
+        for c in [column] + (others if g == 0 else []):
+            table.best = {cell for cell in table.best if cell[1] != c} | {(r, c) for r in tied}
+
+
+def verdicts_table(verdicts: dict) -> Table:
+    """The differences that are real: one row per pipeline and error group, best first,
+    with its mean test error and interval, the difference from the best with its interval,
+    the corrected p-value, and whether the paired test tells it from the best."""
+    table = Table(header=["Pipeline", "Error", "Test MAE", "95 % CI", "Δ vs best",
+                          "95 % CI of Δ", "p (Holm)", "verdict"], rows=[])
+    for block in verdicts.get("groups") or []:
+        unit = _unit_label(block["unit"])
+        for row in block["pipelines"]:
+            mae, vs = row["mae"], row.get("vs_best")
+            if vs is None:
+                verdict = "best"
+            elif row.get("tied_with_best"):
+                verdict = "not distinguishable from the best"
+            else:
+                verdict = "worse than the best"
+            cells = [row["name"], f"{block['name']} ({unit})", format_number(mae["mean"], 2),
+                     f"[{format_number(mae['low'], 2)}, {format_number(mae['high'], 2)}]"]
+            if vs is None:
+                cells += ["–", "–", "–"]
+            else:
+                cells += [f"{float(vs['mean_difference']):+.2f}",
+                          f"[{format_number(vs['low'], 2)}, {format_number(vs['high'], 2)}]",
+                          format_p(vs.get("p_holm"), named=False)]
+            table.rows.append(cells + [verdict])
+            if row.get("tied_with_best"):
+                table.best.add((len(table.rows) - 1, 0))
+    return table
+
+
+def describe_verdicts(verdicts: dict) -> str:
+    """One sentence on how the verdicts were made (intervals, resampling, test)."""
+    unit = "samples" if verdicts.get("resampling") in (None, "samples") else \
+        f"whole {verdicts['resampling']}s ({verdicts.get('n_groups')} of them)"
+    return (f"{verdicts.get('n_samples')} test samples shared by every pipeline; "
+            f"{verdicts.get('confidence', 0.95):.0%} bootstrap intervals "
+            f"({verdicts.get('n_resamples')} resamples of {unit}); differences paired on "
+            "the same samples, two-sided Wilcoxon signed-rank test, Holm-corrected across "
+            f"pipelines, level {verdicts.get('alpha', 0.05):g}.")
 
 
 def format_table(table: Table) -> str:
@@ -210,6 +323,13 @@ def format_results(study: StudyResults) -> str:
     if any(run.converged is False for run in study.runs):
         lines.append("not converged: a CNN stopped by its time budget or epoch cap, not by "
                      "early stopping; its error says little about the architecture")
+    if study.verdicts and study.verdicts.get("groups"):
+        lines.append(describe_verdicts(study.verdicts))
+        for block in study.verdicts["groups"]:
+            tied = [r["name"] for r in block["pipelines"] if r.get("tied_with_best")]
+            if len(tied) > 1:
+                lines.append(f"{block['name']}: the paired test cannot tell "
+                             f"{', '.join(tied[1:])} from the best ({tied[0]})")
     floor = study.dataset.get("label_noise_mae_mN")
     if floor is not None:
         lines.append(f"label noise (labels vs noise-free forces): MAE {floor:.2f} mN, "

@@ -544,12 +544,21 @@ def run_study(file: str | os.PathLike, out: str | os.PathLike | None = None, res
     """
     file = Path(file)
     cfg = with_cnn_params(validate_study_file(file), cnn_params or {})
+    return run_config(cfg, file, out=out, resume=resume, executor=executor,
+                      scheduler=scheduler)
+
+
+def run_config(cfg: StudyConfig, source: str | os.PathLike, *,
+               out: str | os.PathLike | None = None, resume: bool = False,
+               executor: str | None = None, scheduler: str | None = None) -> Path:
+    """Run a validated configuration (:func:`run_study` without the file); ``source`` names
+    where it came from (a YAML file, ``"<python>"``) in the results and the log."""
     out = Path(out) if out is not None else Path("reports") / cfg.name
     _create_out(out)
     with study_lock(out):
         _prepare_out(out, resume, cfg.name)
-        _run_locked(_Study(cfg=cfg, file=file, out=out, started=_now()), resume, executor,
-                    scheduler)
+        _run_locked(_Study(cfg=cfg, file=Path(source), out=out, started=_now()), resume,
+                    executor, scheduler)
     return out
 
 
