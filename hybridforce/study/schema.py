@@ -27,6 +27,7 @@ import math
 from typing import Annotated, Any, Literal
 
 from pydantic import (
+    AliasChoices,
     BaseModel,
     BeforeValidator,
     ConfigDict,
@@ -329,7 +330,10 @@ class StudyConfig(_Model):
     pipelines: list[PipelineSpec] = Field(min_length=1, description="The compared pipelines.")
     metrics: MetricsSpec = Field(default_factory=MetricsSpec, description="Measurements.")
     repeats: Int = Field(1, ge=1, le=MAX_RUNS, description="Fits of every pipeline with seeds "
-                         "0..repeats-1 (ignored when 'seeds' is given).")
+                         "0..repeats-1 (ignored when 'seeds' is given); also written 'runs'. "
+                         "With several, the results give the spread of the test MAE across "
+                         "the runs beside its interval over the test samples.",
+                         validation_alias=AliasChoices("repeats", "runs"))
     seeds: list[Annotated[Int, Field(ge=0)]] | None = Field(
         None, min_length=1, max_length=MAX_RUNS, description="Explicit seeds (distinct, "
         "non-negative), one fit each.")
