@@ -259,7 +259,7 @@ def test_missing_results_is_a_clear_error(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("change, message", [
-    ({"schema_version": 3}, "schema_version 3 is not supported"),
+    ({"schema_version": 4}, "schema_version 4 is not supported"),
     ({"schema": "other.results"}, "schema 'other.results' is not 'hybridforce.results'"),
 ])
 def test_other_schema_is_a_clear_error(tmp_path, change, message):

@@ -196,6 +196,27 @@ class _PairFeatures(TransformerMixin, BaseEstimator):
         return np.concatenate([parts[f] for f in families])
 
 
+    @property
+    def computes_flow(self) -> bool:
+        """Whether the stage's features come from its 3D optical flow."""
+        return bool({"flow", "inversion"} & set(self.families_()))
+
+    def displacement(self, reference, deformed) -> tuple[np.ndarray, np.ndarray]:
+        """The stage's own optical flow of one pair: its voxel spacing, flow method and
+        parameters (what its features are computed from).
+
+        Returns
+        -------
+        flow : ndarray of shape (3, Z, Y, X), float32
+            ``(uz, uy, ux)`` in voxels, Lagrangian on the reference grid.
+        confidence : ndarray of shape (Z, Y, X)
+        """
+        self._check_params()
+        reference, deformed = check_pair(np.asarray(reference), np.asarray(deformed))
+        spacing = self.resolve_spacing(np.stack([reference, deformed])[None])
+        flow, confidence = self._flow(reference, deformed, spacing)
+        return np.asarray(flow, dtype=np.float32), np.asarray(confidence)
+
     def _flow(self, reference, deformed, spacing_mm):
         """Flow and confidence of one pair, in the pair's voxel spacing.
 

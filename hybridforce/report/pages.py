@@ -18,7 +18,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 from matplotlib.ticker import MaxNLocator
 
-from hybridforce.features.surfaces import surface_depth_map
+from hybridforce.report.example_page import example_pair_page
 from hybridforce.report.layout import (
     COMPONENT_COLORS,
     COMPONENTS,
@@ -33,6 +33,13 @@ from hybridforce.report.layout import (
     shorten,
     to_mN,
     write_key_values,
+)
+from hybridforce.report.length_scales import (
+    length_scale_bars,
+    length_scale_bounds,
+    length_scale_heatmap,
+    length_scale_rows,
+    use_heatmap,
 )
 from hybridforce.report.tables import (
     PAPER_LABEL,
@@ -480,26 +487,6 @@ def _coefficient_panel(ax, names, coef, *, standardized: bool):
     ax.set_title(f"linear coefficients ({shown} features)", fontsize=10, loc="left")
 
 
-def _length_scale_panel(ax, names, length_scales):
-    scales = np.atleast_2d(np.asarray(length_scales, dtype=float))
-    if scales.shape[1] != len(names) and scales.shape[0] == len(names):
-        scales = scales.T
-    keep = _top_features(names, scales.min(axis=0), largest=False)[::-1]
-    positions = np.arange(len(keep))
-    height = 0.8 / len(scales)
-    for j, row in enumerate(scales):  # one kernel per force component, or one shared
-        color = COMPONENT_COLORS[j] if len(scales) == 3 else "0.4"
-        ax.barh(positions - (j - (len(scales) - 1) / 2) * height, row[keep], height=height,
-                color=color)
-    ax.set_xscale("log")
-    ax.set_yticks(positions)
-    ax.set_yticklabels([shorten(names[i], 30) for i in keep], fontsize=7)
-    ax.set_xlabel("GP length-scale (standard deviations of the feature, log; "
-                  "shorter = more relevant)")
-    shown = f"shortest {len(keep)} of {scales.shape[1]}" if len(keep) < scales.shape[1] else "all"
-    ax.set_title(f"GP length-scales ({shown} features)", fontsize=10, loc="left")
-
-
 def _inversion_panel(ax, run: PipelineRun) -> None:
     arrays = run.predictions
     split = "test" if (arrays["split"] == SPLIT_CODES["test"]).any() else "all"
@@ -546,8 +533,14 @@ def _summary_items(summary: dict) -> list[str]:
 
 
 def interpretability_pages(study: StudyResults) -> list[Figure]:
-    """Linear coefficients, GP length-scales and Boussinesq–Cerruti estimates, per pipeline."""
+    """Linear coefficients, GP length-scales and Boussinesq–Cerruti estimates, per pipeline.
+
+    GP length-scales at the kernel's upper bound are marked and explained (see
+    :mod:`hybridforce.report.length_scales`); a target other than the force gets them as a
+    heat map of features × target columns.
+    """
     figures = []
+    target = study.target
     for name, runs in ranked_pipelines(study):
         run = runs[0]
         info = run.interpretability
@@ -557,14 +550,23 @@ def interpretability_pages(study: StudyResults) -> list[Figure]:
         coef = info.get("linear_coef_standardized" if standardized else "linear_coef")
         scales = info.get("gp_length_scales")
         panels: list[Callable] = []
+        notes: list[str] = []
         component_bars = False  # whether some bars are coloured by force component
         if names and coef is not None and np.size(coef) == 3 * len(names):
             panels.append(partial(_coefficient_panel, names=names, coef=coef,
                                   standardized=standardized))
             component_bars = True
+        heatmap = False
         if names and scales is not None and _fits(scales, len(names)):
-            panels.append(partial(_length_scale_panel, names=names, length_scales=scales))
-            component_bars |= np.size(scales) == 3 * len(names)
+            rows = length_scale_rows(scales, len(names))
+            bounds = length_scale_bounds(run)
+            if use_heatmap(target, len(rows)):
+                heatmap = True
+                panels.append(partial(_heatmap_panel, names=names, scales=rows,
+                                      target=target, bounds=bounds, notes=notes))
+            else:
+                panels.append(partial(_bars_panel, names=names, scales=rows,
+                                      bounds=bounds, notes=notes))
         if run.predictions is not None and "y_inversion" in run.predictions:
             panels.append(partial(_inversion_panel, run=run))
         inversion = info.get("inversion")
@@ -573,90 +575,43 @@ def interpretability_pages(study: StudyResults) -> list[Figure]:
             continue
         fig = new_page(study, f"Interpretability: {name}")
         width = 0.97 / max(len(panels), 1)
+        top = 0.8 if heatmap else 0.84   # a heat map has its column labels above
         for i, panel in enumerate(panels):
             # room on the left of each panel for the feature names
-            panel(fig.add_axes((0.03 + i * width + 0.12, 0.2, width - 0.16, 0.64)))
-        if component_bars:
+            panel(fig.add_axes((0.03 + i * width + 0.12, 0.2, width - 0.16, top - 0.2)))
+        if component_bars and target.name == "force":
             handles = [Patch(color=color, label=component)
                        for color, component in zip(COMPONENT_COLORS, COMPONENTS, strict=True)]
             fig.legend(handles=handles, loc="upper right", ncols=3, frameon=False, fontsize=8,
                        bbox_to_anchor=(0.97, 0.93), title="bars per force component",
                        title_fontsize=8)
+        y = 0.12
+        for note in notes:
+            lines = textwrap.wrap(note, 160)
+            fig.text(0.06, y, "\n".join(lines), fontsize=8.5, va="top", color="0.2")
+            y -= 0.022 * len(lines) + 0.008
         if inversion:
             text = "Boussinesq–Cerruti inversion: " + "; ".join(_summary_items(inversion))
-            fig.text(0.06, 0.11, "\n".join(textwrap.wrap(text, 150)[:4]), fontsize=9,
+            fig.text(0.06, y, "\n".join(textwrap.wrap(text, 150)[:4]), fontsize=9,
                      va="top")
         figures.append(fig)
     return figures
 
 
-# --- 7. example pair --------------------------------------------------------------------------
-def example_pair_page(study: StudyResults) -> list[Figure]:
-    """Reference and deformed slices, flow arrows over a slice, surface depth maps."""
-    pair = study.example_pair
-    if pair is None:
-        return []
-    dz, dy, dx = pair.spacing_mm
-    depth_z, size_y, size_x = pair.reference.shape
-    y_mid = size_y // 2
-    extent_xz = (0, size_x * dx, depth_z * dz, 0)
-    fig = new_page(study, "Example pair" + (f" ({pair.pipeline})" if pair.pipeline else ""))
-    axes = fig.subplots(2, 3)
-    fig.subplots_adjust(left=0.06, right=0.95, top=0.84, bottom=0.08, wspace=0.35,
-                        hspace=0.35)
-    for ax, volume, label in ((axes[0, 0], pair.reference, "reference"),
-                              (axes[0, 1], pair.deformed, "deformed")):
-        image = ax.imshow(volume[:, y_mid, :], cmap="gray", vmin=0, vmax=1, extent=extent_xz,
-                          aspect="auto")
-        fig.colorbar(image, ax=ax, label="intensity (log, 0–1)")
-        ax.set_title(f"{label}, slice y = {y_mid * dy:.2f} mm", fontsize=10)
-        ax.set_xlabel("x (mm)")
-        ax.set_ylabel("z, depth (mm)")
-    ax = axes[0, 2]
-    uz, ux = pair.flow[0, :, y_mid, :] * dz, pair.flow[2, :, y_mid, :] * dx
-    magnitude = np.hypot(uz, ux) * 1e3
-    image = ax.imshow(magnitude, cmap="viridis", extent=extent_xz, aspect="auto")
-    fig.colorbar(image, ax=ax, label="|u| in slice (µm)")
-    step = max(1, max(depth_z, size_x) // 16)
-    z_grid, x_grid = np.mgrid[step // 2:depth_z:step, step // 2:size_x:step]
-    peak = float(np.hypot(uz, ux).max()) or 1.0
-    gain = 1.5 * step * min(dz, dx) / peak
-    ax.quiver((x_grid + 0.5) * dx, (z_grid + 0.5) * dz, ux[z_grid, x_grid] * gain,
-              uz[z_grid, x_grid] * gain, angles="xy", scale_units="xy", scale=1,
-              color="white", width=0.004)
-    ax.set_title(f"estimated displacement (arrows × {gain:.2g})", fontsize=10)
-    ax.set_xlabel("x (mm)")
-    ax.set_ylabel("z, depth (mm)")
-    extent_xy = (0, size_x * dx, size_y * dy, 0)
-    depth_maps = [pair.depth_reference, pair.depth_deformed]
-    for i, volume in enumerate((pair.reference, pair.deformed)):
-        if depth_maps[i] is None:  # an image summary of the stored volumes, for display
-            depth_maps[i] = surface_depth_map(volume)
-    maps = [np.asarray(depth, dtype=float) * dz for depth in depth_maps]
-    change = maps[1] - maps[0]
-    unit = "mm"
-    low, high = min(m.min() for m in maps), max(m.max() for m in maps)
-    for ax, image_data, label in zip(axes[1, :2], maps, ("reference", "deformed"),
-                                     strict=True):
-        image = ax.imshow(image_data, cmap="magma", vmin=low, vmax=high, extent=extent_xy,
-                          aspect="auto")
-        fig.colorbar(image, ax=ax, label="surface depth (mm)")
-        ax.set_title(f"surface depth map, {label}", fontsize=10)
-        ax.set_xlabel("x (mm)")
-        ax.set_ylabel("y (mm)")
-    ax = axes[1, 2]
-    bound = float(np.abs(change).max()) or 1.0
-    image = ax.imshow(change, cmap="coolwarm", vmin=-bound, vmax=bound, extent=extent_xy,
-                      aspect="auto")
-    fig.colorbar(image, ax=ax, label=f"deformed − reference ({unit})")
-    ax.set_title("depth change", fontsize=10)
-    ax.set_xlabel("x (mm)")
-    ax.set_ylabel("y (mm)")
-    caption = f"true force (Fx, Fy, Fz) = {format_vector(to_mN(pair.force_N))} mN"
-    if pair.force_pred_N is not None:
-        caption += f";   estimated = {format_vector(to_mN(pair.force_pred_N))} mN"
-    fig.text(0.06, 0.89, caption, fontsize=10)
-    return [fig]
+def _bars_panel(ax, *, names, scales, bounds, notes: list[str]) -> None:
+    note = length_scale_bars(ax, names, scales, bounds=bounds, max_features=MAX_FEATURES)
+    if note:
+        notes.append(note)
+
+
+def _heatmap_panel(ax, *, names, scales, target, bounds, notes: list[str]) -> None:
+    # columns of a useful width: at most 0.09 of the page per target column
+    box = ax.get_position()
+    ax.set_position((box.x0, box.y0, min(box.width, 0.09 * len(scales) + 0.06), box.height))
+    notes.extend(length_scale_heatmap(ax, names, scales, target, bounds=bounds))
+
+
+# --- 7. example pair: hybridforce.report.example_page.example_pair_page -----------------
 
 
 # --- 8. streaming -----------------------------------------------------------------------------

@@ -13,6 +13,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 from matplotlib.figure import Figure
 from scipy.ndimage import gaussian_filter
@@ -108,7 +109,7 @@ def plot_pair(pair: Pair, spacing_mm, *, title: str | None = None) -> Figure:
         px, py, pz = view.point
         _arrow(axes[1, 0], (px, pz), (force[0], force[2]), 0.3 * nz * dz)
         _arrow(axes[1, 1], (py, pz), (force[1], force[2]), 0.3 * nz * dz)
-    _draw_depth_change(fig, axes[0, 4], depths, dz, view.en_face)
+    _draw_depth_change(fig, axes[0, 4], depths, dz, view.en_face, (ref, dfm))
     ax = axes[1, 4]
     ax.set_axis_off()
     ax.text(0.02, 1.0, "\n".join(_info_lines(pair, force, (z0, y0, x0), ref.shape,
@@ -161,15 +162,23 @@ def _draw_volume_row(fig, axes, name: str, vol, depth, depth_limits, view: _View
     ax.set_title("argmax depth", fontsize=10)
 
 
-def _draw_depth_change(fig, ax, depths, dz: float, en_face) -> None:
-    change_um = (depths[1] - depths[0]) * 1e3
-    # the 98th percentile keeps the indentation visible next to argmax jumps in the shadow
-    limit = max(float(np.percentile(np.abs(change_um), 98)), dz * 1e3)
-    image = ax.imshow(change_um, cmap="RdBu_r", vmin=-limit, vmax=limit, extent=en_face,
+def _draw_depth_change(fig, ax, depths, dz: float, en_face, volumes) -> None:
+    """Surface displacement into the tissue (µm, > 0 pressed in); the A-scans in the tool's
+    shadow, where the argmax is the tool and not the surface, are grey."""
+    from hybridforce.report.example_page import SURFACE_CHANGE_LABEL, surface_change_um
+
+    change_um = surface_change_um(depths[0] / dz, depths[1] / dz, dz, *volumes)
+    finite = np.abs(change_um[np.isfinite(change_um)])
+    # the 98th percentile keeps the indentation visible next to argmax jumps at the shadow
+    limit = max(float(np.percentile(finite, 98)) if finite.size else 0.0, dz * 1e3)
+    cmap = matplotlib.colormaps["RdBu_r"].with_extremes(bad="0.75")
+    image = ax.imshow(change_um, cmap=cmap, vmin=-limit, vmax=limit, extent=en_face,
                       interpolation="nearest")
-    fig.colorbar(image, ax=ax, label="µm (> 0: pressed in)", shrink=0.8)
+    fig.colorbar(image, ax=ax, label=SURFACE_CHANGE_LABEL, shrink=0.8)
     ax.set(xlabel="x (mm)", ylabel="y (mm)")
-    ax.set_title("depth change, deformed − reference", fontsize=10)
+    title = "depth change, deformed − reference"
+    ax.set_title(title + ("\n(grey: tool shadow)" if np.isnan(change_um).any() else ""),
+                 fontsize=10)
 
 
 def _info_lines(pair: Pair, force, contact, shape, spacing) -> list[str]:

@@ -122,6 +122,9 @@ def interpretability(pipeline) -> dict:
     scales = getattr(estimator, "length_scales_", None)
     if scales is not None:
         info["gp_length_scales"] = np.atleast_2d(np.asarray(scales, float)).tolist()
+        bounds = getattr(estimator, "length_scale_bounds", None)
+        if bounds is not None and len(bounds) == 2:
+            info["gp_length_scale_bounds"] = [float(b) for b in bounds]
     return info
 
 

@@ -100,6 +100,8 @@ INTERPRETABILITY_KEYS = {
     "linear_coef_standardized": "ridge coefficients (m x k), target units per standard "
                                 "deviation of the feature (ranks features of any unit)",
     "gp_length_scales": "GP ARD length-scales (1 x k or m x k), in standard deviations",
+    "gp_length_scale_bounds": "[low, high] of the GP's length-scale search (a scale at "
+                              "high: the feature was found irrelevant)",
     "inversion": "summary of the Boussinesq–Cerruti load inversion against the truth",
 }
 

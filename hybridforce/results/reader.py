@@ -228,7 +228,10 @@ class ExamplePair:
     ``force_pred_N`` : (3,), optional
         Estimated force in newtons.
     ``pipeline`` : str, optional
-        Name of the pipeline whose flow / estimate is shown.
+        Name of the pipeline whose estimate is shown (the best).
+    ``flow_pipeline`` : str, optional
+        Name of the pipeline whose feature stage computed ``flow`` (the best pipeline that
+        computes a flow; its spacing and flow parameters).
     ``depth_reference``, ``depth_deformed`` : (Y, X), optional
         Surface depth maps in voxels along Z; when absent the page draws
         :func:`~hybridforce.features.surfaces.surface_depth_map` of the stored volumes.
@@ -243,6 +246,7 @@ class ExamplePair:
     pipeline: str | None = None
     depth_reference: np.ndarray | None = None
     depth_deformed: np.ndarray | None = None
+    flow_pipeline: str | None = None
 
     @classmethod
     def from_file(cls, path: Path) -> ExamplePair:
@@ -267,6 +271,8 @@ class ExamplePair:
             pipeline=str(pipeline) if pipeline is not None else None,
             depth_reference=arrays.get("depth_reference"),
             depth_deformed=arrays.get("depth_deformed"),
+            flow_pipeline=(str(arrays["flow_pipeline"]) if "flow_pipeline" in arrays
+                           else None),
         )
 
 

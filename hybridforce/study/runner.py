@@ -604,10 +604,29 @@ def _log_entry(entry: dict) -> None:
                 entry["train_time_s"])
 
 
+def _flow_stage(study: _Study, done: list[dict]):
+    """``(run, stage)``: the feature stage of the best finished pipeline that computes a
+    3D optical flow, loaded from its saved model (its spacing and flow parameters), or
+    None when no pipeline computes one."""
+    from hybridforce.pipeline import ForcePipeline
+
+    hybrids = [e for e in done if e["kind"] == "hybrid" and e.get("model")]
+    for entry in sorted(hybrids, key=lambda e: e["metrics"]["test"].get(
+            study.contract.target.headline) or np.inf):
+        if not entry.get("features"):
+            continue
+        pipe = ForcePipeline.load(study.out / entry["model"], contract=study.contract)
+        for stage in pipe.features:
+            if getattr(stage, "computes_flow", False):
+                return entry["run"], stage
+    return None
+
+
 def _write_example_pair(study: _Study) -> None:
-    """``example_pair.npz`` for the report: the first test pair, its flow and estimate."""
+    """``example_pair.npz`` for the report: the first test pair, the flow of the best
+    pipeline that computes one (by that pipeline's own feature stage: its spacing and flow
+    parameters, so the page shows what a pipeline saw) and the best estimate."""
     from hybridforce.atomic import atomic_savez
-    from hybridforce.features import optical_flow_3d
     from hybridforce.features.surfaces import surface_depth_map
     from hybridforce.results.format import EXAMPLE_PAIR_FILE
 
@@ -615,15 +634,21 @@ def _write_example_pair(study: _Study) -> None:
     if test.size == 0 or (out / EXAMPLE_PAIR_FILE).is_file() or study.contract.target.name \
             != "force":
         return
+    done = [study.entries[s["run"]] for s in study.specs
+            if study.entries.get(s["run"], {}).get("status") == "done"]
+    found = _flow_stage(study, done)
+    if found is None:
+        logger.info("no pipeline computes an optical flow: the report shows no example flow")
+        return
+    flow_run, stage = found
     i = int(test[0])
     pair = ds[i]
-    arrays = {"reference": pair.reference, "deformed": pair.deformed,
-              "flow": np.asarray(optical_flow_3d(pair.reference, pair.deformed), np.float32),
+    flow, _ = stage.displacement(pair.reference, pair.deformed)
+    arrays = {"reference": pair.reference, "deformed": pair.deformed, "flow": flow,
+              "flow_pipeline": np.asarray(flow_run),
               "spacing_mm": np.asarray(ds.spacing_mm), "force_N": pair.force,
               "depth_reference": surface_depth_map(pair.reference),
               "depth_deformed": surface_depth_map(pair.deformed)}
-    done = [study.entries[s["run"]] for s in study.specs
-            if study.entries.get(s["run"], {}).get("status") == "done"]
     if done:
         best = min(done, key=lambda e: e["metrics"]["test"]["mae_mN"])
         with np.load(out / best["predictions"]) as z:
