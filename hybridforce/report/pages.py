@@ -56,6 +56,7 @@ from hybridforce.report.tables import (
     test_errors,
 )
 from hybridforce.report.training_pages import data_efficiency_page, learning_curves_page
+from hybridforce.report.verdict_page import verdict_page
 from hybridforce.results.format import SPLIT_CODES
 from hybridforce.results.reader import PipelineRun, StudyResults
 
@@ -177,8 +178,15 @@ def results_page(study: StudyResults) -> list[Figure]:
     over = "; ".join(f"mean over {', '.join(target.labels[k] for k in g.columns)}"
                      for g in target.groups)
     notes = [
-        "Best value of each column in bold on green. Test MAE: mean ± std of the per-sample "
-        f"MAE over the test set ({over} of the absolute error).",
+        ("Bold on green: in the test columns (MAE, aCC, rMAE, R²) every pipeline that the "
+         "corrected paired test cannot tell from the best (one row: a resolved winner; "
+         "several: a tie, see 'Which differences are real'); in the others the best value."
+         if study.verdicts else "Best value of each column in bold on green.")
+        + " Test MAE: mean ± std of the per-sample "
+        f"MAE over the test set ({over} of the absolute error)"
+        + ("; 95 % CI: bootstrap interval of the mean; vs best: the difference from the "
+           "best on the same test samples, its interval and the Holm-corrected Wilcoxon "
+           "p-value." if study.verdicts else "."),
         "aCC: mean Pearson r over the components; rMAE: MAE / std of the target; R²: mean over "
         "components. Latency: per estimate.",
     ]
@@ -198,8 +206,10 @@ def results_page(study: StudyResults) -> list[Figure]:
     notes += [f"Failed: {name}: {error}" for name, error in failures(study)][:4]
     y = bottom - 0.02
     for note in notes:
-        fig.text(0.03, y, note, fontsize=8, color="0.3", va="top")
-        y -= 0.025
+        for line in textwrap.wrap(note, 170):
+            fig.text(0.03, y, line, fontsize=8, color="0.3", va="top")
+            y -= 0.02
+        y -= 0.005
     if target.name != "force":      # the founding paper's figures are forces
         return [fig]
     y -= 0.015
@@ -675,6 +685,7 @@ def streaming_pages(study: StudyResults) -> list[Figure]:
 PAGES: tuple[tuple[str, Callable[[StudyResults], list[Figure]]], ...] = (
     ("title", title_page),
     ("results", results_page),
+    ("differences", verdict_page),
     ("results_per_run", runs_page),
     ("mae_distribution", mae_distribution_page),
     ("learning_curves", learning_curves_page),
