@@ -114,3 +114,56 @@ def test_a_worker_killed_mid_cell_loses_that_cell_only_and_resume_completes(tmp_
     doc = json.loads((out / "results.json").read_text())
     assert [p["status"] for p in doc["pipelines"]] == ["done", "done"]
     assert ridge_marker.stat().st_mtime_ns == stamp        # only the failed cell ran again
+
+
+def test_workers_end_with_their_parent_on_sigterm(tmp_path):
+    """SIGTERM (or SIGKILL) of ``study run`` leaves no worker computing for nobody."""
+    study = {"name": "term", "dataset": {"simulate": SIM, "cache_dir": str(tmp_path)},
+             "split": {"kind": "random", "ratios": [0.6, 0.2, 0.2], "seed": 1},
+             "pipelines": [{"name": "a", "cnn": CNN}, {"name": "b", "cnn": CNN}],
+             "metrics": {"latency_pairs": 2},
+             "executor": {"kind": "local", "workers": 2, "feature_chunk": 12},
+             "report": {"enabled": False}}
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(study, sort_keys=False))
+    proc = _hybridforce(["-q", "study", "run", "s.yaml", "--out", tmp_path / "out"], tmp_path)
+    try:
+        deadline = time.monotonic() + 120
+        while len(_workers_of(proc.pid)) < 2:
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline, "no workers within 120 s"
+            time.sleep(0.2)
+        workers = _workers_of(proc.pid)
+        os.kill(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 10
+        alive = workers
+        while alive and time.monotonic() < deadline:
+            time.sleep(0.2)
+            alive = [w for w in workers if _running(w)]
+        assert not alive, f"workers {alive} outlived their parent"
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def _running(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.network
+def test_a_local_dask_cluster_listens_on_loopback_only():
+    psutil = pytest.importorskip("psutil")
+    from hybridforce.study.executors import DaskExecutor
+
+    with DaskExecutor(workers=1) as executor:
+        executor._get_client()
+        me = psutil.Process()
+        listening = [c for p in [me, *me.children(recursive=True)]
+                     for c in p.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN]
+        assert listening, "the cluster opened no socket?"
+        assert {c.laddr.ip for c in listening} <= {"127.0.0.1"}, listening
