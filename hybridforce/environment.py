@@ -10,7 +10,22 @@ import os
 import platform
 from datetime import UTC, datetime
 
-__all__ = ["environment", "load_average", "available_cpus"]
+__all__ = ["environment", "load_average", "available_cpus", "cpu_model"]
+
+
+def cpu_model() -> str | None:
+    """The CPU's model name (``/proc/cpuinfo``; None where there is none): timings and the
+    kernels torch picks depend on it (AMD EPYC and Intel Xeon differ by 2x and in layout
+    support)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    return value.strip()
+    except OSError:
+        pass
+    return None
 
 
 def available_cpus() -> int:
@@ -42,6 +57,7 @@ def environment() -> dict:
         "platform": platform.platform(),
         "machine": platform.machine(),
         "processor": platform.processor() or platform.machine(),
+        "cpu_model": cpu_model(),
         "cpu_count": os.cpu_count(),
         "cpu_affinity": available_cpus(),
         "load_avg": load_average(),

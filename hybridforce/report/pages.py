@@ -144,6 +144,9 @@ def title_page(study: StudyResults) -> list[Figure]:
     ]
     if split.get("kind") == "subject" and split.get("test_subjects"):
         split_items.append(("test subjects", ", ".join(map(str, split.get("test_subjects")))))
+    if split.get("file"):
+        split_items.append(("split file", f"{split.get('file')} (sha256 "
+                                          f"{str(split.get('file_sha256'))[:12]}…)"))
     write_key_values(fig, 0.05, y_left, "Split", split_items)
 
     study_items = [
@@ -154,6 +157,11 @@ def title_page(study: StudyResults) -> list[Figure]:
         ("pipelines", f"{len(study.groups())} ({len(study.runs)} runs, "
                       f"{len(study.runs) - len(study.done_runs)} failed)"),
     ]
+    plugins = sorted({f"{c['kind']} {c['name']} ({c['package']} {c['version']})".strip()
+                      for run in study.runs for c in run.get("components") or []
+                      if c.get("package") != "hybridforce"})
+    if plugins:
+        study_items.append(("components of other packages", "; ".join(plugins)))
     y_right = write_key_values(fig, 0.53, top, "Study", study_items, width=62)
     environment = study.environment
     env_items = []
