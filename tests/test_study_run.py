@@ -65,7 +65,7 @@ def finished(tmp_path_factory, cache_dir):
 def test_results_list_every_pipeline_with_the_paper_metrics(finished):
     _, out = finished
     doc = json.loads((out / "results.json").read_text())
-    assert doc["schema"] == "hybridforce.results" and doc["schema_version"] == 2
+    assert doc["schema"] == "hybridforce.results" and doc["schema_version"] == 3
     assert doc["study"]["finished"] and doc["study"]["status"] == "complete"
     assert doc["dataset"]["n_samples"] == SIM["n_pairs"]
     assert doc["dataset"]["shape"] == SIM["shape"]

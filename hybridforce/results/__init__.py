@@ -6,7 +6,11 @@
   included), predictions files and ``results.json``;
 - :mod:`~hybridforce.results.reader` — :func:`load_study_results`, the typed reader;
 - :mod:`~hybridforce.results.models` — :func:`load_pipeline`, a study's fitted pipelines;
-- :mod:`~hybridforce.results.table` — the results table for the terminal, the PDF and CSV.
+- :mod:`~hybridforce.results.table` — the results table for the terminal, the PDF and CSV;
+- :mod:`~hybridforce.results.comparison` — the verdicts: intervals, paired differences with
+  the best, the comparison of two studies;
+- :mod:`~hybridforce.results.seen` — which samples a fitted model saw in training (so that
+  ``predict`` and ``stream`` score the others apart).
 """
 
 from hybridforce.results.format import RESULTS_SCHEMA, RESULTS_SCHEMA_VERSION, SPLIT_CODES

@@ -11,7 +11,7 @@ from hybridforce.stream.engine import StreamEngine, check_predict_to, check_queu
 from hybridforce.stream.fixed_rate import check_rate
 from hybridforce.stream.model import PipelineModel
 from hybridforce.stream.sinks import check_sink, open_sink
-from hybridforce.stream.sources import open_source
+from hybridforce.stream.sources import DatasetSource, open_source
 
 __all__ = ["run_stream"]
 
@@ -87,6 +87,7 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
         engine = StreamEngine(model, pipe.smoother,
                               rebaseline_after=rebaseline_after, queue_size=queue_size,
                               predict_to=predict_to)
+        src = _watch_seen_frames(engine.summary, src, model_dir, pipeline)
         engine.check_source(src)
         sink = open_sink(out, fixed_rate=rate_hz is not None, overwrite=overwrite)
     except BaseException:
@@ -116,6 +117,48 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
     summary.update(_calibration_summary(pipe.smoother))
     summary["source"] = str(source)
     return summary
+
+
+class _SampleLog:
+    """A dataset source that keeps the sample index of each frame by frame number (the
+    engine's estimates carry the frame number only); anything else is the source's."""
+
+    def __init__(self, source: DatasetSource):
+        self.source = source
+        self.samples: dict[int, int] = {}
+
+    def __getattr__(self, name):
+        if name == "source":                    # not set yet (a copy being built)
+            raise AttributeError(name)
+        return getattr(self.source, name)
+
+    def __str__(self) -> str:
+        return str(self.source)
+
+    def __iter__(self):
+        for frame in self.source:
+            if "sample" in frame.meta:
+                self.samples[int(frame.index)] = int(frame.meta["sample"])
+            yield frame
+
+    def close(self) -> None:
+        self.source.close()
+
+
+def _watch_seen_frames(summary, src, model_dir, pipeline):
+    """For a dataset source, let the summary say which frames' samples the model was fitted
+    on (:mod:`hybridforce.results.seen`); returns the source to stream from."""
+    if not isinstance(src, DatasetSource):
+        return src
+    from hybridforce.results.seen import model_seen_samples
+
+    seen = model_seen_samples(model_dir, pipeline, src.dataset)
+    log = _SampleLog(src)
+    summary.truth_dataset = seen.dataset
+    if seen.known:
+        summary.truth_split = lambda frames: seen.codes([log.samples.get(int(f), -1)
+                                                        for f in frames])
+    return log
 
 
 def _open_display(engine, src, sink, port, host: str, title: str | None):

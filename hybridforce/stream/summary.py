@@ -16,6 +16,14 @@ The accuracy keys are present when the source carries ground truth; they use the
 frames that have it (MAE: mean over frames of the mean over Fx, Fy, Fz of |F − F̂|, mN;
 coverage: share of components whose true force lies within ±2σ of the estimate).
 
+Where the source says which samples its frames are (a dataset source), the summary also
+says what the model saw of them (:mod:`hybridforce.results.seen`): ``truth_dataset``
+(``study``: the study's own data set, ``other``, or ``unknown``) and, unless unknown,
+``n_truth_train`` and ``n_truth_val`` (frames with ground truth in the model's training and
+validation splits), ``n_truth_unseen`` and ``mae_raw_mN_unseen``, ``mae_smoothed_mN_unseen``,
+``coverage_2sigma_unseen`` on those in neither (None when there is none). The keys above
+are of all frames, training ones included; :func:`format_summary` leads with the unseen ones.
+
 The last keys tell how much any smoother could gain on this stream. Write the raw error
 as a slowly varying bias plus white noise; consecutive differences cancel the bias, so
 ``raw_error_white_rms_mN = rms(Δerror) / √2`` estimates the white part (from above: a
@@ -100,6 +108,13 @@ class StreamSummary:
         self._raw_std: list[np.ndarray] = []
         self._smooth: list[np.ndarray] = []
         self._smooth_std: list[np.ndarray] = []
+        self._frames: list[int] = []
+        #: What the model saw of the frames (see the module docstring): ``study``,
+        #: ``other`` or ``unknown``; None where the source cannot say.
+        self.truth_dataset: str | None = None
+        #: Frame numbers (n,) -> split codes (n,) of their samples: 0 the model's training
+        #: split, 1 its validation split, -1 neither (None where not known).
+        self.truth_split = None
 
     def add(self, estimate: dict, timings: dict | None = None) -> None:
         """Record one estimate dict of the engine (and its stage timings in ms)."""
@@ -120,6 +135,7 @@ class StreamSummary:
             self._raw_std.append(nan3 if raw_std is None else np.asarray(raw_std, float))
             self._smooth.append(np.asarray(estimate["force_N"], float))
             self._smooth_std.append(np.asarray(estimate["std_N"], float))
+            self._frames.append(int(estimate.get("frame", -1)))
 
     def accuracy(self) -> dict:
         """MAE raw vs smoothed (mN) and 2σ coverage on the frames with ground truth."""
@@ -149,6 +165,28 @@ class StreamSummary:
         if np.isfinite(raw_std).all():
             out["coverage_2sigma_raw"] = coverage(truth, raw, raw_std, 2.0)
         out.update(error_whiteness(raw - truth))
+        out.update(self._seen_accuracy(np.asarray(self._frames)[ok], truth, raw, smooth,
+                                       smooth_std))
+        return out
+
+    def _seen_accuracy(self, frames, truth, raw, smooth, smooth_std) -> dict:
+        """What the model saw of the frames with truth, and the accuracy of the others."""
+        if self.truth_dataset is None:
+            return {}
+        out = {"truth_dataset": self.truth_dataset}
+        if self.truth_split is None:
+            return out
+        codes = np.asarray(self.truth_split(frames)).reshape(-1)
+        unseen = codes < 0
+        out.update(n_truth_train=int((codes == 0).sum()), n_truth_val=int((codes == 1).sum()),
+                   n_truth_unseen=int(unseen.sum()))
+        some = bool(unseen.any())
+        out["mae_raw_mN_unseen"] = (force_metrics(truth[unseen], raw[unseen])["mae_mN"]
+                                    if some else None)
+        out["mae_smoothed_mN_unseen"] = (force_metrics(truth[unseen], smooth[unseen])["mae_mN"]
+                                         if some else None)
+        out["coverage_2sigma_unseen"] = (coverage(truth[unseen], smooth[unseen],
+                                                  smooth_std[unseen], 2.0) if some else None)
         return out
 
     def as_dict(self) -> dict:
@@ -190,15 +228,49 @@ def format_summary(summary: dict) -> str:
         f"latency ms: p50 {_ms(summary['latency_ms_p50'])}, p95 "
         f"{_ms(summary['latency_ms_p95'])}, max {_ms(summary['latency_ms_max'])}",
     ]
+    seen = summary.get("n_truth_train", 0) + summary.get("n_truth_val", 0)
     if summary.get("mae_raw_mN") is not None and summary.get("mae_smoothed_mN") is not None:
-        ratio = summary.get("smoothing_ratio")
-        lines.append(
-            f"MAE raw {summary['mae_raw_mN']:.2f} mN, smoothed {summary['mae_smoothed_mN']:.2f} "
-            f"mN (ratio {'-' if ratio is None else f'{ratio:.2f}'}), 2-sigma coverage "
-            f"{100 * summary['coverage_2sigma']:.1f} % over {summary['n_truth']} frames")
+        lines.extend(_accuracy_lines(summary) if seen else [_mae_line(summary)])
+        if summary.get("truth_dataset") is not None and not seen:
+            lines.append(_seen_statement(summary))
     if "raw_error_white_rms_mN" in summary:
         lines.append(
             f"raw error rms {summary['raw_error_rms_mN']:.2f} mN, of which white (frame to "
             f"frame) {summary['raw_error_white_rms_mN']:.2f} mN: no smoother can reduce "
-            f"the rms much below {summary.get('smoothing_ratio_bound', 1.0):.2f} × raw")
+            f"the rms much below {summary.get('smoothing_ratio_bound', 1.0):.2f} × raw"
+            + (f" (all {summary['n_truth']} frames, training ones included)" if seen else ""))
     return "\n".join(lines)
+
+
+def _mae_line(summary: dict) -> str:
+    ratio = summary.get("smoothing_ratio")
+    return (f"MAE raw {summary['mae_raw_mN']:.2f} mN, smoothed {summary['mae_smoothed_mN']:.2f} "
+            f"mN (ratio {'-' if ratio is None else f'{ratio:.2f}'}), 2-sigma coverage "
+            f"{100 * summary['coverage_2sigma']:.1f} % over {summary['n_truth']} frames")
+
+
+def _seen_statement(summary: dict) -> str:
+    from hybridforce.results.seen import seen_statement
+
+    counts = {"dataset": summary["truth_dataset"], "n": summary["n_truth"],
+              "n_train": summary.get("n_truth_train", 0), "n_val": summary.get("n_truth_val", 0)}
+    return seen_statement(counts, "frames with ground truth")
+
+
+def _accuracy_lines(summary: dict) -> list[str]:
+    """Where some frames were in the model's training or validation split: how many, the
+    accuracy on the others, then that of all frames, labelled as including them."""
+    n = summary["n_truth_unseen"]
+    if n:
+        raw, smooth = summary["mae_raw_mN_unseen"], summary["mae_smoothed_mN_unseen"]
+        headline = (f"MAE raw {raw:.2f} mN, smoothed {smooth:.2f} mN (ratio "
+                    f"{f'{smooth / raw:.2f}' if raw else '-'}), 2-sigma coverage "
+                    f"{100 * summary['coverage_2sigma_unseen']:.1f} % over the {n} frames "
+                    "unseen in fitting")
+    else:
+        headline = "MAE: none of the frames with ground truth was unseen in fitting"
+    included = " and ".join(f"{k} {what}" for k, what in (
+        (summary["n_truth_train"], "training"), (summary["n_truth_val"], "validation")) if k)
+    return [_seen_statement(summary), headline,
+            f"MAE of all {summary['n_truth']} frames, including the {included} frames: "
+            f"raw {summary['mae_raw_mN']:.2f} mN, smoothed {summary['mae_smoothed_mN']:.2f} mN"]
