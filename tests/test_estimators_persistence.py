@@ -122,5 +122,6 @@ def test_only_persistable_registered_classes_are_saved(tmp_path):
 
     with pytest.raises(TypeError, match="_get_state"):
         register_model_class(Plain)
-    with pytest.raises(InputError, match="neither a registered model class .* nor a plugin.s estimator or smoother"):
+    with pytest.raises(InputError, match="neither a registered model class .* nor a "
+                       "plugin.s estimator or smoother"):
         save_estimator(Plain(), tmp_path / "plain")
