@@ -159,7 +159,16 @@ def example_pair_page(study: StudyResults) -> list[Figure]:
     depth_z, size_y, size_x = pair.reference.shape
     y0 = section_y(pair.flow, pair.spacing_mm)
     extent_xz = (0, size_x * dx, depth_z * dz, 0)
-    fig = new_page(study, "Example pair" + (f" ({pair.pipeline})" if pair.pipeline else ""))
+    fig = new_page(study, "Example pair")
+    lines = []
+    if pair.pipeline:
+        lines.append(f"estimate: {pair.pipeline} (the best pipeline)")
+    if pair.flow_pipeline:
+        lines.append(f"displacement: the 3D optical flow of {pair.flow_pipeline}'s feature "
+                     "stage (its voxel spacing and flow parameters)")
+    if lines:
+        fig.text(0.97, 0.935, "; ".join(lines), fontsize=8, color="0.3", ha="right",
+                 va="top")
     axes = fig.subplots(2, 3)
     fig.subplots_adjust(left=0.06, right=0.94, top=0.83, bottom=0.12, wspace=0.4,
                         hspace=0.6)
