@@ -165,17 +165,33 @@ def _add_info(sub):
     p = sub.add_parser("info", help="describe a data set")
     p.add_argument("path", help="dataset file (.h5)")
     p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--verify", action="store_true", help="also read every stored volume "
+                   "and check its checksum (exit 2 naming the damaged ones)")
     p.set_defaults(func=_cmd_info)
 
 
 def _cmd_info(args):
+    from hybridforce.data import load_dataset
     from hybridforce.data.describe import describe_dataset, format_description
+    from hybridforce.errors import InputError
 
     info = describe_dataset(args.path)
+    if args.verify:
+        with load_dataset(args.path) as ds:
+            info["verify"] = ds.verify()
     if args.json:
         _print_json(info)
     else:
         print(format_description(info))
+    verified = info.get("verify")
+    if verified is not None:
+        checked = ("checksums verified" if verified["checksummed"] else
+                   "no checksums in this file (written before they were stored): read only")
+        if verified["damaged"]:
+            more = len(verified["damaged"]) - 1
+            raise InputError(f"{args.path}: {verified['damaged'][0]}"
+                             f"{f' (and {more} more damaged volumes)' if more else ''}")
+        print(f"verified: {verified['volumes']} stored volumes intact ({checked})")
 
 
 # --- import ---------------------------------------------------------------------------------

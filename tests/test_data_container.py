@@ -381,7 +381,9 @@ def test_a_file_of_the_layout_before_compression_and_targets_still_reads(tmp_pat
     with h5py.File(path, "r+") as f:            # what earlier versions wrote
         del f.attrs["compression"]
     ds = load_dataset(path)
-    assert ds.compression == "none" and ds.volume_storage()["ratio"] == 1.0
+    # uncompressed: stored = raw, but for the 4-byte checksum of every chunk
+    assert ds.compression == "none"
+    assert ds.volume_storage()["ratio"] == pytest.approx(1.0, abs=0.02)
     np.testing.assert_allclose(ds.deformed(2), d["deformed"][2], atol=2.5e-4)
     assert ds.target_names == ("fx_N", "fy_N", "fz_N")
 

@@ -113,8 +113,24 @@ def _h5py():
     return h5py
 
 
+def _filters_available(dataset) -> bool:
+    """Whether HDF5 can apply every filter of ``dataset``'s pipeline here (a missing plugin
+    is a reason a chunk cannot be read; with every filter there, the chunk is damaged)."""
+    h5py = _h5py()
+    plist = dataset.id.get_create_plist()
+    return all(h5py.h5z.filter_avail(plist.get_filter(k)[0])
+               for k in range(plist.get_nfilters()))
+
+
 def _filter_options(compression: str, dtype: np.dtype) -> dict:
-    """Keyword arguments of ``h5py.create_dataset`` for a lossless filter."""
+    """Keyword arguments of ``h5py.create_dataset`` for a lossless filter, followed by the
+    Fletcher-32 checksum of every stored chunk.
+
+    HDF5 applies the checksum last, to the bytes as stored (compressed), and verifies it on
+    every read: a chunk altered after it was written fails to read instead of decoding to
+    other voxels. Fletcher-32 sums 16-bit words modulo 65535, so a change of one byte (which
+    moves one word by 1..255 or by 256..65280) always changes the checksum.
+    """
     shuffle = np.dtype(dtype).itemsize > 1
     if compression == "zstd":
         try:
@@ -122,12 +138,13 @@ def _filter_options(compression: str, dtype: np.dtype) -> dict:
         except ImportError:
             raise InputError("compression 'zstd' needs the hdf5plugin package: pip install "
                              "hdf5plugin (or choose compression 'gzip')") from None
-        return {"shuffle": shuffle, **hdf5plugin.Zstd(clevel=_ZSTD_LEVEL)}
+        return {"shuffle": shuffle, **hdf5plugin.Zstd(clevel=_ZSTD_LEVEL), "fletcher32": True}
     if compression == "gzip":
-        return {"shuffle": shuffle, "compression": "gzip", "compression_opts": _GZIP_LEVEL}
+        return {"shuffle": shuffle, "compression": "gzip", "compression_opts": _GZIP_LEVEL,
+                "fletcher32": True}
     if compression == "lzf":
-        return {"shuffle": shuffle, "compression": "lzf"}
-    return {}
+        return {"shuffle": shuffle, "compression": "lzf", "fletcher32": True}
+    return {"fletcher32": True}
 
 
 def _encode(volume: np.ndarray, dtype: np.dtype) -> np.ndarray:
@@ -392,10 +409,51 @@ class Dataset:
         try:
             return self._open()[key][int(i)]
         except OSError as exc:     # a filter HDF5 cannot apply, or a damaged chunk
-            hint = ("; the volumes are Zstandard-compressed: pip install hdf5plugin"
-                    if self.compression == "zstd" else "")
-            raise InputError(f"{self.path}: cannot read /{key}[{int(i)}] ({exc}){hint}") \
-                from None
+            what = (f"reference volume {int(i)}" if key == "references"
+                    else f"sample {int(i)}")
+            dataset = self._open()[key]
+            if not _filters_available(dataset):
+                hint = ("; the volumes are Zstandard-compressed: pip install hdf5plugin"
+                        if self.compression == "zstd" else "")
+                raise InputError(f"{self.path}: cannot read /{key}[{int(i)}] of {what} "
+                                 f"({exc}){hint}") from None
+            why = ("the checksum of its stored /{key} chunk does not match" if
+                   dataset.fletcher32 else "its stored /{key} chunk no longer decodes")
+            raise InputError(f"{self.path}: {what} is damaged: {why.format(key=key)} (the "
+                             "file was altered after it was written, or the disk is "
+                             "failing)") from None
+
+    @property
+    def checksummed(self) -> bool:
+        """Whether every stored volume chunk carries a Fletcher-32 checksum (files written
+        before checksums were added do not; they read as before, unverified)."""
+        f = self._open()
+        return all(f[key].fletcher32 for key in ("references", "deformed", "displacement")
+                   if key in f)
+
+    def verify(self) -> dict[str, Any]:
+        """Read every stored volume chunk, so that HDF5 verifies its checksum.
+
+        Returns
+        -------
+        dict
+            ``checksummed`` (bool), ``volumes`` (chunks read) and ``damaged``: a list of
+            one-line descriptions (empty when every chunk is intact). With
+            ``checksummed`` False, a damaged chunk is found only where it no longer
+            decompresses.
+        """
+        f = self._open()
+        damaged, volumes = [], 0
+        for key in ("references", "deformed", "displacement"):
+            if key not in f:
+                continue
+            for i in range(int(f[key].shape[0])):
+                volumes += 1
+                try:
+                    self._read_volume(key, i)
+                except InputError as exc:
+                    damaged.append(str(exc).removeprefix(f"{self.path}: "))
+        return {"checksummed": self.checksummed, "volumes": volumes, "damaged": damaged}
 
     def reference(self, j: int, out: np.ndarray | None = None) -> np.ndarray:
         """Reference volume ``j`` as float32 (Z, Y, X), written into ``out`` when given."""
@@ -583,7 +641,7 @@ def _compression_of(dataset) -> str:
     filters = dataset.id.get_create_plist()
     ids = [filters.get_filter(k)[0] for k in range(filters.get_nfilters())]
     names = {1: "gzip", 32000: "lzf", 32015: "zstd"}
-    found = [names.get(i, f"filter {i}") for i in ids if i != 2]    # 2 is the byte shuffle
+    found = [names.get(i, f"filter {i}") for i in ids if i not in (2, 3)]  # shuffle, Fletcher-32
     return found[0] if found else "none"
 
 
