@@ -89,6 +89,16 @@ CASES = [
     ("cnn_hundred_blocks", _cnn("n_blocks: 100, concat_after: 5"), r"weights \(at most 1e\+08"),
     ("cnn_huge_input_shape", _cnn("input_shape: [1000, 1000, 1000]"),
      r"input_shape \(1000, 1000, 1000\): 1,000,000,000 voxels exceeds the limit"),
+    ("train_sizes_true", _study(extra="train_sizes: [true, 10]\n"),
+     r"train_sizes must be numbers of training pairs or 'all', got \['true', 10\]"),
+    ("cnn_input_shape_beyond_the_grid",
+     _study("{name: c, cnn: {architecture: siamcnn, input_shape: [32, 16, 16]}}",
+            head="name: s\ndataset: {simulate: {preset: phantom, shape: [16, 16, 16]}}\n"),
+     r"input_shape \[32, 16, 16\] exceeds the data's grid \[16, 16, 16\]"),
+    ("std_calibration_without_a_validation_split",
+     _study("{name: p, features: [flow], estimator: gaussian_process, std_calibration: "
+            "validation}", extra="split: {ratios: [0.9, 0.0, 0.1]}\n"),
+     r"std_calibration: 'validation' needs validation samples, but the split has none"),
 ]
 if not torch.cuda.is_available():
     CASES.append(("cnn_cuda_on_a_cpu_machine", _cnn("device: cuda"),

@@ -382,6 +382,15 @@ class StudyConfig(_Model):
                              f"shrinks the spread), got {seeds}")
         return seeds
 
+    @field_validator("train_sizes", mode="before")
+    @classmethod
+    def _no_booleans(cls, sizes):
+        if isinstance(sizes, list) and any(isinstance(s, bool) for s in sizes):
+            raise ValueError(f"train_sizes must be numbers of training pairs or 'all', got "
+                             f"{[str(s).lower() if isinstance(s, bool) else s for s in sizes]}"
+                             " (a YAML true/false is not a size)")
+        return sizes
+
     @field_validator("train_sizes")
     @classmethod
     def _positive_sizes(cls, sizes):

@@ -228,6 +228,59 @@ def _split_file_problems(split_path: str, line: int | None) -> list:
     return []
 
 
+def _study_grid(cfg: StudyConfig) -> tuple[int, ...] | None:
+    """The data set's grid (Z, Y, X) where it is known before the run: the simulation's
+    shape, or the shape of an existing data set file."""
+    if cfg.dataset.simulate is not None:
+        return tuple(int(v) for v in cfg.dataset.simulate.shape)
+    if cfg.dataset.path is not None and Path(cfg.dataset.path).is_file():
+        from hybridforce.data import load_dataset
+
+        try:
+            with load_dataset(cfg.dataset.path) as ds:
+                return tuple(int(v) for v in ds.shape)
+        except InputError:
+            return None              # the run reports the data set's own problem
+    return None
+
+
+def _has_validation_split(cfg: StudyConfig) -> bool | None:
+    """Whether the split gives validation samples (None: unknown before the run)."""
+    if cfg.split.kind != "file":
+        return cfg.split.ratios[1] > 0
+    if cfg.split.path is None or not Path(cfg.split.path).exists():
+        return None
+    from hybridforce.data.splits import load_split_file
+
+    try:
+        return bool(load_split_file(cfg.split.path).get("val"))
+    except InputError:
+        return None
+
+
+def data_problems(cfg: StudyConfig, lines: dict | None = None) -> list:
+    """What cannot run on this study's data and split, found before the run: a CNN's
+    ``input_shape`` beyond the grid (area averaging does not upsample), and
+    ``std_calibration: validation`` without a validation split (it would be skipped while
+    the model said it was applied)."""
+    lines = lines or {}
+    problems = []
+    grid = _study_grid(cfg)
+    has_val = _has_validation_split(cfg)
+    for i, p in enumerate(cfg.pipelines):
+        shape = (p.cnn.params.get("input_shape") if p.cnn is not None else None)
+        if grid is not None and isinstance(shape, (list, tuple)) and len(shape) == 3 and \
+                any(isinstance(m, int) and m > n for m, n in zip(shape, grid)):
+            problems.append((lines.get(f"pipelines[{i}].cnn"), f"pipelines[{i}].cnn",
+                             f"input_shape {list(shape)} exceeds the data's grid "
+                             f"{list(grid)} along an axis (area averaging does not upsample)"))
+        if p.std_calibration == "validation" and has_val is False:
+            problems.append((None, f"pipelines[{i}].std_calibration",
+                             "'validation' needs validation samples, but the split has none "
+                             "(give split.ratios a validation share, or a 'val' list)"))
+    return problems
+
+
 def validate_study_file(path: str | os.PathLike, *, check_data: bool = True) -> StudyConfig:
     """Check a study YAML completely: syntax, schema, component names and parameters, data.
 
@@ -258,6 +311,7 @@ def validate_study_file(path: str | os.PathLike, *, check_data: bool = True) -> 
                          f"{Path.cwd()})"))
     if check_data and cfg.split.path is not None:
         problems.extend(_split_file_problems(cfg.split.path, lines.get("split.path")))
+    problems.extend(data_problems(cfg, lines))
     if problems:
         raise _problem_block(path, problems)
     return cfg
@@ -270,7 +324,7 @@ def config_from_dict(data: dict[str, Any], *, source: str = "<dict>") -> StudyCo
     except ValidationError as exc:
         problems = [(None, format_key(tuple(e["loc"])), _describe(e)) for e in exc.errors()]
         raise _problem_block(source, problems) from None
-    problems = check_components(cfg)
+    problems = check_components(cfg) + data_problems(cfg)
     if problems:
         raise _problem_block(source, problems)
     return cfg
