@@ -133,6 +133,14 @@ CSVS = [
      r"f\.csv line 1: unknown column 'subjcet'; did you mean 'subject'\? \(valid: 'file', "),
     ("misspelt_sequence", HEADER + b",Sequnce\nv1.npy,0,0,0.1,1\nv2.npy,0,0,0.2,2\n",
      r"f\.csv line 1: unknown column 'sequnce'; did you mean 'sequence'\?"),
+    # rows never reach files outside the source folder
+    ("a_row_leading_out_of_the_source", HEADER + b"\n../v1.npy,0,0,0.1\nv2.npy,0,0,0.2\n",
+     r"f\.csv line 2: '\.\./v1\.npy' is not a volume of the source folder\(s\) \(.*vols\); "
+     r"a forces CSV names the volumes of its sources, never files elsewhere$"),
+    ("an_absolute_row", HEADER + b"\n/etc/v1.npy,0,0,0.1\nv2.npy,0,0,0.2\n",
+     r"f\.csv line 2: '/etc/v1\.npy' is not a volume of the source folder"),
+    ("a_reference_leading_out", HEADER + b",reference\nv1.npy,0,0,0.1,../../v0.npy\n"
+     b"v2.npy,0,0,0.2,v0.npy\n", r"f\.csv line 2: '\.\./\.\./v0\.npy' is not a volume"),
     ("unknown_column", HEADER + b",operator\nv1.npy,0,0,0.1,ab\nv2.npy,0,0,0.2,cd\n",
      r"f\.csv line 1: unknown column 'operator' \(valid: 'file', 'fx', 'fy', 'fz', "
      r"'reference', 'sequence', 'subject', 't'\)$"),
@@ -161,6 +169,7 @@ SOUND = [
      b"v2.npy,0,0,0.2,2\n"),
     ("negative_subject_and_sequence", HEADER + b",subject,sequence\nv1.npy,0,0,0.1,-3,-1\n"
      b"v2.npy,0,0,0.2,-3,2\n"),
+    ("a_path_to_the_source_volume", HEADER + b"\nvols/v1.npy,0,0,0.1\nv2.npy,0,0,0.2\n"),
     # data/README.md: "a reference with a row is also a sample (paired with itself)"
     ("a_reference_naming_its_own_row", HEADER + b",reference\nv1.npy,0,0,0.1,v1.npy\n"
      b"v2.npy,0,0,0.2,v0.npy\n"),

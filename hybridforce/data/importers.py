@@ -395,15 +395,34 @@ def _plan_from_csv(volumes: dict[str, Path], forces_csv, reference, what: str):
     rows = read_forces_csv(forces_csv)
 
     def resolve(name: str, where: str) -> Path:
+        """The source volume a row names: by file name, or by a path (relative to the CSV,
+        or absolute) that leads to that very source file. A row never reaches a file
+        outside the sources (``../x.npy``, ``/elsewhere/x.npy``)."""
+        named = Path(name)
+        volume = volumes.get(named.name)
+        if volume is not None and len(named.parts) > 1:
+            target = named if named.is_absolute() else Path(forces_csv).parent / named
+            if target.resolve() != volume.resolve():
+                volume = None
+        if volume is None and (named.is_absolute() or len(named.parts) > 1):
+            roots = sorted({str(p.parent) for p in volumes.values()})
+            raise InputError(f"{where}: {name!r} is not a volume of the source folder(s) "
+                             f"({', '.join(roots)}); a forces CSV names the volumes of its "
+                             "sources, never files elsewhere")
+        if volume is None:
+            raise InputError(f"{where}: no volume {name!r} among the {len(volumes)} volumes "
+                             f"({', '.join(list(volumes)[:5])}"
+                             f"{', ...' if len(volumes) > 5 else ''})")
+        return volume
+
+    def option_path(name: str) -> Path:          # --reference: the user's own path
         if Path(name).name in volumes:
             return volumes[Path(name).name]
-        for candidate in (Path(forces_csv).parent / name, Path(name)):
-            if candidate.is_file():
-                return candidate
-        raise InputError(f"{where}: no volume {name!r} among the {len(volumes)} volumes "
-                         f"({', '.join(list(volumes)[:5])}{', ...' if len(volumes) > 5 else ''})")
+        if Path(name).is_file():
+            return Path(name)
+        return resolve(name, "--reference")
 
-    default_ref = (resolve(str(reference), "--reference") if reference is not None
+    default_ref = (option_path(str(reference)) if reference is not None
                    else next(iter(volumes.values())))
     subject_labels = _subject_ids([row.subject or "0" for row in rows])
     ref_paths: list[Path] = []
