@@ -129,12 +129,15 @@ def test_bad_frames_are_flagged_and_the_run_goes_on():
     frames[6].volume = np.zeros((3, 4, 4), np.float32)         # wrong shape
     frames[8].t = float(t[2])                                  # out of order
     frames[9].volume = np.full(SHAPE, np.inf, np.float32)      # inf
+    frames[10].volume = frames[10].volume + np.float32(1e30)   # another scale: x 1e30
     engine = StreamEngine(VoxelForceModel(), KalmanForceSmoother())
     out = [engine.process(f) for f in frames]
     assert out[0] is None                                      # the reference
     flagged = {e["frame"]: e["reason"] for e in out[1:] if not e["valid"]}
-    assert set(flagged) == {4, 6, 8, 9}
+    assert set(flagged) == {4, 6, 8, 9, 10}
     assert "NaN" in flagged[4] and "shape" in flagged[6] and "timestamp" in flagged[8]
+    assert flagged[10].startswith("intensities 1e+30..1e+30 outside the plausible range "
+                                  "[-0.5, 1.5] of log-compressed intensities")
     for e in out[1:]:
         if not e["valid"]:
             assert e["raw_force_N"] is None
@@ -142,7 +145,7 @@ def test_bad_frames_are_flagged_and_the_run_goes_on():
     # a missing measurement widens the uncertainty
     assert out[4]["std_N"][2] > out[3]["std_N"][2]
     s = engine.summary.as_dict()
-    assert (s["valid"], s["invalid"], s["references"]) == (8, 4, 1)
+    assert (s["valid"], s["invalid"], s["references"]) == (7, 5, 1)
     assert out[-1]["valid"]                                    # the stream went on
 
 

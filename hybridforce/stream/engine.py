@@ -4,8 +4,9 @@ For every frame the engine validates the volume and its timestamp, asks the mode
 force (and its standard deviation when the model has one), and feeds it to a Kalman
 smoother with the frame's real time step; the smoother's predictive variance per
 component is the GP's (``R = diag(std²)``) when the model gives one. A frame that cannot be
-used (NaN or inf, wrong shape, a voxel spacing other than the model's, timestamp not after
-the last) becomes a prediction-only step flagged ``valid: false`` with a ``reason``.
+used (NaN or inf, intensities far outside [0, 1] (:data:`PLAUSIBLE_INTENSITY`: raw linear
+counts, a wrong scale), wrong shape, a voxel spacing other than the model's, timestamp not
+after the last) becomes a prediction-only step flagged ``valid: false`` with a ``reason``.
 
 Features are in millimetres, so a volume of another voxel spacing would silently give a
 wrong force: when the model's contract knows the spacing it was fitted on
@@ -59,7 +60,7 @@ from hybridforce.stream.summary import StreamSummary
 from hybridforce.stream.types import EstimateSink, ForceModel, FrameSource
 
 __all__ = ["StreamEngine", "FrameQueue", "RESYNC_FRAMES", "MAX_HORIZON_S", "MAX_QUEUE_SIZE",
-           "check_queue_size", "check_predict_to"]
+           "PLAUSIBLE_INTENSITY", "check_queue_size", "check_predict_to"]
 
 logger = logging.getLogger(__name__)
 
@@ -73,6 +74,11 @@ MAX_HORIZON_S = 60.0
 MAX_QUEUE_SIZE = 1000
 #: What :meth:`FrameQueue.get` returns when it waited in vain (the stream goes on).
 WAITING = object()
+
+#: Volumes hold log-compressed intensities scaled to [0, 1] (ARCHITECTURE); a frame whose
+#: values leave this range (generous: rounding, a sender's own normalisation) was scaled
+#: otherwise, and its features would silently give a wrong force.
+PLAUSIBLE_INTENSITY = (-0.5, 1.5)
 
 
 def check_queue_size(size) -> int:
@@ -295,6 +301,11 @@ class StreamEngine:
                     f"{format_spacing(self.spacing_mm)}")
         if not np.isfinite(volume).all():
             return "volume holds NaN or inf"
+        low, high = float(volume.min()), float(volume.max())
+        if low < PLAUSIBLE_INTENSITY[0] or high > PLAUSIBLE_INTENSITY[1]:
+            return (f"intensities {low:.3g}..{high:.3g} outside the plausible range "
+                    f"[{PLAUSIBLE_INTENSITY[0]:g}, {PLAUSIBLE_INTENSITY[1]:g}] of "
+                    "log-compressed intensities scaled to [0, 1]")
         return None
 
     def process(self, frame: Frame) -> dict | None:
