@@ -322,6 +322,12 @@ def test_named_targets_round_trip_with_names_units_and_nan_where_unknown(tmp_pat
     ({"target_names": POSE_NAMES}, "both"),
     ({"target_names": ("a", "a"), "target_units": ("mm", "mm")}, "distinct"),
     ({"target_names": ("a", "b"), "target_units": ("mm",)}, "one unit per name"),
+    # named in newtons, stored in millinewtons: scored 1000x off without a word
+    ({"target_names": ("fx_N", "fy_N", "fz_N"), "target_units": ("mN", "mN", "mN")},
+     r"^target 'fx_N' is stored in 'mN': its name says 'N'; the values would be scored in "
+     r"the wrong unit$"),
+    ({"target_names": POSE_NAMES, "target_units": ("um",) * 3 + ("deg",) * 3},
+     "target 'tx_mm' is stored in 'um'"),
 ])
 def test_bad_target_labels_are_input_errors(tmp_path, kwargs, message):
     with pytest.raises(InputError, match=message):
@@ -392,3 +398,21 @@ def test_an_unknown_compression_is_an_input_error():
     with pytest.raises(InputError, match="compression must be one of"):
         DatasetWriter("x.h5", shape=SHAPE, spacing_mm=SPACING, n_references=1, n_samples=1,
                       compression="bzip2")
+
+
+def test_a_file_whose_target_names_and_units_disagree_is_refused(tmp_path):
+    import json
+
+    import h5py
+
+    path = tmp_path / "t.h5"
+    with DatasetWriter(path, shape=SHAPE, spacing_mm=SPACING, n_references=1, n_samples=1,
+                       target_names=("fx_N", "fy_N", "fz_N"),
+                       target_units=("N", "N", "N")) as w:
+        w.write_reference(0, _volumes(1)[0])
+        w.write_sample(0, reference_index=0, deformed=_volumes(1)[0], force=np.zeros(3),
+                       targets=[0.0, 0.0, 0.1])
+    with h5py.File(path, "r+") as f:        # forged afterwards: the values are now mN
+        f["samples/targets"].attrs["units"] = json.dumps(["mN", "mN", "mN"])
+    with pytest.raises(InputError, match="target 'fx_N' is stored in 'mN'"):
+        load_dataset(path)

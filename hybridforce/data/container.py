@@ -633,6 +633,9 @@ def _read_targets(samples_group):
     if values.ndim != 2 or len(names) != values.shape[1] or len(units) != values.shape[1]:
         raise ValueError(f"/samples/targets has shape {values.shape} with {len(names)} names "
                          f"and {len(units)} units")
+    problem = _name_unit_problem([str(n) for n in names], [str(u) for u in units])
+    if problem:
+        raise ValueError(f"/samples/targets: {problem}")
     return values, names, units
 
 
@@ -645,6 +648,21 @@ def _compression_of(dataset) -> str:
     return found[0] if found else "none"
 
 
+#: Units a target name may end in (``fx_N``, ``tz_mm``): the name's unit must be the
+#: stored one, or the values would be scored in the wrong unit (mN read as N: 1000x off).
+_NAMED_UNITS = ("N", "mN", "uN", "kN", "mm", "um", "m", "cm", "deg", "rad")
+
+
+def _name_unit_problem(names, units) -> str | None:
+    """The first target whose name ends in another unit than it is stored in, or None."""
+    for name, unit in zip(names, units):
+        suffix = name.rsplit("_", 1)[1] if "_" in name else None
+        if suffix in _NAMED_UNITS and suffix != unit:
+            return (f"target {name!r} is stored in {unit!r}: its name says {suffix!r}; the "
+                    "values would be scored in the wrong unit")
+    return None
+
+
 def _check_target_labels(names, units, n_columns=None) -> tuple[tuple[str, ...], ...]:
     names = tuple(str(n) for n in names)
     units = tuple(str(u) for u in units)
@@ -653,6 +671,9 @@ def _check_target_labels(names, units, n_columns=None) -> tuple[tuple[str, ...],
                          f"{list(names)} and units {list(units)}")
     if n_columns is not None and n_columns != len(names):
         raise InputError(f"{n_columns} target values for {len(names)} target names")
+    problem = _name_unit_problem(names, units)
+    if problem:
+        raise InputError(problem)
     return names, units
 
 
