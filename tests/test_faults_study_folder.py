@@ -28,7 +28,7 @@ import pytest
 import yaml
 from fault_checks import assert_one_line_error, run_main, snapshot
 
-import hybridforce.study.lock as lock_module
+import hybridforce.locking as lock_module
 from hybridforce.errors import InputError
 from hybridforce.sim import simulate_dataset
 from hybridforce.study import cells, runner

@@ -56,6 +56,7 @@ import numpy as np
 from hybridforce.atomic import check_replaceable
 from hybridforce.errors import InputError
 from hybridforce.grid import check_spacing
+from hybridforce.locking import FileLock, holder_text
 
 __all__ = ["Pair", "Dataset", "PairArray", "DatasetWriter", "load_dataset",
            "check_output_path", "DamagedDatasetError", "FORMAT", "FORMAT_VERSION",
@@ -998,6 +999,7 @@ class DatasetWriter:
         self.path = Path(path)
         _check_suffix(self.path)
         self.partial = self.path.with_name(self.path.name + ".partial")
+        self._lock = None
         self.shape = tuple(int(s) for s in shape)
         if len(self.shape) != 3 or min(self.shape) < 1:
             raise InputError(f"volume shape must be three positive sizes (Z, Y, X), got {shape}")
@@ -1042,6 +1044,16 @@ class DatasetWriter:
         self.close(finalize=exc_type is None)
 
     def open(self) -> DatasetWriter:
+        """Take the data set's lock, then start (or, with ``resume``, continue) its
+        ``.partial`` file.
+
+        Raises
+        ------
+        InputError
+            Another writer holds ``PATH.lock`` (a second ``simulate`` or ``import`` with
+            the same output, or ``--resume`` beside a running one), or the file cannot be
+            written there.
+        """
         h5py = _h5py()
         if self.path.is_dir():        # it would only fail at the final rename, all work done
             raise InputError(f"{self.path}: is a folder; give the dataset file to write (.h5)")
@@ -1049,6 +1061,20 @@ class DatasetWriter:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise InputError(f"{self.path}: cannot create its folder ({exc.strerror})") from None
+        self._lock = self._lock or FileLock(self.path.with_name(self.path.name + ".lock"),
+                                            self._busy).acquire()
+        try:
+            return self._open_file(h5py)
+        except BaseException:
+            self._lock.release()
+            self._lock = None
+            raise
+
+    def _busy(self, record: dict) -> InputError:
+        return InputError(f"{self.path}: another process ({holder_text(record)}) is writing "
+                          "this data set; wait for it to finish or choose another output")
+
+    def _open_file(self, h5py) -> DatasetWriter:
         if self._resume and self.partial.exists():
             self._file, self._written, self._ref_written = self._open_partial(h5py)
         if self._file is None:
@@ -1158,6 +1184,14 @@ class DatasetWriter:
         """
         if self._file is None:
             return None
+        try:
+            return self._close(finalize)
+        finally:
+            if self._lock is not None:
+                self._lock.release()
+                self._lock = None
+
+    def _close(self, finalize: bool) -> Path | None:
         f = self._file
         self.flush()
         done = bool(self._written.all() and self._ref_written.all())
