@@ -129,6 +129,71 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return Path(path)
 
 
+def check_output_file(path: str | os.PathLike, *, overwrite: bool, what: str = "output",
+                      protected=()) -> Path:
+    """The checks every writer of a named output file makes before any work starts.
+
+    Refuses a folder, a special file or a dangling link (:func:`check_replaceable`), an
+    existing file without ``overwrite``, a missing parent folder, and a path that is, or
+    lies inside, one of ``protected`` (what the command reads: its data set, the study
+    folder whose model it runs).
+
+    Parameters
+    ----------
+    path : str or Path
+    overwrite : bool
+        ``--force`` was given.
+    what : str
+        What is written, for the messages ("recording", "predictions CSV").
+    protected : iterable of (str or Path, str)
+        Files and folders the output must not replace or enter, each with what it is to
+        the command ("the data set being predicted", "the study folder").
+
+    Returns
+    -------
+    Path
+    """
+    from hybridforce.errors import InputError
+
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder; give a file name for the {what}")
+    check_replaceable(path)
+    target = path.resolve()
+    for other, label in protected:
+        other = Path(other)
+        if target == other.resolve():
+            raise InputError(f"{path}: is {label}; write the {what} elsewhere")
+        if other.is_dir() and other.resolve() in target.parents:
+            raise InputError(f"{path}: lies in {label} {other}; write the {what} elsewhere")
+    if (path.exists() or path.is_symlink()) and not overwrite:
+        raise InputError(f"{path}: exists; use --force to replace the {what}")
+    if str(path.parent) not in ("", ".") and not path.parent.is_dir():
+        raise InputError(f"{path}: its folder {path.parent} does not exist")
+    return path
+
+
+def open_in_place(path: str | os.PathLike, *, newline: str | None = None):
+    """Open a checked output (:func:`check_output_file`) for writing as it goes (a stream's
+    recording, kept if the stream stops): a link in its place is replaced, never written
+    through, and nothing but a regular file is opened (no FIFO to hang on)."""
+    path = Path(path)
+    if path.is_symlink():
+        path.unlink()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0)
+                 | getattr(os, "O_NONBLOCK", 0), 0o644)
+    import stat
+
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        from hybridforce.errors import InputError
+
+        raise InputError(f"{path}: not a regular file; the recording is written to files "
+                         "only")
+    os.set_blocking(fd, True)
+    return os.fdopen(fd, "w", encoding="utf-8", newline=newline)
+
+
 def atomic_write_json(path: str | os.PathLike, value: Any, *, indent: int | None = 2) -> Path:
     """Write ``value`` as JSON (:func:`hybridforce.serialization.dumps`) atomically."""
     return atomic_write_text(path, dumps(value, indent=indent) + "\n")

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridforce.atomic import atomic_write_text, check_replaceable
+from hybridforce.atomic import atomic_write_text, check_output_file
 from hybridforce.errors import InputError
 from hybridforce.metrics import coverage, target_metrics
 from hybridforce.progress import progress
@@ -169,24 +169,14 @@ def _metrics_line(label: str, metrics: dict) -> str:
 def check_predictions_output(output, *, dataset, model_dir, overwrite: bool = False) -> Path:
     """Refuse, before any work, an output that would replace what predict reads (its data
     set, a file of the study folder), a folder or special file, or an existing file without
-    ``overwrite``; returns ``Path(output)``."""
-    output = Path(output)
-    target = output.resolve()
-    if target == Path(dataset).resolve():
-        raise InputError(f"{output}: is the data set being predicted; write elsewhere")
-    if Path(model_dir).resolve() in target.parents:
-        raise InputError(f"{output}: lies in the study folder {model_dir}; write elsewhere")
-    return _check_csv_output(output, overwrite)
+    ``overwrite`` (:func:`hybridforce.atomic.check_output_file`); returns ``Path(output)``."""
+    return check_output_file(output, overwrite=overwrite, what="predictions CSV",
+                             protected=((dataset, "the data set being predicted"),
+                                        (model_dir, "the study folder")))
 
 
 def _check_csv_output(output: Path, overwrite: bool) -> Path:
-    """Refuse a folder, a special file, or an existing file without ``overwrite``."""
-    if output.is_dir():
-        raise InputError(f"{output}: is a folder; give a CSV file name")
-    check_replaceable(output)
-    if (output.exists() or output.is_symlink()) and not overwrite:
-        raise InputError(f"{output}: exists; use --force to replace it")
-    return output
+    return check_output_file(output, overwrite=overwrite, what="predictions CSV")
 
 
 def write_predictions_csv(result: dict, output, *, overwrite: bool = False) -> Path:

@@ -39,7 +39,8 @@ CASES = [
                                    "--force"], r"d\.h5: is the data set being predicted"),
     ("predict_into_its_study", ["predict", "d.h5", "--model", "study", "-o",
                                 "study/results.json", "--force"],
-     r"lies in the study folder study"),
+     r"study/results\.json: lies in the study folder study; write the predictions CSV "
+     r"elsewhere"),
     ("view_onto_a_pipe", ["view", "d.h5", "--index", "0", "-o", "pipe.png", "--force"],
      r"pipe\.png: is a named pipe"),
     ("simulate_onto_a_pipe", ["simulate", "--shape", "16", "16", "16", "--pairs", "4", "-o",

@@ -5,6 +5,8 @@ the outcome: a one-line error with exit 2 before anything runs, a refused sender
 that is counted while the stream goes on, or a recovery.
 """
 
+import errno
+import io
 import json
 import os
 import socket
@@ -578,14 +580,22 @@ def test_a_sink_that_fails_ends_the_stream_with_its_summary():
     assert summary["valid"] == 3 and "No space left on device" in summary["sink_error"]
 
 
+class _FullDiskFile(io.StringIO):
+    """A recording file on a disk that has just filled up."""
+
+    def write(self, text):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
 def test_the_command_line_keeps_the_summary_when_the_disk_is_full(stream_study, tmp_path,
-                                                                  capsys):
+                                                                  capsys, monkeypatch):
+    from hybridforce.stream import sinks
+
     study_dir, data, sequence = stream_study
-    full = tmp_path / "full.jsonl"
-    full.symlink_to("/dev/full")
+    monkeypatch.setattr(sinks, "open_in_place", lambda path, newline=None: _FullDiskFile())
     code, _, err = run_main(capsys, "stream", "--model", study_dir, "--source",
-                            f"dataset:{data}:{sequence}", "--max-frames", "4", "--out", full,
-                            "--force")
+                            f"dataset:{data}:{sequence}", "--max-frames", "4", "--out",
+                            tmp_path / "full.jsonl")
     assert_one_line_error(code, err, 1, r"the estimates could not be written \(No space left")
     assert '"summary"' in err
 
@@ -676,3 +686,35 @@ def test_a_background_job_that_ignores_ctrl_c_keeps_ignoring_it():
         assert not interrupted()
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def test_the_recording_goes_through_the_checks_of_every_writer(stream_study, tmp_path, capsys):
+    """A link is replaced, never written through; a FIFO is refused (it would hang); the
+    study folder being read and the data set being streamed are never written over."""
+    study_dir, data, sequence = stream_study
+    source = ["--source", f"dataset:{data}:{sequence}", "--max-frames", "3"]
+    kept = tmp_path / "kept.h5"
+    kept.write_bytes(b"a data set")
+    link = tmp_path / "link.jsonl"
+    link.symlink_to(kept)
+    code, _, err = run_main(capsys, "stream", "--model", study_dir, *source, "--out", link,
+                            "--force")
+    assert code == 0, err
+    assert kept.read_bytes() == b"a data set" and not link.is_symlink()
+    assert link.read_text().count("\n") == 2                 # the estimates, in a new file
+
+    fifo = tmp_path / "pipe.jsonl"
+    os.mkfifo(fifo)
+    started = time.monotonic()
+    code, _, err = run_main(capsys, "stream", "--model", study_dir, *source, "--out", fifo,
+                            "--force")
+    assert_one_line_error(code, err, 2, r"pipe\.jsonl: is a named pipe")
+    assert time.monotonic() - started < 30
+
+    results = study_dir / "results.json"
+    before = results.read_bytes()
+    code, _, err = run_main(capsys, "stream", "--model", study_dir, *source, "--out",
+                            results, "--force")
+    assert_one_line_error(code, err, 2, r"results\.json: lies in the study folder whose model "
+                          r"runs .*; write the recording elsewhere")
+    assert results.read_bytes() == before

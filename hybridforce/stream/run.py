@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import numpy as np
 
@@ -75,7 +76,8 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
     # the options first: nothing is bound or loaded for a stream that cannot run
     check_queue_size(queue_size)
     check_predict_to(predict_to)
-    check_sink(out, overwrite=overwrite)
+    protected = _read_paths(model_dir, source)
+    check_sink(out, overwrite=overwrite, protected=protected)
     if rate_hz is not None:
         check_rate(rate_hz)
     pipe = load_pipeline(model_dir, pipeline)
@@ -89,7 +91,8 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
                               predict_to=predict_to)
         src = _watch_seen_frames(engine.summary, src, model_dir, pipeline)
         engine.check_source(src)
-        sink = open_sink(out, fixed_rate=rate_hz is not None, overwrite=overwrite)
+        sink = open_sink(out, fixed_rate=rate_hz is not None, overwrite=overwrite,
+                         protected=protected)
     except BaseException:
         src.close()
         raise
@@ -143,6 +146,20 @@ class _SampleLog:
 
     def close(self) -> None:
         self.source.close()
+
+
+def _read_paths(model_dir, source: str) -> tuple:
+    """What the stream reads, which its recording must not replace: the study folder and,
+    for a ``dataset:PATH[:SEQ]`` or ``folder:DIR`` source, that file or folder."""
+    paths = [(Path(model_dir), "the study folder whose model runs")]
+    kind, _, rest = str(source).partition(":")
+    if kind == "dataset" and rest:
+        head, sep, tail = rest.rpartition(":")
+        paths.append((Path(head if sep and tail.lstrip("-").isdigit() else rest),
+                      "the data set being streamed"))
+    elif kind == "folder" and rest:
+        paths.append((Path(rest), "the watched folder"))
+    return tuple(paths)
 
 
 def _watch_seen_frames(summary, src, model_dir, pipeline):

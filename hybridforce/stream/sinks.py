@@ -18,6 +18,7 @@ import sys
 import threading
 from pathlib import Path
 
+from hybridforce.atomic import check_output_file, open_in_place
 from hybridforce.errors import InputError
 from hybridforce.limits import STREAM_CONNECTIONS
 from hybridforce.serialization import json_safe
@@ -47,7 +48,7 @@ class JsonLinesSink:
         if target is None:
             self._stream, self._own = sys.stdout, False
         else:
-            self._stream, self._own = open(target, "w", encoding="utf-8"), True  # noqa: SIM115
+            self._stream, self._own = open_in_place(target), True
 
     def write(self, estimate: dict) -> None:
         self._stream.write(_dumps(estimate) + "\n")
@@ -65,7 +66,7 @@ class CsvSink:
         self.path = Path(path)
         self.columns = tuple(columns)
         try:
-            self._file = open(self.path, "w", newline="", encoding="utf-8")  # noqa: SIM115
+            self._file = open_in_place(self.path, newline="")
         except OSError as exc:
             raise InputError(f"{self.path}: cannot write the CSV sink: {exc}") from None
         self._writer = csv.writer(self._file)
@@ -173,26 +174,26 @@ class TcpPublisher:
             self._clients = []
 
 
-def _check_output_file(path: Path, overwrite: bool) -> None:
-    """Refuse to replace a recording (or write into a folder) before the stream starts."""
-    if path.is_dir():
-        raise InputError(f"{path}: is a folder; give a file name for the recording")
-    if path.exists() and not overwrite:
-        raise InputError(f"{path}: exists; use --force to replace the recording")
-    if not path.parent.is_dir() and str(path.parent) not in ("", "."):
-        raise InputError(f"{path}: its folder {path.parent} does not exist")
+def _check_output_file(path: Path, overwrite: bool, protected=()) -> None:
+    """Refuse, before the stream starts, what every writer refuses
+    (:func:`hybridforce.atomic.check_output_file`): a recording over what the stream reads
+    (its study folder, its data set), a folder, a special file, an existing file without
+    ``overwrite``."""
+    check_output_file(path, overwrite=overwrite, what="recording", protected=protected)
 
 
-def check_sink(spec: str | None, *, overwrite: bool = False) -> None:
+def check_sink(spec: str | None, *, overwrite: bool = False, protected=()) -> None:
     """What :func:`open_sink` would refuse about a file sink (an existing recording without
-    ``overwrite``, a folder, a missing folder), checked before anything is bound or loaded."""
+    ``overwrite``, a folder, a missing folder, a special file, a path into what the stream
+    reads: ``protected``), checked before anything is bound or loaded."""
     if spec is None or spec == "-" or str(spec).startswith(("tcp:", "igtl:")):
         return
     if Path(str(spec)).suffix.lower() in (".csv", ".jsonl", ".json", ".ndjson"):
-        _check_output_file(Path(str(spec)), overwrite)
+        _check_output_file(Path(str(spec)), overwrite, protected)
 
 
-def open_sink(spec: str | None, *, fixed_rate: bool = False, overwrite: bool = False):
+def open_sink(spec: str | None, *, fixed_rate: bool = False, overwrite: bool = False,
+              protected=()):
     """``None`` -> JSON lines on stdout; ``FILE.csv``; ``FILE.jsonl``; ``tcp:HOST:PORT``.
 
     ``fixed_rate``: the records are those of a fixed-rate publisher (CSV columns
@@ -216,7 +217,7 @@ def open_sink(spec: str | None, *, fixed_rate: bool = False, overwrite: bool = F
         return IgtlPublisher(host or "127.0.0.1", int(port))
     suffix = Path(spec).suffix.lower()
     if suffix in (".csv", ".jsonl", ".json", ".ndjson"):
-        _check_output_file(Path(spec), overwrite)
+        _check_output_file(Path(spec), overwrite, protected)
     if suffix == ".csv":
         return CsvSink(spec, FIXED_RATE_CSV_COLUMNS if fixed_rate else CSV_COLUMNS)
     if suffix in (".jsonl", ".json", ".ndjson"):
