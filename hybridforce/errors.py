@@ -9,9 +9,11 @@ exception is a bug and keeps its traceback.
 from __future__ import annotations
 
 import difflib
+import errno
 from collections.abc import Iterable
 
-__all__ = ["HybridforceError", "InputError", "nearest_name", "look_up_option"]
+__all__ = ["HybridforceError", "InputError", "nearest_name", "look_up_option",
+           "write_failure", "RESOURCE_ERRNOS"]
 
 
 class HybridforceError(Exception):
@@ -50,3 +52,18 @@ def look_up_option(value: str, choices: Iterable[str], *, what: str = "option") 
     raise InputError(
         f"unknown {what} {value!r}{did_you_mean} (valid: {', '.join(map(repr, choices))})"
     )
+
+
+#: ``errno`` values of a machine that ran out of room (not of a bad path): no space left,
+#: disk quota exceeded, a file beyond what its file system allows.
+RESOURCE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
+
+
+def write_failure(exc: OSError, message: str) -> Exception:
+    """What to raise when writing an output failed with ``exc``: the ``OSError`` itself when
+    the machine ran out of room (the command line reports it in one line with exit 1: the
+    input was fine), else an :class:`InputError` with ``message`` (a path that cannot be
+    written: exit 2)."""
+    if getattr(exc, "errno", None) in RESOURCE_ERRNOS:
+        return exc
+    return InputError(message)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridforce.atomic import atomic_write_text, check_output_file
-from hybridforce.errors import InputError
+from hybridforce.errors import InputError, write_failure
 from hybridforce.metrics import coverage, target_metrics
 from hybridforce.progress import progress
 
@@ -196,7 +196,8 @@ def write_predictions_csv(result: dict, output, *, overwrite: bool = False) -> P
         os.makedirs(output.parent, exist_ok=True) if output.parent != Path("") else None
         return atomic_write_text(output, buffer.getvalue())
     except OSError as exc:
-        raise InputError(f"{output}: cannot write the predictions ({exc.strerror})") from None
+        raise write_failure(exc, f"{output}: cannot write the predictions ({exc.strerror})") \
+            from None
 
 
 def _number(value) -> str:

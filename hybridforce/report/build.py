@@ -16,7 +16,7 @@ import matplotlib
 
 from hybridforce import __version__
 from hybridforce.atomic import atomic_path
-from hybridforce.errors import InputError
+from hybridforce.errors import write_failure
 from hybridforce.report.pages import PAGES
 from hybridforce.report.tables import (
     Table,
@@ -91,8 +91,8 @@ def build_report(study_dir) -> Path:
         for name, table in report_tables(study).items():
             table.to_csv(folder / f"table_{name}.csv")
     except OSError as exc:
-        raise InputError(f"{folder}: cannot write the report's figures and tables here "
-                         f"({exc.strerror or exc})") from None
+        raise write_failure(exc, f"{folder}: cannot write the report's figures and tables "
+                            f"here ({exc.strerror or exc})") from None
 
     from matplotlib.backends.backend_pdf import PdfPages
 

@@ -20,7 +20,7 @@ from scipy.ndimage import gaussian_filter
 
 from hybridforce.atomic import atomic_path, check_replaceable
 from hybridforce.data.container import Pair, load_dataset
-from hybridforce.errors import InputError
+from hybridforce.errors import InputError, write_failure
 from hybridforce.features.surfaces import max_intensity_projection, surface_depth_map
 
 __all__ = ["contact_point", "plot_pair", "save_pair_view"]
@@ -256,5 +256,6 @@ def save_pair_view(dataset_path: str | os.PathLike, index: int,
         with atomic_path(output, suffix=output.suffix) as partial:
             fig.savefig(partial, dpi=110)
     except OSError as exc:
-        raise InputError(f"{output}: cannot write the image ({exc.strerror or exc})") from None
+        raise write_failure(exc, f"{output}: cannot write the image ({exc.strerror or exc})") \
+            from None
     return output

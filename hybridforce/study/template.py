@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 
 from hybridforce.atomic import atomic_write_text, check_replaceable
-from hybridforce.errors import InputError
+from hybridforce.errors import InputError, write_failure
 
 __all__ = ["TEMPLATE", "write_template"]
 
@@ -85,5 +85,6 @@ def write_template(path: str | os.PathLike = "study.yaml", *, overwrite: bool = 
         path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(path, TEMPLATE)
     except OSError as exc:
-        raise InputError(f"{path}: cannot write the template ({exc.strerror or exc})") from None
+        raise write_failure(exc, f"{path}: cannot write the template ({exc.strerror or exc})") \
+            from None
     return path
