@@ -159,6 +159,15 @@ def test_bad_input_shapes(X, match):
         FlowFeatures().fit(X)
 
 
+def test_pairs_without_a_spacing_are_refused_not_given_a_default_field_of_view(pairs):
+    for stage in (FlowFeatures(), SurfaceFeatures(), InversionFeatures(), HybridFeatures()):
+        with pytest.raises(InputError, match=r"^\w+Features: no voxel spacing: give "
+                           r"spacing_mm \(dz, dy, dx\) in mm, or pairs of a data set \(which "
+                           r"carries it\); a default field of view would silently give wrong "
+                           r"forces$"):
+            stage.transform(pairs[:1])
+
+
 def test_bad_parameters_are_named(pairs):
     with pytest.raises(InputError, match="did you mean 'hertz'"):
         InversionFeatures(load="hertzz").fit(pairs)

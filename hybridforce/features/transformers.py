@@ -12,8 +12,9 @@ the deformed volume — and returns ``(n_pairs, n_features)`` float64 with names
   pair. Use it rather than several transformers side by side when the flow is shared:
   the flow is the expensive part (tens of ms per pair), the descriptors are cheap.
 
-``spacing_mm=None`` takes the spacing of a PairArray's dataset, or for a plain ndarray the
-founding paper's field of view (2.66 × 10 × 10 mm) divided by the volume shape.
+``spacing_mm=None`` takes the spacing of a PairArray's dataset; a plain ndarray without
+``spacing_mm`` is refused (features are in millimetres: a default field of view would
+silently give wrong forces).
 ``cache_dir`` stores each pair's vector on disk (:class:`~hybridforce.features.FeatureCache`),
 keyed by the pair (``PairArray.keys()`` or a content hash) and the transformer's parameters.
 """
@@ -50,16 +51,13 @@ from hybridforce.features.surfaces import ICP_KERNELS, surface_depth_map
 from hybridforce.grid import check_spacing
 
 __all__ = ["FlowFeatures", "SurfaceFeatures", "InversionFeatures", "HybridFeatures",
-           "FAMILIES", "PAPER_FOV_MM"]
+           "FAMILIES"]
 
 logger = logging.getLogger(__name__)
 
 #: Descriptor families and their feature names.
 FAMILIES = {"flow": FLOW_FEATURE_NAMES, "surface": SURFACE_FEATURE_NAMES,
             "inversion": INVERSION_FEATURE_NAMES}
-
-#: Field of view (Z, Y, X) in mm of the founding paper's volumes.
-PAPER_FOV_MM = (2.66, 10.0, 10.0)
 
 _LOADS = ("point", "hertz")
 #: (name, low, high, low included) of the numeric parameters, as physics allows them:
@@ -134,14 +132,16 @@ class _PairFeatures(TransformerMixin, BaseEstimator):
         check_cache_dir(getattr(self, "cache_dir", None))
 
     def resolve_spacing(self, X) -> tuple[float, float, float]:
-        """The spacing used for ``X``: ``spacing_mm``, the dataset's, or the paper's grid."""
+        """The spacing used for ``X``: ``spacing_mm``, else the data set's (InputError when
+        neither is known: no default field of view)."""
         if self.spacing_mm is not None:
             return check_spacing(self.spacing_mm)
         dataset = getattr(X, "dataset", None)
         if dataset is not None and getattr(dataset, "spacing_mm", None) is not None:
             return check_spacing(dataset.spacing_mm)
-        _, shape = check_pairs_input(X)
-        return tuple(f / n for f, n in zip(PAPER_FOV_MM, shape))
+        raise InputError(f"{type(self).__name__}: no voxel spacing: give spacing_mm (dz, dy, "
+                         "dx) in mm, or pairs of a data set (which carries it); a default "
+                         "field of view would silently give wrong forces")
 
     def transform(self, X) -> np.ndarray:
         """Feature vectors of every pair.
