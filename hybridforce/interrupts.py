@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -50,9 +51,12 @@ def recording_interrupts() -> Iterator[None]:
     """Ctrl-C raises KeyboardInterrupt as usual inside the block, and is also recorded.
 
     A KeyboardInterrupt that lands in a finaliser (``__del__``, a weakref callback) is
-    printed and swallowed by Python, so the command would go on as if nothing happened;
-    the record lets long loops stop at their next step (:func:`raise_if_interrupted`) and
-    the command line report the interrupt instead of success (:func:`interrupted`).
+    swallowed by Python, so the command would go on as if nothing happened; the record lets
+    long loops stop at their next step (:func:`raise_if_interrupted`) and the command line
+    report the interrupt instead of success (:func:`interrupted`). Python would also print
+    it ("Exception ignored in: <function WeakValueDictionary...remove>" and a traceback);
+    inside the block such a recorded interrupt is not printed (``sys.unraisablehook``), so
+    that Ctrl-C ends a command with its one line only.
     """
     _INTERRUPTED.clear()
     if threading.current_thread() is not threading.main_thread() or \
@@ -60,10 +64,19 @@ def recording_interrupts() -> Iterator[None]:
         yield
         return
     previous = signal.signal(signal.SIGINT, _record_and_raise)
+    previous_hook = sys.unraisablehook
+
+    def quiet_recorded_interrupt(unraisable):
+        if isinstance(unraisable.exc_value, KeyboardInterrupt) and _INTERRUPTED.is_set():
+            return                             # recorded: the next safe point stops
+        previous_hook(unraisable)
+
+    sys.unraisablehook = quiet_recorded_interrupt
     try:
         yield
     finally:
         signal.signal(signal.SIGINT, previous)
+        sys.unraisablehook = previous_hook
 
 
 def interrupted() -> bool:

@@ -84,3 +84,35 @@ def test_ctrl_c_stops_a_simulation_with_workers_at_any_moment(tmp_path):
         assert err.strip().splitlines()[-1] == "error: interrupted", err
         assert elapsed < 20
         assert not out.exists() and partial.exists()    # nothing passes for a finished file
+
+
+def test_a_recorded_interrupt_in_a_finaliser_is_not_printed(monkeypatch):
+    """Ctrl-C that lands in a weakref callback (as it did in the simulation's pool) is
+    recorded, not printed as 'Exception ignored ... Traceback'; other errors of finalisers
+    still are."""
+    import weakref
+
+    from hybridforce import interrupts
+
+    class Thing:
+        pass
+
+    def interrupted_callback(ref):
+        interrupts._INTERRUPTED.set()            # what the SIGINT handler does first
+        raise KeyboardInterrupt
+
+    def broken_callback(ref):
+        raise ValueError("a real bug")
+
+    printed = []                                         # what Python would print
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: printed.append(u.exc_value))
+    with interrupts.recording_interrupts():
+        thing = Thing()
+        ref = weakref.ref(thing, interrupted_callback)
+        del thing
+        assert interrupts.interrupted()
+        other = Thing()
+        ref2 = weakref.ref(other, broken_callback)
+        del other
+    assert [type(e).__name__ for e in printed] == ["ValueError"]   # a real bug: not hidden
+    assert ref() is None and ref2() is None

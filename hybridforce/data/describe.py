@@ -8,7 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from hybridforce.data.container import FORMAT_VERSION, load_dataset
+from hybridforce.data.layout import FORMAT_VERSION
+from hybridforce.data.reader import load_dataset
 
 __all__ = ["describe_dataset", "format_description"]
 

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridforce.data.container import DamagedDatasetError, DatasetWriter, check_output_path
+from hybridforce.data.writer import DamagedDatasetError, DatasetWriter, check_output_path
 from hybridforce.data.preprocess import resample_volume
 from hybridforce.data.readers import npz_member, read_volume, to_unit_intensity, volume_suffixes
 from hybridforce.errors import InputError, look_up_option

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from hybridforce.errors import InputError
-
 __all__ = ["block_average", "resample_volume"]
 
 def block_average(volume: np.ndarray, factors) -> np.ndarray:

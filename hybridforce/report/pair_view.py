@@ -19,7 +19,7 @@ from matplotlib.figure import Figure
 from scipy.ndimage import gaussian_filter
 
 from hybridforce.atomic import atomic_path, check_replaceable
-from hybridforce.data.container import Pair, load_dataset
+from hybridforce.data.reader import Pair, load_dataset
 from hybridforce.errors import InputError, write_failure
 from hybridforce.features.surfaces import max_intensity_projection, surface_depth_map
 

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridforce.data.container import COMPRESSIONS, DatasetWriter, check_output_path
+from hybridforce.data.layout import COMPRESSIONS
+from hybridforce.data.writer import DatasetWriter, check_output_path
 from hybridforce.errors import InputError, look_up_option
 from hybridforce.grid import check_grid_shape
 from hybridforce.interrupts import raise_if_interrupted, worker_pool

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hybridforce.data.container import Pair
+from hybridforce.data.reader import Pair
 from hybridforce.errors import InputError
 from hybridforce.grid import check_grid_shape
 from hybridforce.sim.geometry import Grid
