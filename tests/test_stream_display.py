@@ -264,8 +264,10 @@ def test_a_stalled_browser_is_dropped_and_the_engine_never_waits():
                         "\r\n\r\n".encode())                      # and never reads
         assert _wait_for(lambda: display.clients == 1)
         assert _get(display, "/events")[0] == 503                  # max_clients
-        pushed = 0
-        while display.dropped_clients == 0 and pushed < 200_000:
+        # push until the stalled browser is dropped: by time, not by count, so that a fast
+        # machine does not run out of pushes before the browser's buffers fill up
+        pushed, deadline = 0, time.monotonic() + 30
+        while display.dropped_clients == 0 and time.monotonic() < deadline:
             display.push(_estimate(pushed))                        # returns at once
             pushed += 1
         assert _wait_for(lambda: display.dropped_clients == 1 and display.clients == 0)
