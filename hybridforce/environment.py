@@ -6,11 +6,29 @@ only comparable on the same machine under the same load.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 from datetime import UTC, datetime
 
-__all__ = ["environment", "load_average", "available_cpus", "cpu_model"]
+__all__ = ["environment", "load_average", "available_cpus", "cpu_model",
+           "temporary_environment"]
+
+
+@contextlib.contextmanager
+def temporary_environment(values: dict[str, str]):
+    """Set environment variables for the duration of a block (processes started inside
+    inherit them), then restore them as they were."""
+    saved = {key: os.environ.get(key) for key in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
 
 
 def cpu_model() -> str | None:

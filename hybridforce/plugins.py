@@ -46,7 +46,7 @@ from importlib import metadata
 
 from hybridforce.errors import InputError
 
-__all__ = ["GROUPS", "Plugin", "plugins", "find_plugin", "local_components",
+__all__ = ["GROUPS", "Plugin", "plugins", "find_plugin", "plugin_of", "local_components",
            "check_recorded", "LOCAL_PACKAGE"]
 
 logger = logging.getLogger(__name__)
@@ -150,6 +150,22 @@ def plugins(kind: str) -> dict[str, Plugin]:
 def find_plugin(kind: str, name: str) -> Plugin | None:
     """The plugin ``name`` of ``kind``, or None."""
     return plugins(kind).get(str(name))
+
+
+def plugin_of(component, kinds, exclude=()) -> Plugin | None:
+    """The plugin of one of ``kinds`` whose class ``component`` is an instance of (None for
+    a built-in); plugins named in ``exclude`` (shadowed names) are passed over, as are
+    plugins whose package cannot be imported."""
+    for kind in kinds:
+        for name, plugin in plugins(kind).items():
+            if name in exclude:
+                continue
+            try:
+                if type(component) is plugin.load():
+                    return plugin
+            except InputError:
+                continue
+    return None
 
 
 def refresh() -> None:

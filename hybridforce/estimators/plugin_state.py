@@ -33,16 +33,9 @@ _PREFIX = "fitted."
 
 def plugin_for(estimator):
     """The plugin (estimator or smoother kind) whose class ``estimator`` is, or None."""
-    from hybridforce.plugins import plugins
+    from hybridforce.plugins import plugin_of
 
-    for kind in ("estimator", "smoother"):
-        for plugin in plugins(kind).values():
-            try:
-                if type(estimator) is plugin.load():
-                    return plugin
-            except InputError:
-                continue
-    return None
+    return plugin_of(estimator, ("estimator", "smoother"))
 
 
 def _encode(value, path: str, arrays: dict, where: str):

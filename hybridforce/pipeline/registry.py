@@ -195,13 +195,7 @@ def component_class(kind: str, name: str) -> type:
 
 def plugin_of(kind: str, component) -> _plugins.Plugin | None:
     """The plugin whose class ``component`` is an instance of (None for a built-in)."""
-    for plugin in _plugin_table(kind).values():
-        try:
-            if type(component) is plugin.load():
-                return plugin
-        except InputError:
-            continue
-    return None
+    return _plugins.plugin_of(component, [kind], exclude=set(_TABLE[kind]))
 
 
 def registered_name(kind: str, component) -> str:

@@ -67,19 +67,9 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
     """
     from hybridforce.results import load_pipeline
 
-    if not source:
-        raise InputError("no source given: use dataset:PATH[:SEQUENCE], folder:DIR or "
-                         "tcp:HOST:PORT")
-    if rate_hz is not None and str(source).startswith("dataset:") and not realtime:
-        raise InputError("--rate needs a source on a real clock: a dataset replayed with "
-                         "--realtime, a folder or a socket")
     # the options first: nothing is bound or loaded for a stream that cannot run
-    check_queue_size(queue_size)
-    check_predict_to(predict_to)
-    protected = _read_paths(model_dir, source)
-    check_sink(out, overwrite=overwrite, protected=protected)
-    if rate_hz is not None:
-        check_rate(rate_hz)
+    protected = _check_options(model_dir, source, realtime, out, overwrite, queue_size,
+                               predict_to, rate_hz)
     pipe = load_pipeline(model_dir, pipeline)
     _warn_if_uncalibrated(pipe)
     model = PipelineModel(pipe)
@@ -102,16 +92,15 @@ def run_stream(model_dir, pipeline: str | None = None, source: str = "", *,
         summary = engine.run(src, sink, max_frames=max_frames, rate_hz=rate_hz,
                              on_estimate=None if shown is None else shown.push)
     finally:
-        try:
-            sink.close()
-        except OSError as exc:                 # the last buffered lines did not fit
-            engine.summary.sink_error = engine.summary.sink_error or (
-                f"the estimates could not be written ({exc.strerror or exc})")
-            close_error = engine.summary.sink_error
-        else:
-            close_error = None
+        close_error = _close_sink(engine, sink)
         if shown is not None:
             shown.close()
+    return _finished_summary(summary, close_error, shown, pipe, source)
+
+
+def _finished_summary(summary: dict, close_error, shown, pipe, source) -> dict:
+    """The engine's summary with what the command adds: a sink error met on closing, the
+    display's address, the pipeline, its smoother's calibration and the source."""
     if close_error is not None:
         summary["sink_error"] = summary.get("sink_error") or close_error
     if shown is not None:
@@ -146,6 +135,37 @@ class _SampleLog:
 
     def close(self) -> None:
         self.source.close()
+
+
+def _check_options(model_dir, source, realtime, out, overwrite, queue_size, predict_to,
+                   rate_hz) -> tuple:
+    """Refuse options that cannot run before anything is loaded or bound; returns what the
+    stream reads (:func:`_read_paths`), which its recording must not replace."""
+    if not source:
+        raise InputError("no source given: use dataset:PATH[:SEQUENCE], folder:DIR or "
+                         "tcp:HOST:PORT")
+    if rate_hz is not None and str(source).startswith("dataset:") and not realtime:
+        raise InputError("--rate needs a source on a real clock: a dataset replayed with "
+                         "--realtime, a folder or a socket")
+    check_queue_size(queue_size)
+    check_predict_to(predict_to)
+    protected = _read_paths(model_dir, source)
+    check_sink(out, overwrite=overwrite, protected=protected)
+    if rate_hz is not None:
+        check_rate(rate_hz)
+    return protected
+
+
+def _close_sink(engine, sink) -> str | None:
+    """Close the sink; the error when its last buffered lines did not fit (recorded in the
+    engine's summary too), else None."""
+    try:
+        sink.close()
+    except OSError as exc:
+        engine.summary.sink_error = engine.summary.sink_error or (
+            f"the estimates could not be written ({exc.strerror or exc})")
+        return engine.summary.sink_error
+    return None
 
 
 def _read_paths(model_dir, source: str) -> tuple:

@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
+from hybridforce.environment import temporary_environment
 from hybridforce.interrupts import starting_workers
 from hybridforce.progress import progress
 from hybridforce.study.supervised_pool import SupervisedPool, WorkerDied
@@ -65,21 +66,6 @@ class _Collector(logging.Handler):
 
 
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
-
-
-@contextmanager
-def _environment(values: dict[str, str]):
-    """Set environment variables for the duration of a block."""
-    saved = {key: os.environ.get(key) for key in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
 
 
 def _run_cell(fn: Callable[[dict], dict], spec: dict, threads: int,
@@ -234,7 +220,7 @@ class DaskExecutor(Executor):
                 # its worker processes ignore Ctrl-C (the interrupt closes the cluster)
                 # its scheduler, workers and dashboard listen on loopback only; a cell whose
                 # worker dies is retried once on another worker, then reported (KilledWorker)
-                with _environment({var: str(self.threads_per_worker)
+                with temporary_environment({var: str(self.threads_per_worker)
                                    for var in _THREAD_VARIABLES}), starting_workers("spawn"), \
                         dask.config.set({"distributed.scheduler.allowed-failures": 1}):
                     self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,

@@ -26,6 +26,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from multiprocessing.connection import wait
 
+from hybridforce.environment import temporary_environment
 from hybridforce.interrupts import ignore_interrupts, starting_workers, stop_processes
 
 __all__ = ["SupervisedPool", "WorkerDied", "exit_description"]
@@ -103,19 +104,10 @@ def _worker_main(conn, parent: int) -> None:
 class _Worker:
     def __init__(self, ctx, environment: dict[str, str]):
         self.conn, child = ctx.Pipe()
-        saved = {k: os.environ.get(k) for k in environment}
-        os.environ.update(environment)
-        try:
-            with starting_workers("spawn"):
-                self.process = ctx.Process(target=_worker_main, args=(child, os.getpid()),
-                                           daemon=True, name="hybridforce-worker")
-                self.process.start()
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
+        with temporary_environment(environment), starting_workers("spawn"):
+            self.process = ctx.Process(target=_worker_main, args=(child, os.getpid()),
+                                       daemon=True, name="hybridforce-worker")
+            self.process.start()
         child.close()
         self.task: int | None = None
 

@@ -52,6 +52,7 @@ from hybridforce.estimators.nets.data import (
     training_batches,
 )
 from hybridforce.estimators.nets.network import ForceResNet, block_plan, count_parameters
+from hybridforce.estimators.nets.plugin_network import check_network_params, plugin_network
 from hybridforce.estimators.persistence import register_model_class
 from hybridforce.limits import GRID_VOXELS
 from hybridforce.progress import progress
@@ -61,30 +62,6 @@ __all__ = ["CNNForceEstimator"]
 logger = logging.getLogger(__name__)
 
 _STATE_PREFIX = "network."
-
-
-def _plugin_network(arch, grid, n_outputs: int, params: dict) -> torch.nn.Module:
-    """A plugin architecture's module for pairs on ``grid``, its output shape checked on a
-    batch of one (so that a wrong module is one line before training, not a loss error)."""
-    cls = arch.plugin.load()
-    where = f"CNN architecture {arch.name!r} of package {arch.plugin.package}"
-    pair_shape = (2, *(int(s) for s in grid))
-    try:
-        network = cls(pair_shape=pair_shape, n_outputs=n_outputs, **params)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{where}: {type(exc).__name__}: {exc}") from None
-    if not isinstance(network, torch.nn.Module):
-        raise InputError(f"{where}: built a {type(network).__name__}, not a torch.nn.Module")
-    with torch.no_grad():
-        was = network.training
-        network.eval()
-        out = network(torch.zeros((1, *pair_shape)))
-        network.train(was)
-    if tuple(getattr(out, "shape", ())) != (1, n_outputs):
-        raise InputError(f"{where}: a batch of shape {(1, *pair_shape)} gave an output of "
-                         f"shape {tuple(getattr(out, 'shape', ()))}, expected "
-                         f"{(1, n_outputs)}")
-    return network
 
 #: Values of ``stopped_by_``.
 STOP_REASONS = ("early_stopping", "budget", "max_epochs")
@@ -351,40 +328,8 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
 
     def _check_network_params(self, arch) -> None:
         """``network_params`` only for a plugin architecture, and then keywords of its
-        module's constructor (the nearest one suggested)."""
-        params = self.network_params or {}
-        if not isinstance(params, dict):
-            raise InputError(f"The 'network_params' parameter of CNNForceEstimator must be a "
-                             f"mapping or None. Got {params!r} instead.")
-        if arch.plugin is None:
-            if params:
-                raise InputError(f"network_params: the built-in architecture {arch.name!r} "
-                                 "takes width, n_blocks and concat_after instead (network_params "
-                                 "is for plugin architectures)")
-            return
-        import inspect
-
-        from hybridforce.errors import nearest_name
-
-        module = arch.plugin.load()
-        if not (isinstance(module, type) and issubclass(module, torch.nn.Module)):
-            raise InputError(f"CNN architecture {arch.name!r} of package {arch.plugin.package}: "
-                             f"{arch.plugin.value} is not a torch.nn.Module class")
-        signature = inspect.signature(module.__init__).parameters
-        if any(p.kind is p.VAR_KEYWORD for p in signature.values()):
-            return
-        valid = set(signature) - {"self", "pair_shape", "n_outputs"}
-        for key in ("pair_shape", "n_outputs"):
-            if key not in signature:
-                raise InputError(f"CNN architecture {arch.name!r} of package "
-                                 f"{arch.plugin.package}: its constructor must take {key!r}")
-        for key in params:
-            if key not in valid:
-                hint = nearest_name(key, valid)
-                raise InputError(f"network_params: unknown parameter {key!r} of "
-                                 f"{arch.plugin.value}"
-                                 f"{f'; did you mean {hint!r}?' if hint else ''} (valid: "
-                                 f"{', '.join(sorted(valid)) or 'none'})")
+        module's constructor (:func:`~.plugin_network.check_network_params`)."""
+        check_network_params(arch, self.network_params)
 
     def _check_machine(self) -> None:
         """What this machine must offer: the device, and a forced channels-last layout that
@@ -422,7 +367,7 @@ class CNNForceEstimator(RegressorMixin, BaseEstimator):
                                   concat_after=int(self.concat_after),
                                   n_outputs=int(n_outputs))
         else:
-            network = _plugin_network(arch, grid, int(n_outputs), self.network_params or {})
+            network = plugin_network(arch, grid, int(n_outputs), self.network_params or {})
         self.network_ = network.to(device)
         self._memory_format = torch.contiguous_format
         self.device_ = str(device)
