@@ -117,3 +117,11 @@ def test_two_studies_are_compared_on_the_samples_they_share(tmp_path):
     shifted = load_study_results(_folder(tmp_path / "e", {"x": base}, truth_shift=1.0))
     with pytest.raises(InputError, match="different true values"):
         compare_studies(a, shifted)
+
+
+def test_a_p_value_near_the_level_shows_which_side_it_is_on():
+    from hybridforce.results.table import format_p
+
+    assert format_p(0.0547) == "p=0.055" and format_p(0.0449) == "p=0.045"   # not both 0.05
+    assert format_p(0.23) == "p=0.23" and format_p(0.0004) == "p<0.001"
+    assert format_p(None) == "p=–" and format_p(0.23, named=False) == "0.23"

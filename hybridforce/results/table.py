@@ -136,14 +136,14 @@ def _verdict_rows(verdicts: dict | None) -> list[dict[str, dict]]:
 
 
 def format_p(p, *, named: bool = True) -> str:
-    """A p-value as printed: ``p=0.23``, ``p=0.004``, ``p<0.001`` (without ``p`` when not
-    ``named``: ``0.23``, ``<0.001``)."""
+    """A p-value as printed: ``p=0.23``, ``p=0.055``, ``p=0.004``, ``p<0.001`` (without
+    ``p`` when not ``named``: ``0.23``, ``<0.001``)."""
     if p is None:
         text = "=–"
     elif p < 0.001:
         text = "<0.001"
-    else:
-        text = f"={p:.3f}" if p < 0.01 else f"={p:.2f}"
+    else:   # three decimals below 0.1, so that a p-value near the level shows its side
+        text = f"={p:.3f}" if p < 0.1 else f"={p:.2f}"
     return "p" + text if named else text.lstrip("=")
 
 
